@@ -115,6 +115,37 @@ def test_train_resume_equals_uninterrupted(tmp_path, cache):
         train(make_cfg(tmp_path / "c", cache), resume=True, progress=False)
 
 
+def test_init_starts_a_second_stage_from_earlier_weights(tmp_path, cache):
+    from iimdepth.models import build_model
+    from iimdepth.train.loop import export_weights, initial_weights, load_checkpoint, train
+
+    s1 = make_cfg(tmp_path / "s1", cache, epochs=1)
+    train(s1, progress=False)
+    first = load_checkpoint(tmp_path / "s1" / "run" / "checkpoint.pt")["model"]
+    # a stage-2 config with its own schedule starts from stage 1's weights, not a fresh initialisation
+    s2 = make_cfg(tmp_path / "s2", cache, epochs=1, lr=1e-9, seed=7, init=str(tmp_path / "s1" / "run" / "checkpoint.pt"))
+    assert s2.train.init.endswith("checkpoint.pt") and s2.digest() != make_cfg(tmp_path / "s2", cache).digest()
+    train(s2, progress=False, max_steps=1)
+    second = load_checkpoint(tmp_path / "s2" / "run" / "checkpoint.pt")
+    assert second["global_step"] == 1 and second["epoch"] == 0
+    w = "branches.0.convs.0.weight" if "branches.0.convs.0.weight" in first else next(iter(first))
+    delta = (second["model"][w] - first[w]).abs().max().item()
+    fresh = make_cfg(tmp_path / "s3", cache, epochs=1, lr=1e-9, seed=7)  # what seed 7 alone would start from
+    train(fresh, progress=False, max_steps=1)
+    delta_fresh = (load_checkpoint(tmp_path / "s3" / "run" / "checkpoint.pt")["model"][w] - first[w]).abs().max().item()
+    assert delta < 1e-6 < 0.01 < delta_fresh, (delta, delta_fresh)
+    # a .safetensors export works as init too
+    exported = export_weights(tmp_path / "s1" / "run", tmp_path / "s1.safetensors", which="checkpoint")
+    model = build_model("cnn3d2d", width=0.125)
+    state = initial_weights(exported, model)
+    assert torch.allclose(state[w], first[w].float(), atol=1e-3)
+    # clear errors: missing file, weights of another width
+    with pytest.raises(InputError, match="init weights not found"):
+        initial_weights(tmp_path / "nope.pt", model)
+    with pytest.raises(InputError, match="do not fit"):
+        initial_weights(exported, build_model("cnn3d2d", width=0.25))
+
+
 def test_validation_and_export(tmp_path, cache):
     from iimdepth.models.inference import load_weights
     from iimdepth.train.loop import export_weights, train

@@ -89,6 +89,10 @@ class TrainConfig:
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
     channels_last: bool = False
     grad_clip: float = 0.0
+    # Start from the weights of an earlier run (its checkpoint.pt / best.pt, or a .safetensors export)
+    # instead of a fresh initialisation: a second training stage with its own data and schedule. The
+    # optimiser, epoch count and learning-rate schedule start fresh; "" = fresh initialisation.
+    init: str = ""
 
 
 @dataclass(frozen=True)
@@ -251,7 +255,8 @@ def config_from_dict(
                               gamma=tuple(float(t) for t in aug.gamma))
 
     train = _build(TrainConfig, raw.get("train", {}), f"{where} [train]")
-    train = dataclasses.replace(train, out=_resolve(base, train.out))
+    train = dataclasses.replace(train, out=_resolve(base, train.out),
+                                init=_resolve(base, train.init) if train.init else "")
     if train.loss not in ("mae",):
         raise InputError(f"{where} [train]: loss must be 'mae', got {train.loss!r}")
     if train.device not in ("auto", "cpu", "cuda"):

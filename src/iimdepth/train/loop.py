@@ -141,6 +141,32 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         raise InputError(f"{path}: corrupt checkpoint ({type(exc).__name__}: {exc})") from None
 
 
+def initial_weights(path: str | os.PathLike, model) -> dict:
+    """The state dict of ``[train] init``: a run's ``checkpoint.pt``/``best.pt`` or a ``.safetensors``
+    export; `InputError` when it is missing, unreadable or does not fit `model`."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: [train] init weights not found")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            state = {k: v.float() for k, v in load_file(str(path)).items()}
+        except Exception as exc:
+            raise InputError(f"{path}: corrupt weights file ({type(exc).__name__}: {exc})") from None
+    else:
+        state = load_checkpoint(path).get("model")
+        if not isinstance(state, dict):
+            raise InputError(f"{path}: not a training checkpoint (no model state)")
+    expected = model.state_dict()
+    bad = sorted(set(expected) ^ set(state)) + sorted(
+        k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
+    if bad:
+        raise InputError(f"{path}: [train] init weights do not fit the configured model "
+                         f"(mismatched tensors: {', '.join(bad[:4])})")
+    return state
+
+
 def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps: int | None = None) -> dict:
     """Train according to `cfg`; returns a summary dict (also for the model card).
 
@@ -207,6 +233,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     epoch, step_in_epoch, global_step, wall_s, log_rows = 0, 0, 0, 0.0, []
     best = math.inf
     ep_loss_sum, ep_loss_n = 0.0, 0
+    if state is None and t_cfg.init:
+        model.load_state_dict(initial_weights(t_cfg.init, model))
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
