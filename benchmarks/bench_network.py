@@ -81,219 +81,13 @@ def load_model(weights: Path | None = None) -> tuple[Any, str]:
     return build_model("cnn3d2d").eval(), "random init (no shipped weights)"
 
 
-# -- model variants (copies; the shipped code is not touched) ----------------------------------------
-def to_channels_last(model):
-    """Conv weights in channels-last layouts (oneDNN's preferred; activations then follow)."""
-    import torch
-    from torch import nn
-
-    for m in model.modules():
-        if isinstance(m, nn.Conv3d):
-            m.to(memory_format=torch.channels_last_3d)
-        elif isinstance(m, nn.Conv2d):
-            m.to(memory_format=torch.channels_last)
-    return model
+# -- model variants (copies of the model; the fast paths themselves live in iimdepth.models.fast_cpu) --
+from iimdepth.models.fast_cpu import TwoStageCNN3D2D, fast_cpu_model  # noqa: E402
+from iimdepth.models.inference import to_channels_last  # noqa: E402
 
 
 class _Skip(Exception):
     pass
-
-
-class FusedConvReLU:
-    """``ReLU(conv(x))`` in one oneDNN call (``torch.ops.mkldnn._convolution_pointwise``, the kernel
-    ``torch.compile`` uses on CPU): the output is written once instead of being re-read by ReLU."""
-
-    def __new__(cls, conv):
-        import torch
-        from torch import nn
-
-        fmt = torch.channels_last_3d if isinstance(conv, nn.Conv3d) else torch.channels_last
-
-        class _Fused(nn.Module):
-            def __init__(self) -> None:
-                super().__init__()
-                self.weight = nn.Parameter(conv.weight.detach().contiguous(memory_format=fmt), requires_grad=False)
-                self.bias = None if conv.bias is None else nn.Parameter(conv.bias.detach(), requires_grad=False)
-                self.args = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-
-            def forward(self, x):
-                pad, stride, dil, groups = self.args
-                # Cast like autocast would (fp32 normalised input -> bf16 at the first convolution).
-                x = x.to(self.weight.dtype).contiguous(memory_format=fmt)
-                return torch.ops.mkldnn._convolution_pointwise(
-                    x, self.weight, self.bias, pad, stride, dil, groups,
-                    "relu", [None], None)
-
-        return _Fused()
-
-
-def fuse_conv_relu(model):
-    """Replace each ``(ConvNd, ReLU)`` pair inside every ``nn.Sequential`` of `model` by `FusedConvReLU`
-    (in place; the model's own forward is unchanged). Returns the number of pairs fused."""
-    from torch import nn
-
-    n = 0
-    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
-        names = list(seq._modules)
-        for a, b in zip(names, names[1:]):
-            conv, act = seq._modules[a], seq._modules[b]
-            if isinstance(conv, (nn.Conv2d, nn.Conv3d)) and isinstance(act, nn.ReLU) and conv.padding_mode == "zeros":
-                seq._modules[a] = FusedConvReLU(conv)
-                seq._modules[b] = nn.Identity()
-                n += 1
-    return n
-
-
-def fast_cpu_model(model, *, dtype: str = "bf16"):
-    """The proposed fast CPU path: a copy of `model` with bf16 (or fp32) weights in channels-last
-    layouts and every conv+ReLU fused; it takes the same fp32 input (normalisation stays in fp32)."""
-    import torch
-
-    fast = copy.deepcopy(model).eval()
-    if dtype == "bf16":
-        fast = fast.to(torch.bfloat16)
-    to_channels_last(fast)
-    fuse_conv_relu(fast)
-    return fast
-
-
-class TwoStageCNN3D2D:
-    """A restructured CPU forward of the paper's network (`cnn3d2d`) from its weights, for measurement.
-
-    Same arithmetic as ``CNN3D2D.forward`` (bf16 weights, fp32 normalisation), organised for the CPU:
-
-    * stage 1, per direction and per output tile: the four 3D convolutions, with only the 4 px of
-      context the VALID 3D convolutions need (not the 11 px of the whole network), the first layer as a
-      2D convolution over the three neighbouring views stacked as channels (3 input channels are a poor
-      fit for oneDNN's AMX kernels; 9 are better), every conv+ReLU fused; the 128 feature maps of each
-      tile go into a whole-image buffer (bf16, channels-last: 64 MB per direction at 512x512);
-    * stage 2, per pair and per output tile: the seven 2D convolutions with their 7 px of context.
-
-    Tiles keep each stage's working set in cache; the recomputed context is 4 px in the 3D stage (81 %
-    of the FLOPs) instead of 11 px.
-    """
-
-    def __init__(self, net, *, tile: int = 128, dtype: str = "bf16", workers: int = 1) -> None:
-        import torch
-        from torch import nn
-
-        self.workers = int(workers)
-
-        if getattr(net, "registry_name", "") != "cnn3d2d" or any(b.views_out != 1 for b in net.branches):
-            raise ValueError("TwoStageCNN3D2D needs a cnn3d2d with 9 views per direction")
-        self.net, self.tile = net, int(tile)
-        self.dt = torch.bfloat16 if dtype == "bf16" else torch.float32
-        cl3, cl2 = torch.channels_last_3d, torch.channels_last
-        self.branches = []
-        for br in net.branches:
-            convs = [m for m in br.convs if isinstance(m, nn.Conv3d)]
-            w1 = convs[0].weight.detach()
-            o, c = w1.shape[:2]
-            first = (w1.permute(0, 2, 1, 3, 4).reshape(o, 3 * c, 3, 3).to(self.dt).contiguous(memory_format=cl2),
-                     convs[0].bias.detach().to(self.dt))
-            rest = [(m.weight.detach().to(self.dt).contiguous(memory_format=cl3), m.bias.detach().to(self.dt))
-                    for m in convs[1:]]
-            self.branches.append((first, rest))
-        self.pairs = []
-        for pr in net.pairs:
-            convs = [m for m in pr.convs if isinstance(m, nn.Conv2d)]
-            self.pairs.append([(m.weight.detach().to(self.dt).contiguous(memory_format=cl2), m.bias.detach().to(self.dt))
-                               for m in convs])
-        mc = net.merge_conv
-        self.merge = None if mc is None else (mc.weight.detach().float().view(2), mc.bias.detach().float())
-
-    @staticmethod
-    def _pw(x, wb, pad: int, relu: bool):
-        import torch
-
-        w, b = wb
-        nd = w.dim() - 2
-        if relu:
-            return torch.ops.mkldnn._convolution_pointwise(x, w, b, [pad] * nd, [1] * nd, [1] * nd, 1, "relu", [None], None)
-        f = torch.nn.functional.conv2d if nd == 2 else torch.nn.functional.conv3d
-        return f(x, w, b, padding=pad)
-
-    def _branch_tile(self, k: int, xt):
-        """xt: (B, C, N, h+8, w+8) fp32 normalised, padded -> (B, F, h, w) features."""
-        import torch
-
-        (w1, rest) = self.branches[k]
-        b, c, n, hh, ww = xt.shape
-        v = xt.to(self.dt).permute(0, 2, 3, 4, 1)  # (B, N, h, w, C)
-        u = torch.cat([v[:, j:j + n - 2] for j in range(3)], dim=-1)  # (B, N-2, h, w, 3C)
-        u = u.reshape(b * (n - 2), hh, ww, 3 * c).permute(0, 3, 1, 2)  # channels-last 2D
-        y = self._pw(u, w1, 0, True)  # (B*(N-2), F1, h-2, w-2), channels-last memory
-        f1, h1, w1_ = y.shape[1:]
-        y = y.permute(0, 2, 3, 1).reshape(b, n - 2, h1, w1_, f1).permute(0, 4, 1, 2, 3)  # channels_last_3d view
-        for wb in rest:
-            y = self._pw(y, wb, 0, True)
-        return y[:, :, 0]
-
-    def __call__(self, star, mean=None):
-        import torch
-        import torch.nn.functional as F
-
-        net, t = self.net, self.tile
-        if mean is None:
-            mean = net.cuboid_mean(star)
-        x = (star - mean.to(star.dtype)[:, :, None, None, None, None]).permute(1, 0, 3, 2, 4, 5)
-        B, C, N, H, W = x.shape[1:]
-        mode = "replicate" if net.pad_mode == "replicate" else "constant"
-        spans = [(a, min(a + t, H), c, min(c + t, W)) for a in range(0, H, t) for c in range(0, W, t)]
-        # Each pair's 2 x 128 feature maps are written straight into one channels-last buffer (no cat).
-        padded = [F.pad(x[k], (4, 4, 4, 4, 0, 0), mode=mode) for k in range(4)]
-        f = self.branches[0][1][-1][0].shape[0]
-        zs = [torch.empty(B, 2 * f, H, W, dtype=self.dt, memory_format=torch.channels_last) for _ in range(2)]
-
-        def stage1(job):
-            k, (y0, y1, x0, x1) = job
-            ft = self._branch_tile(k, padded[k][..., y0:y1 + 8, x0:x1 + 8])
-            zs[k // 2][:, (k % 2) * f:(k % 2 + 1) * f, y0:y1, x0:x1] = ft
-
-        m = len(self.pairs[0])  # 7 SAME layers: 7 px of context
-        outs = [torch.empty(B, 1, H, W, dtype=torch.float32) for _ in range(2)]
-
-        def stage2(job):
-            p, (y0, y1, x0, x1) = job
-            a0, a1, b0, b1 = max(0, y0 - m), min(H, y1 + m), max(0, x0 - m), min(W, x1 + m)
-            zt = zs[p][..., a0:a1, b0:b1]
-            for i, wb in enumerate(self.pairs[p]):
-                zt = self._pw(zt, wb, 1, i < m - 1)
-            outs[p][..., y0:y1, x0:x1] = zt[..., y0 - a0:y1 - a0, x0 - b0:x1 - b0].float()
-
-        jobs1 = [(k, sp) for k in range(4) for sp in spans]
-        jobs2 = [(p, sp) for p in range(2) for sp in spans]
-        if self.workers <= 1:
-            for j in jobs1:
-                stage1(j)
-            for j in jobs2:
-                stage2(j)
-        else:
-            # Tiles in parallel, one oneDNN thread each (torch releases the GIL inside its ops).
-            from concurrent.futures import ThreadPoolExecutor
-
-            threads = torch.get_num_threads()
-            infer, grad = torch.is_inference_mode_enabled(), torch.is_grad_enabled()
-
-            def in_mode(fn):  # grad / inference modes are per thread: carry the caller's over
-                def run(job):
-                    torch.set_num_threads(1)  # the OpenMP thread count is per calling thread
-                    with torch.inference_mode(infer), torch.set_grad_enabled(grad):
-                        fn(job)
-                return run
-
-            torch.set_num_threads(1)
-            try:
-                with ThreadPoolExecutor(self.workers) as ex:
-                    list(ex.map(in_mode(stage1), jobs1))
-                    list(ex.map(in_mode(stage2), jobs2))
-            finally:
-                torch.set_num_threads(threads)
-        y = torch.cat(outs, dim=1)
-        if self.merge is None:
-            return y.mean(dim=1)
-        w, b = self.merge
-        return (y * w.view(1, 2, 1, 1)).sum(dim=1) + b
 
 
 def tiled(model, x, mean, tile: int):
@@ -332,7 +126,7 @@ def build_variants(net, x32: "torch.Tensor", *, compile_: bool, tiles: tuple[int
         with auto():
             return net(x32)[0].float()
 
-    add("bf16 autocast (shipped path)", run_auto)
+    add("bf16 autocast (predict_star fast=False)", run_auto)
 
     def run_auto_cl():
         with auto():
@@ -464,20 +258,23 @@ def main(argv: list[str] | None = None) -> int:
                                "flop": flop, "shipped": {}, "variants": []}
     rows = []
     preds: dict[str, np.ndarray] = {}
-    modes = ["bf16"] + ([] if args.no_fp32 else ["fp32"])
-    for prec in modes:
-        fn = lambda prec=prec: predict_star(net, star, precision=prec, tile=max(star.shape[-2:]))  # noqa: E731
+    # "bf16" = the default CPU path (iimdepth.models.fast_cpu); "bf16-autocast" = predict_star(fast=False)
+    modes = ["bf16", "bf16-autocast"] + ([] if args.no_fp32 else ["fp32"])
+    for mode in modes:
+        prec, fast = mode.split("-")[0], not mode.endswith("autocast")
+        fn = lambda prec=prec, fast=fast: predict_star(  # noqa: E731
+            net, star, precision=prec, tile=max(star.shape[-2:]), fast=fast)
         with PeakMemory(trace=False) as pm:
             t0 = time.perf_counter()
-            preds[prec] = fn()
+            preds[mode] = fn()
             first = time.perf_counter() - t0
         # fp32 is slow: its first run counts as one of the repeats (oneDNN set-up is small beside it).
         t = best_time(fn, repeat=args.repeat - (prec == "fp32"), warmup=0) if args.repeat > (prec == "fp32") else first
         t = min(t, first) if prec == "fp32" else t
         rate = flop / t
-        rows.append([f"predict_star {prec}", t, first, rate / 1e12, 100 * rate / peak32, 100 * rate / peak16,
+        rows.append([f"predict_star {mode}", t, first, rate / 1e12, 100 * rate / peak32, 100 * rate / peak16,
                      pm.rss_mib, pm.rss_delta_mib])
-        results["shipped"][prec] = dict(best_s=t, first_s=first, flops=rate, rss_mib=pm.rss_mib,
+        results["shipped"][mode] = dict(best_s=t, first_s=first, flops=rate, rss_mib=pm.rss_mib,
                                         rss_delta_mib=pm.rss_delta_mib)
     print(table(rows, ["path", "best s", "first s", "TFLOP/s", "% fp32 peak", "% bf16 peak", "peak RSS MiB",
                        "RSS +MiB"]))
@@ -493,8 +290,10 @@ def main(argv: list[str] | None = None) -> int:
             from iimdepth.metrics import mse_x100
 
             m32, m16 = mse_x100(preds["fp32"], gt), mse_x100(preds["bf16"], gt)
-            line += (f"; MSE x100 vs GT (15 px border): fp32 {m32:.4f}, bf16 {m16:.4f}, "
-                     f"difference {abs(m16 - m32):.4f} (target < 0.01)")
+            ma = mse_x100(preds["bf16-autocast"], gt)
+            line += (f"; MSE x100 vs GT (15 px border): fp32 {m32:.4f}, bf16 {m16:.4f} (difference "
+                     f"{m16 - m32:+.4f}, target |d| < 0.01; negative = bf16 more accurate), "
+                     f"bf16 autocast {ma:.4f} ({ma - m32:+.4f})")
             results["bf16_vs_fp32"].update(mse_x100_fp32=m32, mse_x100_bf16=m16)
         else:
             line += "; MSE x100 vs GT skipped (needs the shipped weights and antinous)"
@@ -524,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
               f"best of {args.repeat} interleaved rounds\n")
         variants = build_variants(net, x32, compile_=args.compile, tiles=tuple(args.tiles), jit=args.jit)
         run_variants(variants, repeat=args.repeat)
-        base = next(v for v in variants if v["name"].startswith("bf16 autocast (shipped"))
+        base = next(v for v in variants if v["name"].startswith("bf16 autocast (predict_star"))
         ref32 = variants[0]["result"]
         vrows = []
         if score:

@@ -30,6 +30,8 @@ from iimdepth.lightfield import LightField
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "cnn3d2d.safetensors"
+#: Inner tile of the fast CPU path: 128 px was the fastest of 96-256 (docs/performance.md).
+FAST_CPU_TILE = 128
 
 
 # -- devices and precision ---------------------------------------------------------------------------
@@ -214,7 +216,7 @@ def tile_spans(n: int, tile: int) -> list[tuple[int, int]]:
 
 def predict_star(
     model, star: np.ndarray, *, tile: int = 512, precision: str = "auto", device: str | None = None,
-    progress: bool = False,
+    progress: bool = False, fast: bool = True,
 ) -> np.ndarray:
     """Disparity ``(H, W)`` float32 (pixels per star step) of a star tensor ``(4, N, C, H, W)``.
 
@@ -227,6 +229,10 @@ def predict_star(
         ``margin`` so the result does not depend on the tiling.
     precision : {"auto", "bf16", "fp32"}
     device : torch device string, default: the model's device
+    fast : bool, default True
+        On a CPU in bf16, run the paper's network through `iimdepth.models.fast_cpu.TwoStageCNN3D2D`
+        (bf16 weights, fused conv+ReLU, two tiled stages, tiles in parallel: 1.8x the autocast path);
+        other networks, other devices and fp32 use the model's own forward (under autocast for bf16).
     """
     import torch
 
@@ -238,7 +244,14 @@ def predict_star(
         model = model.to(dev)
     prec = resolve_precision(precision, dev)
     _, n, c, h, w = star.shape
-    mean = torch.from_numpy(star.astype(np.float64).mean(axis=(1, 2, 3, 4)).astype(np.float32))[None].to(dev)
+    # float64 accumulation without a float64 copy of the star (the copy was +3.4 GB at 2048x2048)
+    mean = torch.from_numpy(star.mean(axis=(1, 2, 3, 4), dtype=np.float64).astype(np.float32))[None].to(dev)
+    runner = model
+    if fast and dev.type == "cpu" and prec == "bf16":
+        from iimdepth.models.fast_cpu import TwoStageCNN3D2D, supports_two_stage
+
+        if supports_two_stage(model):
+            runner = TwoStageCNN3D2D(model, tile=FAST_CPU_TILE, workers=torch.get_num_threads())
     m = int(model.margin)
     out = np.empty((h, w), np.float32)
     spans = [(ys, xs) for ys in tile_spans(h, tile) for xs in tile_spans(w, tile)]
@@ -247,13 +260,14 @@ def predict_star(
     was_training = model.training
     model.eval()
     try:
-        with torch.inference_mode(), _autocast(dev, prec):
+        # the fast path sets its own dtypes (its fp32 tail must not be autocast to bf16)
+        with torch.inference_mode(), _autocast(dev, prec if runner is model else "fp32"):
             for (y0, y1), (x0, x1) in tqdm(spans, desc="tiles", unit="tile", disable=not progress or len(spans) == 1,
                                            leave=False):
                 a0, a1 = max(0, y0 - m), min(h, y1 + m)
                 b0, b1 = max(0, x0 - m), min(w, x1 + m)
                 x = torch.from_numpy(star[None, :, :, :, a0:a1, b0:b1].copy()).to(dev)
-                y = model(x, mean=mean).float()[0].cpu().numpy()
+                y = runner(x, mean=mean).float()[0].cpu().numpy()
                 out[y0:y1, x0:x1] = y[y0 - a0 : y1 - a0, x0 - b0 : x1 - b0]
     finally:
         model.train(was_training)
