@@ -192,3 +192,18 @@ def test_lattice_with_too_small_a_pitch_is_rejected():
     tiny = Lattice(pitch_x=2.5, pitch_y=2.5, offset=(1.0, 1.0), n_lenses=(10, 10), image_shape=cap.shape)
     with pytest.raises(InputError, match="below the smallest"):
         decode(cap, lattice=tiny)
+
+
+def test_view_levels_of_the_strided_reshape_equal_the_plain_mean():
+    """The memory-order reduction used for exact-reshape views gives the plain mean."""
+    from iimdepth.iim.decode import relative_view_levels
+
+    rng = np.random.default_rng(3)
+    img = rng.random((7 * 5, 6 * 5, 3), dtype=np.float32)  # 7 x 6 lenses of 5 x 5 px
+    strided = img.reshape(7, 5, 6, 5, 3).transpose(1, 3, 0, 2, 4)  # (V, U, rows, cols, C) view
+    assert strided.strides[2] > strided.strides[0]
+    plain = np.ascontiguousarray(strided)
+    m = plain.mean(axis=(2, 3, 4), dtype=np.float64)
+    expected = m / m[2, 2]
+    np.testing.assert_allclose(relative_view_levels(strided), expected, rtol=1e-6)
+    np.testing.assert_allclose(relative_view_levels(plain), expected, rtol=1e-12)

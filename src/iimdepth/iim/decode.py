@@ -137,7 +137,17 @@ def _views(img, lattice, n_v, n_u, labels_fn, progress, lens_step: int = 1):
 
 def relative_view_levels(white_views: np.ndarray) -> np.ndarray:
     """``(V, U)`` mean level of each view relative to the centre view (white-frame views, dark removed)."""
-    m = white_views.mean(axis=(2, 3, 4), dtype=np.float64)
+    v = white_views
+    if v.ndim == 5 and v.strides[2] > v.strides[0]:
+        # The exact-reshape views are a strided view whose lens rows are outermost in memory; a mean over
+        # axes 2-4 of that layout jumps through memory (0.42 s at 4028x4028). Summing lens rows first
+        # reads it in order (rows of whole EIA lines), then the small (V, cols, U, C) rest: 0.08 s.
+        t = v.transpose(2, 0, 3, 1, 4)  # (rows, V, cols, U, C), memory order
+        # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest
+        acc = np.add.reduce(t, axis=0, dtype=np.float32)  # (V, cols, U, C)
+        m = acc.sum(axis=(1, 3), dtype=np.float64) / (v.shape[2] * v.shape[3] * v.shape[4])
+    else:
+        m = v.mean(axis=(2, 3, 4), dtype=np.float64)
     vc, uc = m.shape[0] // 2, m.shape[1] // 2
     return m / max(m[vc, uc], 1e-30)
 

@@ -40,9 +40,19 @@ def correct(
         raise InputError(f"floor must be in (0, 1), got {floor}")
     e = eia if eia.ndim == 3 else eia[..., None]
     out = np.empty(e.shape, np.float32)
-    d = None
-    if dark is not None:
-        d = dark if dark.ndim == 3 else dark[..., None]
+    d = None if dark is None else (dark if dark.ndim == 3 else dark[..., None])
+    if white is None:
+        # (eia - dark) * (1 / (white_level - dark level)): one pass less than subtract, then scale
+        scale = float(white_level) - (float(np.median(d)) if d is not None else 0.0)
+        if scale <= 0:
+            raise InputError(f"white_level {white_level} is not above the dark level")
+        if d is not None:
+            np.subtract(e, d, out=out)
+            out *= np.float32(1.0 / scale)
+        else:
+            np.multiply(e, np.float32(1.0 / scale), out=out, casting="unsafe")
+        return out
+    if d is not None:
         np.subtract(e, d, out=out)
     else:
         out[...] = e
@@ -57,11 +67,6 @@ def correct(
         np.maximum(den, np.float32(floor * ref), out=den)
         np.divide(out, den, out=out)
         del den
-    else:
-        scale = float(white_level) - (float(np.median(d)) if d is not None else 0.0)
-        if scale <= 0:
-            raise InputError(f"white_level {white_level} is not above the dark level")
-        out *= np.float32(1.0 / scale)
     return out
 
 
