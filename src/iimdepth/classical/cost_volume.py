@@ -102,8 +102,13 @@ class StarCostVolume:
         lo, hi = self.disparity_range
         return np.linspace(lo, hi, self.n_labels).astype(np.float64)
 
-    def cost_volume(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
-        """The aggregated cost volume (n_labels, H, W) float32 (lower is better)."""
+    def cost_volume(self, lf: LightField, *, interval: int | None = None, base: np.ndarray | None = None,
+                    labels: np.ndarray | None = None) -> np.ndarray:
+        """The aggregated cost volume (n_labels, H, W) float32 (lower is better).
+
+        With ``base`` (H, W), the candidates are ``base + label`` per pixel (a residual volume around a
+        first estimate, `labels` being the offsets); the views are then resampled with `cv2.remap`.
+        """
         import cv2
 
         k = check_lightfield(lf, self.n_views, interval)
@@ -118,7 +123,12 @@ class StarCostVolume:
         gf = None
         if self.radius > 0:
             gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
-        labels = self.labels
+        labels = self.labels if labels is None else np.asarray(labels, np.float64)
+        if base is not None:
+            base = np.asarray(base, np.float32)
+            if base.shape != (h, w) or not np.isfinite(base).all():
+                raise InputError(f"base disparity must be a finite {h}x{w} map, got {base.shape}")
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         out = np.empty((labels.size, h, w), np.float32)
         tau = float(self.truncation)
         n_c = centre.shape[-1]
@@ -133,7 +143,13 @@ class StarCostVolume:
                     acc = np.zeros((h, w), np.float32)
                     for i in side:
                         ov, ou = offsets[di, i]
-                        shifted = shift_image(src[di][i], -d * ov, -d * ou)
+                        if base is None:
+                            shifted = shift_image(src[di][i], -d * ov, -d * ou)
+                        else:  # per-pixel shift by (base + d) view steps
+                            dd = base + np.float32(d)
+                            shifted = cv2.remap(src[di][i], xx - dd * np.float32(ou), yy - dd * np.float32(ov),
+                                                cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                            shifted = shifted.reshape(src[di][i].shape)
                         diff = cv2.absdiff(shifted, centre)
                         diff = cv2.transform(diff, to_mean) if n_c > 1 else diff.reshape(h, w)
                         cv2.add(acc, cv2.min(diff.reshape(h, w), tau), dst=acc)
