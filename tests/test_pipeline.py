@@ -4,6 +4,7 @@ bad input, the default method choice, HCI input, and batch mode."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -458,3 +459,18 @@ def test_generic_view_folder_without_optics_gives_depth_in_pixels(tmp_path):
     assert m["optics"]["source"] == "none (depth in pixels)"
     np.testing.assert_allclose(res.depth, -res.disparity)
     assert m["ground_truth"] is None
+
+
+def test_batch_workers_share_the_cores(monkeypatch):
+    """Each pool process gets cores // processes threads (OMP_NUM_THREADS before torch is imported)."""
+    import cv2
+
+    from iimdepth.pipeline import _init_batch_worker
+
+    before = cv2.getNumThreads()
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    try:
+        _init_batch_worker(1)
+        assert os.environ["OMP_NUM_THREADS"] == "1" and cv2.getNumThreads() == 1
+    finally:
+        cv2.setNumThreads(before)

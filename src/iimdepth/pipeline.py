@@ -653,6 +653,18 @@ def _batch_worker(args: tuple[str, str, dict]) -> dict:
                 "seconds": round(time.perf_counter() - t0, 3)}
 
 
+def _init_batch_worker(threads: int) -> None:
+    """Share the cores between the pool's processes: K processes of the default (all cores) threads each
+    oversubscribe the CPU (torch/OpenMP and OpenCV spin and wait on each other's time slices)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by torch when it is imported in this process
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+
+
 def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
               workers: int = 2, force: bool = False) -> dict:
     """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
@@ -699,7 +711,10 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
             summary[r["status"]].append(r)
             bar.update(1)
     else:
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=mp.get_context("spawn")) as pool:
+        n_proc = min(workers, len(todo))
+        threads = max(1, (os.cpu_count() or 1) // n_proc)
+        with ProcessPoolExecutor(max_workers=n_proc, mp_context=mp.get_context("spawn"),
+                                 initializer=_init_batch_worker, initargs=(threads,)) as pool:
             futures = {pool.submit(_batch_worker, job): job for job in todo}
             for fut in as_completed(futures):
                 try:

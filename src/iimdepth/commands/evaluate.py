@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import click
 
+from iimdepth.methods import available
+
 
 def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
     """``METHOD.KEY=VALUE`` items to ``{method: {key: value}}`` (values parsed as JSON when possible)."""
@@ -30,7 +32,7 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.command("evaluate")
 @click.argument("scenes", nargs=-1, required=True, type=click.Path(path_type=str))
 @click.option("--methods", "methods", default="epi-st,cost-volume", show_default=True,
-              help="Comma-separated method names (see the methods registry).")
+              help="Comma-separated method names: " + ", ".join(available()) + ".")
 @click.option("--wmf/--no-wmf", default=True, show_default=True,
               help="Also score every map after the weighted median filter.")
 @click.option("--wmf-radius", type=int, default=7, show_default=True, help="WMF window radius (px).")
