@@ -342,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
                           float(np.abs(v["result"] - ref32).max()), dmse, v["setup_s"], v["note"]])
             results["variants"].append({k: v[k] for k in ("name", "best_s", "first_s", "setup_s", "note", "mse_x100_diff")}
                                        | {"flops": rate, "max_abs_vs_fp32": float(np.abs(v["result"] - ref32).max())})
-        print(table(vrows, ["variant", "best s", "TFLOP/s", "% bf16 peak", "speed-up vs shipped bf16",
+        print(table(vrows, ["variant", "best s", "TFLOP/s", "% bf16 peak", "speed-up vs autocast",
                             "max |d| vs fp32 px", "|dMSE x100| vs fp32", "setup s", "note"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -245,13 +245,20 @@ def test_default_method_choice_is_explicit(monkeypatch):
     from iimdepth import methods
 
     method, info = choose_method(None)
-    assert info == {"name": "cost-volume", "choice": "default"}
+    assert info == {"name": "cnn3d2d-cv", "choice": "default"}
+    monkeypatch.setitem(methods._REGISTRY, "cnn3d2d-cv", f"{__name__}:_no_weights")
+    method, info = choose_method(None)
+    assert info["name"] == "cost-volume"
+    assert info["choice"].startswith("default fallback") and "cnn3d2d-cv" in info["choice"]
     monkeypatch.setitem(methods._REGISTRY, "cost-volume", f"{__name__}:_no_weights")
     method, info = choose_method(None)
-    assert info["name"] == "epi-st"
-    assert info["choice"].startswith("default fallback") and "cost-volume" in info["choice"]
+    assert info["name"] == "epi-st" and "cost-volume" in info["choice"]
     _, info = choose_method("epi-st")
     assert info["choice"] == "requested"
+    monkeypatch.undo()
+    # raw captures: the range-limited cost volume (the network has seen no real microscope views)
+    _, info = choose_method(None, kind="capture")
+    assert info == {"name": "cost-volume", "choice": "default"}
 
 
 def _no_weights(**_):  # a method whose factory fails, like a network without weights

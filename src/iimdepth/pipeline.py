@@ -47,12 +47,18 @@ __all__ = ["RunSettings", "RunResult", "LoadedInput", "run", "run_batch", "load_
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
 
-#: Default methods, in order. The shipped cnn3d2d weights are not first yet: on antinous (never trained
-#: on) they beat cost-volume on MSE x100 (18.5 vs 32.6 with the WMF) but not on BadPix(0.07) (83.9 % vs
-#: 19.0 %: a +0.2 px bias of an under-trained model, docs/model_card_cnn3d2d.md), and a biased map is
-#: biased depth. Put "cnn3d2d" first once a retrained model beats cost-volume on both; `--method cnn3d2d`
-#: uses it now.
-DEFAULT_METHODS = ("cost-volume", "epi-st")
+#: Default methods, in order (the first that can be built is used; the choice is recorded). First the
+#: shipped network refined by a residual cost volume (`iimdepth.hybrid`): on antinous (never trained on)
+#: MSE x100 14.6 vs 39.2 for cost-volume, BadPix(0.07) 20.4 vs 19.8 %, BadPix(0.03) 39.7 vs 41.0 %; on
+#: three synthetic test scenes MSE x100 2.5-7x lower, BadPix(0.07) -2.3 / +1.1 / +6.5 points (README,
+#: docs/model_card_cnn3d2d.md). The network alone (`--method cnn3d2d`) has the lowest MSE but BadPix(0.07)
+#: 60 % on antinous. Without the weights (or torch) the fallback is cost-volume, then epi-st.
+DEFAULT_METHODS = ("cnn3d2d-cv", "cost-volume", "epi-st")
+#: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
+#: The network has seen no real microscope views (synthetic training data only): on the real antleg
+#: capture its estimate spans -2.5..+1.3 px per view step, beyond the +-1 px the optics allow, and the
+#: depth range doubles; the range-limited cost volume stays inside it. `--method cnn3d2d-cv` still runs it.
+DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
 
 METRICS_NAME = "metrics.json"
 
@@ -336,15 +342,16 @@ def _view_step_px(loaded: LoadedInput, optics: Any) -> float:
 
 # -- method -----------------------------------------------------------------------------------------------
 
-def choose_method(name: str | None, options: dict | None = None) -> tuple[Any, dict]:
-    """Instantiate `name`, or the first of `DEFAULT_METHODS` that can be built; say why in the dict."""
+def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None) -> tuple[Any, dict]:
+    """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
+    captures, `kind == "capture"`; `DEFAULT_METHODS` otherwise); say why in the dict."""
     from iimdepth.methods import available, get_method
 
     options = dict(options or {})
     if name is not None:
         return get_method(name, **options), {"name": name, "choice": "requested"}
     reasons = []
-    for candidate in DEFAULT_METHODS:
+    for candidate in (DEFAULT_CAPTURE_METHODS if kind == "capture" else DEFAULT_METHODS):
         if candidate not in available():
             reasons.append(f"{candidate}: not installed")
             continue
@@ -468,10 +475,11 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     # Check what can be checked before any work (the input first: choosing a method may import torch).
-    if detect_input(src) == "batch":
+    kind = detect_input(src)
+    if kind == "batch":
         raise InputError(f"{src}: a folder of several inputs; use run_batch (the CLI does this itself)")
     user_optics = load_optics(settings.optics) if settings.optics else None
-    method, method_info = choose_method(settings.method, settings.method_options)
+    method, method_info = choose_method(settings.method, settings.method_options, kind=kind)
 
     stages = _Stages(src.name or str(src), settings.progress)
     t_start = time.perf_counter()
