@@ -1,8 +1,8 @@
 """``cnn3d2d-cv``: the paper's network, refined by a residual star cost volume around its estimate.
 
-Beyond the paper. The two kinds of estimator fail differently (antinous, shipped stage-1 weights):
-the network is robust -- few gross errors, MSE x100 22.4 against 39.2 for the global cost volume --
-but rarely within 0.07 px (BadPix 0.07: 84 % against 20 %); the cost volume is precise where the
+Beyond the paper. The two kinds of estimator fail differently (antinous, shipped weights): the
+network is robust -- few gross errors, MSE x100 16.1 against 39.2 for the global cost volume -- but
+rarely within 0.07 px (BadPix 0.07: 60 % against 20 %); the cost volume is precise where the
 photo-consistency has one clear minimum and wrong by pixels where it has several. Searching the cost
 volume only in a narrow window around the network's (filtered) estimate keeps the network's choice of
 minimum and the cost volume's sub-pixel precision:
@@ -19,11 +19,13 @@ minimum and the cost volume's sub-pixel precision:
    13 steps, parabola-refined;
 4. the same again around the weighted median of ``d1`` over ``[-0.3, 0.3]`` px in 7 steps.
 
-Measured on antinous with the stage-1 weights (no final WMF): network 22.43 MSE x100 / 83.7 %
-BadPix(0.07); refined 9.15 / 22.4 % (the global cost volume: 39.2 / 19.8 %). The window sizes were
-chosen on antinous and checked on synthetic test scenes (docs/comparison.md); the window must cover
-most of the network's error (median |error| 0.24 px with the stage-1 weights): errors beyond 0.9 px
-are not corrected.
+Measured on antinous (no final WMF): with the stage-1 weights the network gave 22.43 MSE x100 /
+83.7 % BadPix(0.07) and the refinement 9.15 / 22.4 %; with the shipped stage-2 weights 16.08 / 60.0 %
+and 14.64 / 20.35 % (the global cost volume: 39.2 / 19.8 %); on three synthetic test scenes MSE x100
+2.5-7x lower than the cost volume's and BadPix(0.07) between 2.3 points better and 6.5 points worse
+(docs/model_card_cnn3d2d.md). The window sizes were chosen on antinous with the stage-1 weights and
+checked on the synthetic scenes; errors of the network beyond the +-0.9 px of the two passes are not
+corrected (antinous' shadowed left side).
 """
 
 from __future__ import annotations
