@@ -277,7 +277,8 @@ def test_config_shares_the_paper_networks_protocol(name):
     for k in ("epochs", "batch_size", "lr", "lr_decay", "lr_decay_every", "warmup_steps", "bf16", "threads",
               "seed", "device"):
         assert c["train"][k] == ref["train"][k], k
-    assert c["train"]["max_minutes"] > 0  # the wall-clock budget
+    # the wall-clock budget over all sessions = the stage-1 run of the shipped cnn3d2d (72 min)
+    assert c["train"]["budget_minutes"] == 72.0
     assert c["validation"]["scenes"] == ref["validation"]["scenes"]
     opts = {k: v for k, v in c["model"].items() if k != "name"}
     assert c["data"]["context"] == build_model(name, **opts).pad

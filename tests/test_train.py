@@ -115,6 +115,21 @@ def test_train_resume_equals_uninterrupted(tmp_path, cache):
         train(make_cfg(tmp_path / "c", cache), resume=True, progress=False)
 
 
+def test_budget_minutes_counts_all_sessions(tmp_path, cache):
+    from iimdepth.train.loop import train
+
+    cfg = make_cfg(tmp_path, cache, epochs=5, budget_minutes=1e-9)  # spent after the first step
+    s1 = train(cfg, progress=False)
+    assert s1["reason"] == "budget_minutes" and s1["global_step"] == 1
+    # resuming does no more work: the budget is of the run, not of the session
+    s2 = train(cfg, resume=True, progress=False)
+    assert s2["reason"] == "budget_minutes" and s2["global_step"] == 1
+    # a larger budget is a runtime setting: the same run continues
+    more = make_cfg(tmp_path, cache, epochs=5, budget_minutes=100.0)
+    assert more.digest() == cfg.digest()
+    assert train(more, resume=True, progress=False, max_steps=1)["global_step"] == 2
+
+
 def test_init_starts_a_second_stage_from_earlier_weights(tmp_path, cache):
     from iimdepth.models import build_model
     from iimdepth.train.loop import export_weights, initial_weights, load_checkpoint, train

@@ -86,6 +86,9 @@ class TrainConfig:
     out: str = "runs/cnn3d2d"
     checkpoint_minutes: float = 5.0
     max_minutes: float = 0.0  # stop (with a checkpoint) after this much wall time in one session; 0 = no limit
+    # total budget over all sessions of a run (the checkpoint's training + validation wall time): a run
+    # split across sessions with --resume stops at the same budget as one uninterrupted run; 0 = no limit
+    budget_minutes: float = 0.0
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
     channels_last: bool = False
     grad_clip: float = 0.0
@@ -129,7 +132,8 @@ class Config:
 
 
 #: Settings that change speed or bookkeeping, not the trained weights.
-RUNTIME_KEYS = {"train": ("threads", "channels_last", "checkpoint_minutes", "max_minutes", "device", "out"),
+RUNTIME_KEYS = {"train": ("threads", "channels_last", "checkpoint_minutes", "max_minutes", "budget_minutes",
+                           "device", "out"),
                 "validation": ("tile",)}
 
 

@@ -295,6 +295,9 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     steps_this_session = 0
     reason = "done"
     try:
+        if t_cfg.budget_minutes > 0 and wall_s > 60 * t_cfg.budget_minutes:
+            reason = "budget_minutes"  # a resumed run whose budget is spent: nothing to do (all ranks agree)
+            raise _Stop
         while epoch < t_cfg.epochs:
             bar = tqdm(total=steps_per_epoch, initial=step_in_epoch, desc=f"epoch {epoch + 1}/{t_cfg.epochs}",
                        unit="step", disable=not (progress and is_main), dynamic_ncols=True)
@@ -339,6 +342,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
                 stop = stop_flag["stop"]
                 if t_cfg.max_minutes > 0 and time.time() - session_t0 > 60 * t_cfg.max_minutes:
                     stop, reason = True, "max_minutes"
+                if t_cfg.budget_minutes > 0 and wall_s > 60 * t_cfg.budget_minutes:
+                    stop, reason = True, "budget_minutes"
                 if max_steps is not None and steps_this_session >= max_steps:
                     stop, reason = True, "max_steps"
                 if stop_flag["stop"]:
