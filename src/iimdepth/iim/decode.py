@@ -140,8 +140,8 @@ def relative_view_levels(white_views: np.ndarray) -> np.ndarray:
     v = white_views
     if v.ndim == 5 and v.strides[2] > v.strides[0]:
         # The exact-reshape views are a strided view whose lens rows are outermost in memory; a mean over
-        # axes 2-4 of that layout jumps through memory (0.42 s at 4028x4028). Summing lens rows first
-        # reads it in order (rows of whole EIA lines), then the small (V, cols, U, C) rest: 0.08 s.
+        # axes 2-4 of that layout jumps through memory (0.44 s at 4028x4028x3). Summing lens rows first
+        # reads it in order (rows of whole EIA lines), then the small (V, cols, U, C) rest: 0.05 s.
         t = v.transpose(2, 0, 3, 1, 4)  # (rows, V, cols, U, C), memory order
         # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest
         acc = np.add.reduce(t, axis=0, dtype=np.float32)  # (V, cols, U, C)

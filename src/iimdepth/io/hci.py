@@ -128,8 +128,8 @@ def read_hci(path: str | os.PathLike) -> LightField:
 
     first = read_image(cams[0])
     views = np.empty((n_v, n_u) + first.shape, np.float32)
-    # PNG decoding releases the GIL: a small thread pool reads 81 views of 512x512 in about half the
-    # time of a loop on 2 cores. map() yields in order, so the first bad view is the one reported.
+    # OpenCV releases the GIL while decoding a PNG, so a small thread pool decodes views on every core
+    # (a loop used one). map() yields in order, so the first bad view is the one reported.
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:

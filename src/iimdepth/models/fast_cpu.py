@@ -19,12 +19,14 @@ quantised in steps of 2^-6 = 0.016 px at |d| in [2, 4) (rms 0.0045 px), a floor 
 from __future__ import annotations
 
 import copy
+import functools
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 
+@functools.lru_cache(maxsize=None)  # asked once per convolution call: look it up once
 def pointwise_available() -> bool:
     """Whether this torch build has oneDNN's fused convolution (``mkldnn._convolution_pointwise``)."""
     try:
@@ -192,7 +194,7 @@ class TwoStageCNN3D2D:
 
         jobs1 = [(k, sp) for k in range(4) for sp in spans]
         jobs2 = [(p, sp) for p in range(2) for sp in spans]
-        if self.workers <= 1 or len(spans) == 1 and len(jobs1) <= 1:
+        if self.workers <= 1:
             for j in jobs1:
                 stage1(j)
             for j in jobs2:

@@ -231,7 +231,7 @@ def predict_star(
     device : torch device string, default: the model's device
     fast : bool, default True
         On a CPU in bf16, run the paper's network through `iimdepth.models.fast_cpu.TwoStageCNN3D2D`
-        (bf16 weights, fused conv+ReLU, two tiled stages, tiles in parallel: 1.8x the autocast path);
+        (bf16 weights, fused conv+ReLU, two tiled stages, tiles in parallel: 1.53 vs 2.63 s at 512x512);
         other networks, other devices and fp32 use the model's own forward (under autocast for bf16).
     """
     import torch
