@@ -279,7 +279,10 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     def _on_term(signum, frame):  # finish the step, checkpoint, exit
         stop_flag["stop"] = True
 
-    old_term = signal.signal(signal.SIGTERM, _on_term) if is_main else None
+    # Every rank: a SIGTERM to any worker sets its flag, the flags are all-reduced after the step, all
+    # ranks stop together and rank 0 checkpoints (with the handler on rank 0 only, a SIGTERM to the other
+    # workers killed them mid-step and rank 0 then died on the closed connection, losing the epoch).
+    old_term = signal.signal(signal.SIGTERM, _on_term)
 
     def snapshot() -> dict:
         return {
@@ -398,8 +401,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
             _save(ckpt_path, snapshot())
         raise
     finally:
-        if old_term is not None:
-            signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGTERM, old_term)
         if distributed and dist.is_initialized():
             dist.barrier()
             dist.destroy_process_group()
