@@ -136,6 +136,7 @@ class StarCostVolume:
         win = 2 * self.arm_radius + 1
         src = [[np.ascontiguousarray(views[di, i]) for i in range(n)] for di in range(4)]
         for li, d in enumerate(tqdm(labels, desc="cost volume", unit="label", leave=False, disable=None)):
+            dd = None if base is None else base + np.float32(d)  # per-pixel candidate, once per label
             dir_cost = np.zeros((h, w), np.float32)
             for di in range(4):
                 arms = []
@@ -146,7 +147,6 @@ class StarCostVolume:
                         if base is None:
                             shifted = shift_image(src[di][i], -d * ov, -d * ou)
                         else:  # per-pixel shift by (base + d) view steps
-                            dd = base + np.float32(d)
                             shifted = cv2.remap(src[di][i], xx - dd * np.float32(ou), yy - dd * np.float32(ov),
                                                 cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                             shifted = shifted.reshape(src[di][i].shape)

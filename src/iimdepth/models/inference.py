@@ -154,15 +154,33 @@ def read_weights_info(path: str | os.PathLike) -> dict:
     return {"model": meta["model"], "options": json.loads(meta.get("options", "{}"))}
 
 
+def read_weights_state(path: str | os.PathLike) -> dict:
+    """The tensors of a ``.safetensors`` file as a float32 state dict; `InputError` when unreadable."""
+    from safetensors.torch import load_file
+
+    try:
+        return {k: v.float() for k, v in load_file(str(path)).items()}
+    except Exception as exc:
+        raise InputError(f"{path}: corrupt weights file ({type(exc).__name__}: {exc})") from None
+
+
+def check_state_fits(state: dict, model, message: str) -> None:
+    """`InputError` (``message: missing ..., unexpected ..., wrong shape ...``) unless `state` has exactly
+    `model`'s tensors with their shapes."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    extra = sorted(set(state) - set(expected))
+    bad = sorted(k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
+    if missing or extra or bad:
+        raise InputError(f"{message}: missing {missing[:3]}, unexpected {extra[:3]}, wrong shape {bad[:3]}")
+
+
 def load_weights(path: str | os.PathLike | None = None, *, device: str | None = "cpu"):
     """Build the network recorded with `path` (default: the shipped cnn3d2d weights) and load it (eval mode).
 
     Raises `InputError` for a missing file, a file that is not safetensors, or tensors that do not fit
     the recorded model.
     """
-    import torch
-    from safetensors.torch import load_file
-
     from iimdepth.models import build_model
 
     path = Path(DEFAULT_WEIGHTS if path is None else path)
@@ -170,21 +188,10 @@ def load_weights(path: str | os.PathLike | None = None, *, device: str | None = 
         hint = " (the package ships none: train with 'iimdepth train')" if path == DEFAULT_WEIGHTS else ""
         raise InputError(f"{path}: weights file not found{hint}")
     info = read_weights_info(path)
-    try:
-        tensors = load_file(str(path))
-    except Exception as exc:
-        raise InputError(f"{path}: corrupt weights file ({type(exc).__name__}: {exc})") from None
+    state = read_weights_state(path)
     model = build_model(info["model"], **info.get("options", {}))
-    state = {k: v.float() for k, v in tensors.items()}
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    extra = sorted(set(state) - set(expected))
-    bad = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
-    if missing or extra or bad:
-        raise InputError(
-            f"{path}: tensors do not fit model {info['model']!r} with options {info.get('options', {})}: "
-            f"missing {missing[:3]}, unexpected {extra[:3]}, wrong shape {bad[:3]}"
-        )
+    check_state_fits(state, model, f"{path}: tensors do not fit model {info['model']!r} with options "
+                                   f"{info.get('options', {})}")
     model.load_state_dict(state)
     model.eval()
     model.weights_info = info

@@ -144,26 +144,18 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
 def initial_weights(path: str | os.PathLike, model) -> dict:
     """The state dict of ``[train] init``: a run's ``checkpoint.pt``/``best.pt`` or a ``.safetensors``
     export; `InputError` when it is missing, unreadable or does not fit `model`."""
+    from iimdepth.models.inference import check_state_fits, read_weights_state
+
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: [train] init weights not found")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        try:
-            state = {k: v.float() for k, v in load_file(str(path)).items()}
-        except Exception as exc:
-            raise InputError(f"{path}: corrupt weights file ({type(exc).__name__}: {exc})") from None
+        state = read_weights_state(path)
     else:
         state = load_checkpoint(path).get("model")
         if not isinstance(state, dict):
             raise InputError(f"{path}: not a training checkpoint (no model state)")
-    expected = model.state_dict()
-    bad = sorted(set(expected) ^ set(state)) + sorted(
-        k for k in set(expected) & set(state) if tuple(expected[k].shape) != tuple(state[k].shape))
-    if bad:
-        raise InputError(f"{path}: [train] init weights do not fit the configured model "
-                         f"(mismatched tensors: {', '.join(bad[:4])})")
+    check_state_fits(state, model, f"{path}: [train] init weights do not fit the configured model")
     return state
 
 
