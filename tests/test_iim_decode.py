@@ -207,3 +207,45 @@ def test_view_levels_of_the_strided_reshape_equal_the_plain_mean():
     expected = m / m[2, 2]
     np.testing.assert_allclose(relative_view_levels(strided), expected, rtol=1e-6)
     np.testing.assert_allclose(relative_view_levels(plain), expected, rtol=1e-12)
+
+
+@pytest.mark.parametrize("frames", ["white+dark", "white", "dark", "none"])
+def test_fused_correction_equals_the_formula(frames, monkeypatch):
+    """The chunked, threaded correction is the plain formula, whatever the chunking and thread count."""
+    from iimdepth.iim import flatfield
+    from iimdepth.iim.flatfield import correct, flat_field_constants
+
+    rng = np.random.default_rng(3)
+    h, w = 61, 47
+    dark = (100 + rng.normal(0, 2, (h, w))).astype(np.float32)
+    white = (3000 * rng.random((h, w)) + 200).astype(np.float32)
+    white[:3] = 90  # below the floor: not amplified beyond 1 / floor
+    eia = (dark[..., None] + 3500 * rng.random((h, w, 3))).astype(np.float32)
+    wt = white if "white" in frames else None
+    dk = dark if "dark" in frames else None
+    consts = flat_field_constants(wt, dk, white_level=4095.0)
+    d3 = 0.0 if dk is None else dk[..., None].astype(np.float64)
+    if wt is None:
+        ref = (eia - d3) * consts["inv"]
+    else:
+        ref = (eia - d3) / np.maximum(wt[..., None] - d3, consts["min_white"])
+    ref = np.clip(ref * 0.7, 0, 1)
+    monkeypatch.setattr(flatfield, "CHUNK_BYTES", 5 * w * 3 * 4)  # 5-row chunks: 13 of them, uneven end
+    one = correct(eia, white=wt, dark=dk, white_level=4095.0, gain=0.7, clip=True, workers=1)
+    two = correct(eia, white=wt, dark=dk, white_level=4095.0, gain=0.7, clip=True, workers=2)
+    assert one.dtype == np.float32 and one.shape == (h, w, 3)
+    assert np.array_equal(one, two)
+    assert np.abs(one - ref).max() < 1e-5
+    assert 0 < one.mean() < 1 and (one < 1).any()
+    if wt is not None:  # brighter than the white target somewhere: clipped
+        assert (one == 1).any()
+
+
+def test_auto_normalisation_scales_a_dim_capture_to_one():
+    lf = _shifted_lf(size=40)
+    cap = simulate_capture(lf, seed=1)
+    dim = Capture(eia=cap.eia * 0.2 + 0.8 * cap.dark if cap.dark is not None else cap.eia * 0.2,
+                  white=cap.white, dark=cap.dark, meta=cap.meta)
+    out = decode(dim)
+    assert out.meta["scale"] > 2  # p99.9 of the corrected EIA was ~0.2 of the white target
+    assert 0.9 < np.percentile(out.views, 99.9) <= 1.0

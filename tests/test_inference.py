@@ -78,7 +78,14 @@ def test_weights_round_trip_and_errors(tmp_path, net, star):
     assert info["model"] == "cnn3d2d" and info["options"]["width"] == 0.25 and info["note"] == "test"
     m2 = load_weights(p)
     a, b = predict_star(net, star, precision="fp32"), predict_star(m2, star, precision="fp32")
-    assert np.abs(a - b).max() < 0.01 * np.abs(a).max()  # float16 storage
+    assert np.abs(a - b).max() < 0.02 * np.abs(a).max()  # bfloat16 storage
+    # bf16 storage: what was loaded is exactly what a bf16 path computes with (no second rounding)
+    import torch
+
+    for k, v in m2.state_dict().items():
+        assert v.dtype == torch.float32 and torch.equal(v, v.to(torch.bfloat16).float()), k
+    with pytest.raises(InputError, match="dtype"):
+        save_weights(net, tmp_path / "x.safetensors", dtype="int8")
     with pytest.raises(InputError, match="not found"):
         load_weights(tmp_path / "missing.safetensors")
     bad = tmp_path / "bad.safetensors"
@@ -173,7 +180,8 @@ def test_bf16_matches_fp32_on_antinous_crop(antinous):
                     disparity=np.ascontiguousarray(antinous.disparity[200:296, 200:296]))
     a = CNNMethod(precision="fp32").estimate(lf)
     b = CNNMethod(precision="bf16").estimate(lf)
-    assert abs(mse_x100(a, lf.disparity) - mse_x100(b, lf.disparity)) < 0.01 * 10  # within 0.1 on a 96 px crop
+    # the figure (full antinous in benchmarks/bench_network.py: 0.0009); measured 0.0066 on this crop
+    assert abs(mse_x100(a, lf.disparity) - mse_x100(b, lf.disparity)) < 0.01
 
 
 @shipped

@@ -1,7 +1,7 @@
 """``cnn3d2d-cv``: the paper's network, refined by a residual star cost volume around its estimate.
 
 Beyond the paper. The two kinds of estimator fail differently (antinous, shipped weights): the
-network is robust -- few gross errors, MSE x100 16.1 against 39.2 for the global cost volume -- but
+network is robust -- few gross errors, MSE x100 16.0 against 39.2 for the global cost volume -- but
 rarely within 0.07 px (BadPix 0.07: 60 % against 20 %); the cost volume is precise where the
 photo-consistency has one clear minimum and wrong by pixels where it has several. Searching the cost
 volume only in a narrow window around the network's (filtered) estimate keeps the network's choice of
@@ -20,10 +20,10 @@ minimum and the cost volume's sub-pixel precision:
 4. the same again around the weighted median of ``d1`` over ``[-0.3, 0.3]`` px in 7 steps.
 
 Measured on antinous (no final WMF): with the stage-1 weights the network gave 22.43 MSE x100 /
-83.7 % BadPix(0.07) and the refinement 9.15 / 22.4 %; with the shipped stage-2 weights 16.08 / 60.0 %
-and 14.64 / 20.35 % (the global cost volume: 39.2 / 19.8 %); on three synthetic test scenes MSE x100
-2.5-7x lower than the cost volume's and BadPix(0.07) between 2.3 points better and 6.5 points worse
-(docs/model_card_cnn3d2d.md). The window sizes were chosen on antinous with the stage-1 weights and
+83.7 % BadPix(0.07) and the refinement 9.15 / 22.4 %; with the shipped stage-2 weights 15.98 / 60.5 %
+and 14.49 / 20.38 % (the global cost volume: 39.2 / 19.8 %); on six synthetic test scenes MSE x100
+1.7-6.8x lower than the cost volume's and BadPix(0.07) between 2.2 points better and 10.6 points worse
+(README, "Beyond the paper"). The window sizes were chosen on antinous with the stage-1 weights and
 checked on the synthetic scenes; errors of the network beyond the +-0.9 px of the two passes are not
 corrected (antinous' shadowed left side).
 """

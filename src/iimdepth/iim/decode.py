@@ -142,10 +142,14 @@ def relative_view_levels(white_views: np.ndarray) -> np.ndarray:
         # The exact-reshape views are a strided view whose lens rows are outermost in memory; a mean over
         # axes 2-4 of that layout jumps through memory (0.44 s at 4028x4028x3). Summing lens rows first
         # reads it in order (rows of whole EIA lines), then the small (V, cols, U, C) rest: 0.05 s.
+        from iimdepth.iim.flatfield import for_row_chunks
+
         t = v.transpose(2, 0, 3, 1, 4)  # (rows, V, cols, U, C), memory order
-        # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest
-        acc = np.add.reduce(t, axis=0, dtype=np.float32)  # (V, cols, U, C)
-        m = acc.sum(axis=(1, 3), dtype=np.float64) / (v.shape[2] * v.shape[3] * v.shape[4])
+        # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest;
+        # one block of lens rows per thread (2 cores, 4028x4028x3: 21.5 -> see docs/performance.md)
+        parts = for_row_chunks(t.shape[0], 0, lambda a, b: np.add.reduce(t[a:b], axis=0, dtype=np.float32)
+                               .sum(axis=(1, 3), dtype=np.float64), one_per_worker=True)
+        m = np.sum(parts, axis=0) / (v.shape[2] * v.shape[3] * v.shape[4])
     else:
         m = v.mean(axis=(2, 3, 4), dtype=np.float64)
     vc, uc = m.shape[0] // 2, m.shape[1] // 2
@@ -216,7 +220,8 @@ def decode(
         Bad capture, no lattice, a lattice that does not fit the capture.
     """
     from iimdepth.io.capture import Capture
-    from iimdepth.iim.flatfield import CaptureWarning, check_saturation, correct, saturation_threshold
+    from iimdepth.iim.flatfield import (CaptureWarning, check_saturation, correct, flat_field_constants,
+                                       sample_rows, saturation_threshold)
     from iimdepth.iim.grid import MIN_PITCH, Lattice, estimate_lattice
 
     if not isinstance(capture, Capture):
@@ -249,13 +254,8 @@ def decode(
             _labels.append(lens_labels(lattice, (h, w)))
         return _labels[0]
 
-    # saturation: per lens, counted on the raw frame
     level = capture.white_level
-    sat_info = {"saturated_pixels": 0, "saturated_lenses": 0}
     sat_level = saturation_threshold(level)
-    if float(capture.eia.max()) >= sat_level:
-        sat_info = check_saturation(capture.eia, level, name="capture", labels=labels(),
-                                    n_labels=int(np.prod(lattice.n_lenses)))
     if capture.white is not None and flat_field:
         if float(capture.white.max()) >= sat_level:
             n = int((capture.white >= sat_level).sum())
@@ -266,21 +266,28 @@ def decode(
                               CaptureWarning, stacklevel=2)
 
     white = capture.white if flat_field else None
-    corr = correct(capture.eia, white=white, dark=capture.dark, white_level=level)
-    # normalisation to [0, 1]
+    consts = flat_field_constants(white, capture.dark, white_level=level)
+    # normalisation to [0, 1], decided on a row sample, then applied in the correction's single pass
     scale = 1.0
     if normalize == "auto":
-        step = max(1, corr.size // 1_000_000)
-        p = float(np.percentile(corr.reshape(-1)[::step], 99.9))
+        e = capture.eia
+        rows = sample_rows(e.shape[0], e[0].size)
+        sample = correct(e[rows], white=None if white is None else white[rows],
+                         dark=None if capture.dark is None else capture.dark[rows], constants=consts, workers=1)
+        p = float(np.percentile(sample, 99.9))
         if p > 0 and not (0.5 <= p <= 1.0):
             scale = 1.0 / p
     elif normalize is not None:
         if not isinstance(normalize, (int, float)) or not normalize > 0:
             raise InputError(f"normalize must be 'auto', a positive number or None, got {normalize!r}")
         scale = float(normalize)
-    if scale != 1.0:
-        corr *= np.float32(scale)
-    np.clip(corr, 0.0, 1.0, out=corr)
+    corr, eia_max = correct(capture.eia, white=white, dark=capture.dark, constants=consts, gain=scale, clip=True,
+                            raw_max=True)
+    # saturation: per lens, counted on the raw frame (its maximum came with the correction's pass)
+    sat_info = {"saturated_pixels": 0, "saturated_lenses": 0}
+    if eia_max >= sat_level:
+        sat_info = check_saturation(capture.eia, level, name="capture", labels=labels(),
+                                    n_labels=int(np.prod(lattice.n_lenses)))
     views, exact = _views(corr, lattice, n_v, n_u, labels, progress)
 
     # relative white level of each view -> ROI

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import numpy as np
@@ -13,6 +14,73 @@ class CaptureWarning(UserWarning):
     """A capture is usable but something in it degrades the result (saturation, a weak white frame)."""
 
 
+#: Rows per chunk of the fused correction: about 1 MiB of float32 output, so the three or four ufunc
+#: passes over a chunk hit the cache and the frame goes through memory once (4028x4028x3 decode, 2 cores:
+#: 0.092 s unfused, single-threaded -> see benchmarks/results/pipeline.md for the fused figure).
+CHUNK_BYTES = 1 << 20
+
+
+def thread_budget() -> int:
+    """Threads a numpy/OpenCV stage may use: OpenCV's setting (the batch pool lowers it per process)."""
+    try:
+        import cv2
+
+        return max(1, int(cv2.getNumThreads()))
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        return max(1, os.cpu_count() or 1)
+
+
+def for_row_chunks(n_rows: int, row_bytes: int, fn, *, workers: int | None = None,
+                   one_per_worker: bool = False) -> list:
+    """``fn(r0, r1)`` over consecutive row ranges of about `CHUNK_BYTES` each (or, with
+    `one_per_worker`, one range per worker), in `workers` threads (numpy's ufuncs release the GIL); the
+    results in row order."""
+    workers = thread_budget() if workers is None else max(1, int(workers))
+    step = -(-n_rows // workers) if one_per_worker else max(1, CHUNK_BYTES // max(1, row_bytes))
+    spans = [(r, min(n_rows, r + step)) for r in range(0, n_rows, step)]
+    if workers == 1 or len(spans) < 2:
+        return [fn(a, b) for a, b in spans]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(min(workers, len(spans))) as ex:
+        return list(ex.map(lambda ab: fn(*ab), spans))
+
+
+def sample_rows(n_rows: int, row_elems: int, target: int = 1_000_000) -> slice:
+    """Every k-th row, about `target` elements: a statistic over whole rows reads contiguous memory (an
+    element-strided sample of a 4028x4028x3 frame touches a cache line per element)."""
+    return slice(None, None, max(1, (n_rows * row_elems) // target))
+
+
+def _as3(a: np.ndarray | None) -> np.ndarray | None:
+    return None if a is None else (a if a.ndim == 3 else a[..., None])
+
+
+def flat_field_constants(white: np.ndarray | None = None, dark: np.ndarray | None = None, *,
+                         white_level: float = 1.0, floor: float = 0.05) -> dict:
+    """The per-frame numbers of `correct`, from a row sample (`sample_rows`): without a white frame
+    ``inv = 1 / (white_level - median dark)``, with one ``min_white = floor * p99(white - dark)``."""
+    if not 0 < floor < 1:
+        raise InputError(f"floor must be in (0, 1), got {floor}")
+    d = _as3(dark)
+    if white is None:
+        dl = 0.0
+        if d is not None:
+            rows = sample_rows(d.shape[0], d[0].size)
+            dl = float(np.median(d[rows]))
+        scale = float(white_level) - dl
+        if scale <= 0:
+            raise InputError(f"white_level {white_level} is not above the dark level")
+        return {"inv": 1.0 / scale}
+    w = _as3(white)
+    rows = sample_rows(w.shape[0], w[0].size)
+    den = np.subtract(w[rows], d[rows], dtype=np.float32) if d is not None else w[rows].astype(np.float32)
+    ref = float(np.percentile(den, 99))
+    if ref <= 0:
+        raise InputError("the white frame is not brighter than the dark frame: cannot flat-field")
+    return {"min_white": floor * ref}
+
+
 def correct(
     eia: np.ndarray,
     *,
@@ -20,13 +88,20 @@ def correct(
     dark: np.ndarray | None = None,
     white_level: float = 1.0,
     floor: float = 0.05,
-) -> np.ndarray:
+    gain: float = 1.0,
+    clip: bool = False,
+    constants: dict | None = None,
+    workers: int | None = None,
+    raw_max: bool = False,
+) -> np.ndarray | tuple[np.ndarray, float]:
     """Dark-subtract and flat-field a raw EIA into one new float32 ``(H, W, C)`` array.
 
     ``(eia - dark) / max(white - dark, floor * p99(white - dark))`` with a white frame (1 = as bright
     as the white target), ``(eia - dark) / (white_level - dark)`` without one. Pixels where the white
     frame is below `floor` of its 99th percentile (gaps between lenses) are not amplified beyond
-    ``1 / floor``.
+    ``1 / floor``. Then times `gain`, and clipped to [0, 1] with `clip`.
+
+    One fused pass: row chunks of `CHUNK_BYTES` in `workers` threads (default `thread_budget`).
 
     Parameters
     ----------
@@ -35,39 +110,47 @@ def correct(
         Full-scale value of the raw data (used without a white frame).
     floor : float
         Smallest white level (fraction of its 99th percentile) that divides.
+    gain, clip : the normalisation `iimdepth.iim.decode.decode` applies, folded into the same pass
+    constants : dict, optional
+        `flat_field_constants` of these frames, when the caller has them already.
+    raw_max : bool
+        Also return the largest raw EIA value (for the saturation check), read in the same pass.
     """
-    if not 0 < floor < 1:
-        raise InputError(f"floor must be in (0, 1), got {floor}")
-    e = eia if eia.ndim == 3 else eia[..., None]
+    if constants is None:
+        constants = flat_field_constants(white, dark, white_level=white_level, floor=floor)
+    e, d, w = _as3(eia), _as3(dark), _as3(white)
     out = np.empty(e.shape, np.float32)
-    d = None if dark is None else (dark if dark.ndim == 3 else dark[..., None])
-    if white is None:
-        # (eia - dark) * (1 / (white_level - dark level)): one pass less than subtract, then scale
-        scale = float(white_level) - (float(np.median(d)) if d is not None else 0.0)
-        if scale <= 0:
-            raise InputError(f"white_level {white_level} is not above the dark level")
-        if d is not None:
-            np.subtract(e, d, out=out)
-            out *= np.float32(1.0 / scale)
-        else:
-            np.multiply(e, np.float32(1.0 / scale), out=out, casting="unsafe")
-        return out
-    if d is not None:
-        np.subtract(e, d, out=out)
+    if w is None:
+        factor = np.float32(constants["inv"] * gain)
     else:
-        out[...] = e
-    if white is not None:
-        wv = white if white.ndim == 3 else white[..., None]
-        den = np.subtract(wv, d, dtype=np.float32) if d is not None else wv.astype(np.float32, copy=True)
-        # percentile on a subsample: exact enough and fast for large frames
-        step = max(1, den.size // 1_000_000)
-        ref = float(np.percentile(den.reshape(-1)[::step], 99))
-        if ref <= 0:
-            raise InputError("the white frame is not brighter than the dark frame: cannot flat-field")
-        np.maximum(den, np.float32(floor * ref), out=den)
-        np.divide(out, den, out=out)
-        del den
-    return out
+        min_white, g = np.float32(constants["min_white"]), np.float32(gain)
+
+    def run(r0: int, r1: int) -> float | None:
+        o = out[r0:r1]
+        top = float(e[r0:r1].max()) if raw_max else None  # while the chunk is in the cache
+        if w is None:
+            if d is not None:
+                np.subtract(e[r0:r1], d[r0:r1], out=o)
+                o *= factor
+            else:
+                np.multiply(e[r0:r1], factor, out=o, casting="unsafe")
+        else:
+            if d is not None:
+                np.subtract(e[r0:r1], d[r0:r1], out=o)
+                den = np.subtract(w[r0:r1], d[r0:r1], dtype=np.float32)
+            else:
+                o[...] = e[r0:r1]
+                den = w[r0:r1].astype(np.float32)
+            np.maximum(den, min_white, out=den)
+            np.divide(o, den, out=o)
+            if gain != 1.0:
+                o *= g
+        if clip:
+            np.clip(o, 0.0, 1.0, out=o)
+        return top
+
+    tops = for_row_chunks(e.shape[0], out[0].nbytes, run, workers=workers)
+    return (out, max(tops)) if raw_max else out
 
 
 def saturation_threshold(white_level: float) -> float:

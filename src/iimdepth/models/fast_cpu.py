@@ -11,9 +11,15 @@ for the CPU. Measurements behind each choice are in docs/performance.md (``bench
   run in parallel, one oneDNN thread each. 512x512 antinous: 1.39 s against 2.50 s for bf16 autocast with
   channels-last weights (76 % vs 42 % of the measured bf16 matmul peak, 2 cores).
 
-Precision: bf16 weights and activations in the heavy layers; the zero-mean normalisation, the last
-`fp32_tail` 2D layers (1.4 % of the 2D work) and the merge stay fp32, because a bf16 *output* alone is
-quantised in steps of 2^-6 = 0.016 px at |d| in [2, 4) (rms 0.0045 px), a floor that no training removes.
+Precision: bf16 weights and activations in the heavy layers; the zero-mean normalisation, the first 3D
+layer (`fp32_head`, 1.7 % of the FLOPs), the last `fp32_tail` 2D layers (1.4 % of the 2D work) and the merge
+stay fp32. A bf16 *input* to the first layer costs more accuracy than every other rounding together: its
+3x3x3 kernels take differences of neighbouring views, and 2^-9 of the intensity is a large share of those
+(antinous, bf16-exact weights: MSE x100 -0.041 vs fp32 with a bf16 first layer, +0.006 with an fp32 one;
+max |diff| 0.156 -> 0.027 px). A bf16 *output* alone is quantised in steps of 2^-6 = 0.016 px at |d| in
+[2, 4) (rms 0.0045 px), a floor that no training removes: hence the fp32 tail. The shipped weights are
+stored in bf16 (`iimdepth.models.inference.save_weights`), so the fp32 reference path and this one use the
+same weights.
 """
 
 from __future__ import annotations
@@ -118,7 +124,8 @@ class TwoStageCNN3D2D:
     In fp32 (``dtype="fp32"``) the result equals ``net(star)`` to float rounding (tested).
     """
 
-    def __init__(self, net, *, tile: int = 128, dtype: str = "bf16", workers: int = 1, fp32_tail: int = 3) -> None:
+    def __init__(self, net, *, tile: int = 128, dtype: str = "bf16", workers: int = 1, fp32_tail: int = 3,
+                 fp32_head: bool = True) -> None:
         if not supports_two_stage(net):
             raise ValueError("TwoStageCNN3D2D needs a cnn3d2d network whose branches end with one view")
         if dtype not in ("bf16", "fp32"):
@@ -131,8 +138,9 @@ class TwoStageCNN3D2D:
             convs = [m for m in br.convs if isinstance(m, nn.Conv3d)]
             w1 = convs[0].weight.detach()
             o, c = w1.shape[:2]
-            first = (w1.permute(0, 2, 1, 3, 4).reshape(o, 3 * c, 3, 3).to(self.dt).contiguous(memory_format=cl2),
-                     convs[0].bias.detach().to(self.dt))
+            hd = torch.float32 if fp32_head else self.dt  # see the module doc: the input's rounding matters
+            first = (w1.permute(0, 2, 1, 3, 4).reshape(o, 3 * c, 3, 3).to(hd).contiguous(memory_format=cl2),
+                     convs[0].bias.detach().to(hd))
             rest = [(m.weight.detach().to(self.dt).contiguous(memory_format=cl3), m.bias.detach().to(self.dt))
                     for m in convs[1:]]
             self.branches.append((first, rest))
@@ -152,10 +160,10 @@ class TwoStageCNN3D2D:
         """xt: (B, C, N, h+8, w+8) fp32 normalised, padded -> (B, F, h, w) features."""
         (w1, rest) = self.branches[k]
         b, c, n, hh, ww = xt.shape
-        v = xt.to(self.dt).permute(0, 2, 3, 4, 1)  # (B, N, h, w, C)
+        v = xt.to(w1[0].dtype).permute(0, 2, 3, 4, 1)  # (B, N, h, w, C)
         u = torch.cat([v[:, j:j + n - 2] for j in range(3)], dim=-1)  # (B, N-2, h, w, 3C)
         u = u.reshape(b * (n - 2), hh, ww, 3 * c).permute(0, 3, 1, 2)  # channels-last 2D
-        y = conv_relu(u, *w1, 0, True)  # (B*(N-2), F1, h-2, w-2), channels-last memory
+        y = conv_relu(u, *w1, 0, True).to(self.dt)  # (B*(N-2), F1, h-2, w-2), channels-last memory
         f1, h1, w1_ = y.shape[1:]
         y = y.permute(0, 2, 3, 1).reshape(b, n - 2, h1, w1_, f1).permute(0, 4, 1, 2, 3)  # channels_last_3d view
         for wb in rest:

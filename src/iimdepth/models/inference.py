@@ -106,21 +106,23 @@ def to_channels_last(model):
 
 
 # -- weights ----------------------------------------------------------------------------------------
-def save_weights(model, path: str | os.PathLike, *, meta: dict | None = None, dtype: str = "float16") -> Path:
+def save_weights(model, path: str | os.PathLike, *, meta: dict | None = None, dtype: str = "bfloat16") -> Path:
     """Write ``path`` (.safetensors) and its ``.json`` metadata atomically.
 
-    ``dtype``: ``"float16"`` (default, half the size; the network's weights are well inside its range)
-    or ``"float32"``.
+    ``dtype``: ``"bfloat16"`` (default: half the size, and the bf16 paths then compute with exactly the
+    weights of the fp32 reference path -- rounding fp16 weights to bf16 at run time moved antinous' MSE x100
+    by -0.22, see `iimdepth.models.fast_cpu`), ``"float16"`` or ``"float32"``.
     """
     import torch
     from safetensors.torch import save_file
 
     from iimdepth.io.atomic import atomic_path, write_text_atomic
 
-    if dtype not in ("float16", "float32"):
-        raise InputError(f"dtype must be 'float16' or 'float32', got {dtype!r}")
+    dtypes = {"bfloat16": torch.bfloat16, "float16": torch.float16, "float32": torch.float32}
+    if dtype not in dtypes:
+        raise InputError(f"dtype must be one of {sorted(dtypes)}, got {dtype!r}")
     path = Path(path)
-    tdt = torch.float16 if dtype == "float16" else torch.float32
+    tdt = dtypes[dtype]
     tensors = {k: v.detach().to("cpu", tdt).contiguous() for k, v in model.state_dict().items()}
     info = {"model": model.registry_name, "options": dict(model.options), "dtype": dtype}
     info.update(meta or {})
