@@ -46,6 +46,21 @@ def test_two_stage_bf16_close(star):
     assert 0 < err < 0.02 * ref.abs().mean().item() + 1e-3
 
 
+def test_two_stage_first_layer_in_fp32_is_closer(star):
+    """The first 3D layer reads view differences: in fp32 (the default) it removes most of the bf16 error."""
+    net = _net()
+    with torch.inference_mode():
+        ref = net(star)
+        head32 = TwoStageCNN3D2D(net, tile=16)
+        head16 = TwoStageCNN3D2D(net, tile=16, fp32_head=False)
+        assert head32.branches[0][0][0].dtype == torch.float32
+        assert head16.branches[0][0][0].dtype == torch.bfloat16
+        assert head32.branches[0][1][0][0].dtype == torch.bfloat16  # the heavy layers stay bf16
+        e32 = (head32(star) - ref).abs().mean().item()
+        e16 = (head16(star) - ref).abs().mean().item()
+    assert 0 < e32 < e16
+
+
 def test_fused_model_equals_forward(star):
     net = _net()
     fused = fast_cpu_model(net, dtype="fp32")
