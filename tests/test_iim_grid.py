@@ -168,3 +168,14 @@ def test_smooth_distortion_of_the_lens_centres_is_fitted():
     err = np.hypot(near[:, 0] - tx, near[:, 1] - ty).reshape(rows, cols)
     assert np.median(err) < 0.05 and err[2:-2, 2:-2].max() < 0.15, (np.median(err), err.max())
     assert estimate_lattice(white.astype(np.float32), distortion_degree=0).residual_px > 0.3
+
+
+def test_white_frame_with_touching_lenses_at_full_crop_size():
+    """Regression: a 2308 px white frame (256 lenses of 9 px, no gaps, a 2 px dark rim) made the coarse
+    search take the illumination envelope beside f = 0 for a lattice (pitch ~254,000 px)."""
+    cap = simulate_capture(_lf(size=256), seed=3)
+    truth = Lattice.from_dict(cap.meta["lattice"])
+    lat = estimate_lattice(cap.white)
+    assert abs(lat.pitch_x - truth.pitch_x) < 0.01 and abs(lat.pitch_y - truth.pitch_y) < 0.01
+    assert lat.n_lenses == truth.n_lenses
+    assert np.abs(lat.centres() - truth.centres()).max() < 0.1

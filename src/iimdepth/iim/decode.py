@@ -146,7 +146,7 @@ def relative_view_levels(white_views: np.ndarray) -> np.ndarray:
 
         t = v.transpose(2, 0, 3, 1, 4)  # (rows, V, cols, U, C), memory order
         # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest;
-        # one block of lens rows per thread (2 cores, 4028x4028x3: 21.5 -> see docs/performance.md)
+        # one block of lens rows per thread (2 cores, 4028x4028x3: 21.5 -> 12.4 ms)
         parts = for_row_chunks(t.shape[0], 0, lambda a, b: np.add.reduce(t[a:b], axis=0, dtype=np.float32)
                                .sum(axis=(1, 3), dtype=np.float64), one_per_worker=True)
         m = np.sum(parts, axis=0) / (v.shape[2] * v.shape[3] * v.shape[4])

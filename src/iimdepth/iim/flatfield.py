@@ -15,8 +15,9 @@ class CaptureWarning(UserWarning):
 
 
 #: Rows per chunk of the fused correction: about 1 MiB of float32 output, so the three or four ufunc
-#: passes over a chunk hit the cache and the frame goes through memory once (4028x4028x3 decode, 2 cores:
-#: 0.092 s unfused, single-threaded -> see benchmarks/results/pipeline.md for the fused figure).
+#: passes over a chunk hit the cache and the frame goes through memory once. 4028x4028x3, no white
+#: frame, 2 cores: correction + scale + clip 45 ms in 2 threads, 55 ms in one (a copy into a new array:
+#: 56 ms); the whole decode 92 -> 66 ms with the raw maximum taken in the same pass.
 CHUNK_BYTES = 1 << 20
 
 

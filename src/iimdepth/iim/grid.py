@@ -378,14 +378,23 @@ def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=Non
     for (iy, ix), val in zip(idx[order], vals[order]):
         # climb the smoothed power to its local maximum (the ring background can shift the prominence
         # maximum off the peak), then a parabola through the raw log power on each axis
+        slope = False
         for _ in range(16):
             ys = [(iy + d) % h for d in (-1, 0, 1)]
             xs = [(ix + d) % w for d in (-1, 0, 1)]
-            blk = np.where(band[np.ix_(ys, xs)], power[np.ix_(ys, xs)], 0.0)  # never climb out of the band
+            full = power[np.ix_(ys, xs)]
+            blk = np.where(band[np.ix_(ys, xs)], full, 0.0)  # never climb out of the band
+            # more power just outside the band: a slope into it, not a peak (the illumination envelope
+            # next to f = 0 of a white frame whose lenses touch made "lattices" of 250,000 px pitch)
+            if full.max() > blk.max():
+                slope = True
+                break
             jy, jx = np.unravel_index(np.argmax(blk), blk.shape)
             if (jy, jx) == (1, 1):
                 break
             iy, ix = ys[jy], xs[jx]
+        if slope:
+            continue
         ys = [(iy + d) % h for d in (-1, 0, 1)]
         xs = [(ix + d) % w for d in (-1, 0, 1)]
         blk = raw[np.ix_(ys, xs)]
