@@ -134,6 +134,27 @@ def test_cli_on_hci_folder(rng, tmp_path):
     assert bad.exit_code == 2 and "METHOD.KEY=VALUE" in bad.output
 
 
+def test_folders_of_the_same_name_get_their_parents_names(rng, tmp_path):
+    """`iimdepth decode` writes every capture's views to ``<out>/views``: several of them in one
+    evaluation are named by their parents; the same folder twice is still refused."""
+    from iimdepth.evaluate import scene_names
+    from iimdepth.io.hci import write_hci
+
+    params = {
+        "intrinsics": {"focal_length_mm": 100.0, "image_resolution_x_px": 40, "image_resolution_y_px": 40,
+                       "sensor_size_mm": 35.0},
+        "extrinsics": {"num_cams_x": 9, "num_cams_y": 9, "baseline_mm": 10.0, "focus_distance_m": 1.0},
+    }
+    a = write_hci(_lf(rng, size=40), tmp_path / "antleg" / "views", params=params)
+    b = write_hci(_lf(rng, size=40), tmp_path / "sim" / "views", params=params)
+    c = write_hci(_lf(rng, size=40), tmp_path / "other", params=params)
+    assert scene_names([a, b, c]) == ["antleg-views", "sim-views", "other"]
+    ev = evaluate([a, b], [Offset("exact", 0.0)], wmf=False, progress=False)
+    assert sorted({r.scene for r in ev.rows}) == ["antleg-views", "sim-views"]
+    with pytest.raises(InputError, match="share a name"):
+        evaluate([a, a], [Offset("exact", 0.0)], wmf=False, progress=False)
+
+
 @pytest.mark.shared
 @pytest.mark.slow
 def test_antinous_crop_accuracy(antinous):

@@ -89,6 +89,22 @@ def scene_name(path: str | os.PathLike) -> str:
     return p.name or p.resolve().name
 
 
+def scene_names(paths) -> list[str]:
+    """A name per scene folder: the folder's name, with parent folders joined by ``-`` where two folders
+    share it (``antleg_decoded/views`` and ``sim/views`` -> ``antleg_decoded-views``, ``sim-views``:
+    the decode command writes every capture's views to a folder called ``views``)."""
+    parts = [Path(p).resolve().parts for p in paths]
+    depth = [1] * len(parts)
+    while True:
+        names = ["-".join(pt[-d:]) if pt else scene_name(p) for pt, d, p in zip(parts, depth, paths)]
+        dup = {n for n in names if names.count(n) > 1}
+        grow = [i for i, n in enumerate(names) if n in dup and depth[i] < len(parts[i]) - 1]
+        if not grow:
+            return names
+        for i in grow:
+            depth[i] += 1
+
+
 def load_scene(path: str | os.PathLike) -> LightField:
     """Read a scene folder: HCI format (`iimdepth.io.hci.read_hci`) or a generic view folder."""
     from iimdepth.io.views import read_lightfield
@@ -201,11 +217,13 @@ def evaluate(
         raise InputError("no method given")
     wopts = dict(wmf_options or {})
     items: list[tuple[str, LightField | str]] = []
+    folders = [s for s in scenes if not isinstance(s, tuple)]
+    auto = iter(scene_names(folders))
     for s in scenes:
         if isinstance(s, tuple):
             items.append((str(s[0]), s[1]))
         else:
-            items.append((scene_name(s), s))
+            items.append((next(auto), s))
     if not items:
         raise InputError("no scene given")
     for n, src in items:  # fail before any work on a missing scene
