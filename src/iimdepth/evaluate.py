@@ -93,10 +93,10 @@ def scene_names(paths) -> list[str]:
     """A name per scene folder: the folder's name, with parent folders joined by ``-`` where two folders
     share it (``antleg_decoded/views`` and ``sim/views`` -> ``antleg_decoded-views``, ``sim-views``:
     the decode command writes every capture's views to a folder called ``views``)."""
-    parts = [Path(p).resolve().parts for p in paths]
+    parts = [Path(os.path.abspath(p)).parts for p in paths]  # '..' folded, symlinks kept (as scene_name)
     depth = [1] * len(parts)
     while True:
-        names = ["-".join(pt[-d:]) if pt else scene_name(p) for pt, d, p in zip(parts, depth, paths)]
+        names = ["-".join(pt[-d:]) for pt, d in zip(parts, depth)]
         dup = {n for n in names if names.count(n) > 1}
         grow = [i for i, n in enumerate(names) if n in dup and depth[i] < len(parts[i]) - 1]
         if not grow:
