@@ -133,5 +133,5 @@ def test_trains_on_a_constant_disparity_patch():
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     assert losses[-1] < 0.6 * losses[0]

@@ -9,23 +9,37 @@ minimum and the cost volume's sub-pixel precision:
 
 1. ``d0`` = the network (`iimdepth.models.inference.CNNMethod`);
 2. ``base`` = the weighted median of ``d0`` guided by the centre view (`iimdepth.refine`): the
-   residual volume is aggregated over a window, so its base must be piecewise smooth (with the raw,
-   noisy ``d0`` as base: BadPix 44 % instead of 30 % after this step on antinous); where the median
-   moved ``d0`` by more than the search half-width it has erased a structure thinner than its window
-   (a bar, a wire), and ``d0`` is kept (without this guard a synthetic scene with bars went from
-   MSE x100 7.3 to 46 instead of to 3.3);
-3. ``d1 = base + argmin`` of the star cost volume (`iimdepth.classical.cost_volume.StarCostVolume`,
-   same costs, occlusion-aware arms and guided-filter aggregation) over ``base + [-0.6, 0.6]`` px in
-   13 steps, parabola-refined;
-4. the same again around the weighted median of ``d1`` over ``[-0.3, 0.3]`` px in 7 steps.
+   volume is aggregated over a window, so its base must be piecewise smooth (with the raw, noisy
+   ``d0`` as base: BadPix 44 % instead of 30 % after the first search on antinous, stage-1 weights);
+   where the median moved ``d0`` by more than the search half-width it has erased a structure thinner
+   than its window (a bar, a wire), and ``d0`` is kept (without this guard a synthetic scene with bars
+   went from MSE x100 7.3 to 46 instead of to 3.3);
+3. ``d1`` = the minimum of the *plain* star cost volume (`iimdepth.classical.cost_volume.StarCostVolume`,
+   fronto-parallel labels every 0.1 px, the cost-volume method's own spacing) within ``base +- 0.6`` px,
+   parabola-refined: the cost volume's own answer wherever its minimum lies near the network's, the
+   nearest local minimum elsewhere. Labels no pixel's window reaches are not computed, and the
+   minimum is taken label by label (O(H W) memory);
+4. ``d2`` = ``base' + argmin`` of a *residual* volume over ``base' + [-0.3, 0.3]`` px in 7 steps,
+   ``base'`` the weighted median of ``d1``: per-pixel candidates follow slanted surfaces, which
+   fronto-parallel labels cannot.
 
-Measured on antinous (no final WMF): with the stage-1 weights the network gave 22.43 MSE x100 /
-83.7 % BadPix(0.07) and the refinement 9.15 / 22.4 %; with the shipped stage-2 weights 15.98 / 60.5 %
-and 14.49 / 20.38 % (the global cost volume: 39.2 / 19.8 %); on six synthetic test scenes MSE x100
-1.7-6.8x lower than the cost volume's and BadPix(0.07) between 2.2 points better and 10.6 points worse
-(README, "Beyond the paper"). The window sizes were chosen on antinous with the stage-1 weights and
-checked on the synthetic scenes; errors of the network beyond the +-0.9 px of the two passes are not
-corrected (antinous' shadowed left side).
+Why step 3 searches the plain volume (measured 12:30-12:40 UTC on 2026-12-13, shipped stage-2 weights,
+no WMF, antinous + the six synthetic test scenes of README "Beyond the paper"): the earlier form searched
+a residual volume twice (+-0.6 px in 13 steps, then +-0.3 px). Its guided-filter aggregation mixes
+costs of neighbours whose residual minima differ wherever the base is off by a varying amount, so it
+missed 0.07 px on pixels where the plain volume was right and within 0.3 px of it (3.8 % of antinous,
+6-8 % of three synthetic scenes). MSE x100 / BadPix(0.07), earlier form -> this form (cost volume):
+antinous 14.49 / 20.38 -> 15.06 / 18.24 (39.22 / 19.80); synthetic benchmark 9000 19.01 / 25.13 ->
+18.60 / 18.23 (69.93 / 18.67), 9001 12.59 / 17.28 -> 14.08 / 15.64 (85.99 / 16.01), 9002 21.26 /
+17.14 -> 20.29 / 11.04 (35.51 / 6.55), 9003 39.57 / 61.91 -> 47.08 / 49.26 (258.97 / 53.51);
+specimen 9100 1.36 / 6.34 -> 1.80 / 5.14 (7.35 / 8.52), 9101 1.14 / 10.19 -> 1.91 / 10.48 (2.96 /
+12.30). BadPix(0.07) falls on six of seven scenes and beats the cost volume's on six; MSE x100 rises on
+four but stays 1.5-6x below the cost volume's on all seven. On a small synthetic scene with many
+slopes (tests/test_hybrid.py) the residual form is better (MSE x100 3.3 against 7.3): fronto-parallel
+labels cannot follow slants, which the residual pass 4 corrects only within +-0.3 px. Measured
+alternative: keeping the base where the window's minimum lies on its first or last label (7 % of
+antinous) gave 13.10 / 19.50 on antinous but higher BadPix on six of seven scenes; not used. Errors
+of the network beyond the +-0.9 px of the two searches are not corrected (antinous' shadowed side).
 """
 
 from __future__ import annotations
@@ -37,8 +51,60 @@ import numpy as np
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
-#: (half-width px, labels) of the residual searches, coarse to fine
-DEFAULT_PASSES = ((0.6, 13), (0.3, 7))
+#: half-width (px) of the search of the plain cost volume around the smoothed network estimate
+DEFAULT_WINDOW = 0.6
+#: label spacing (px) of that search: the cost-volume method's (7 px range / 70 steps)
+DEFAULT_STEP = 0.1
+#: (half-width px, labels) of the residual searches that follow, coarse to fine
+DEFAULT_PASSES = ((0.3, 7),)
+
+
+def windowed_argmin(cost_volume, lf: LightField, base: np.ndarray, half: float, step: float, *,
+                    interval: int | None = None) -> np.ndarray:
+    """Per pixel, the parabola-refined minimum of the plain cost volume over labels within ``base +- half``.
+
+    Labels are the multiples of `step` covering ``[min(base) - half, max(base) + half]`` plus one on each
+    side (the parabola's neighbours); `cost_volume` is a `StarCostVolume`. The same result as masking the
+    dense volume outside each pixel's window and taking `subpixel_argmin` (the neighbours of a minimum at
+    a window edge are real costs, so it is refined too), computed slice by slice.
+    """
+    base = np.asarray(base, np.float32)
+    if not (half >= step > 0):
+        raise InputError(f"cnn3d2d-cv: the window half-width ({half}) must be >= its label step ({step}) > 0")
+    if not np.isfinite(base).all():
+        raise InputError("cnn3d2d-cv: the network estimate has non-finite pixels")
+    k0 = int(np.floor((float(base.min()) - half) / step)) - 1
+    k1 = int(np.ceil((float(base.max()) + half) / step)) + 1
+    labels = np.arange(k0, k1 + 1, dtype=np.float64) * step
+    if labels.size > 4096:
+        raise InputError(f"cnn3d2d-cv: the network estimate spans {base.min():.1f}..{base.max():.1f} px, "
+                         f"{labels.size} labels of {step} px; is the input's view grid right?")
+    # a label is needed where it lies in some pixel's window, or next to it (parabola neighbours)
+    hist_edges = np.arange(k0, k1 + 2, dtype=np.float64) * step - step / 2  # label bins
+    in_bin = np.histogram(base, bins=hist_edges)[0] > 0
+    reach = int(np.ceil(half / step + 0.5)) + 1  # a base anywhere in its bin, plus the parabola neighbour
+    needed_mask = np.convolve(in_bin.astype(np.int64), np.ones(2 * reach + 1, np.int64), mode="same") > 0
+    h, w = base.shape
+    best = np.full((h, w), np.inf, np.float32)
+    best_i = np.full((h, w), -1, np.int64)
+    c_minus = np.full((h, w), np.nan, np.float32)
+    c_plus = np.full((h, w), np.nan, np.float32)
+    prev, prev_i = None, None
+    tol = np.float32(1e-6)
+    for i, c in cost_volume.cost_slices(lf, labels, interval=interval, needed=lambda j: bool(needed_mask[j])):
+        if prev_i == i - 1:  # the pixels whose best so far is the previous label get their right neighbour
+            np.copyto(c_plus, c, where=best_i == i - 1)
+        better = (np.abs(np.float32(labels[i]) - base) <= np.float32(half) + tol) & (c < best)
+        best[better] = c[better]
+        best_i[better] = i
+        c_plus[better] = np.nan
+        c_minus[better] = prev[better] if prev_i == i - 1 else np.nan
+        prev, prev_i = c, i
+    den = c_minus - 2.0 * best + c_plus
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(np.isfinite(den) & (den > 1e-12), (c_minus - c_plus) / (2.0 * den), 0.0)
+    delta = np.clip(delta, -0.5, 0.5)
+    return (labels[best_i] + delta * step).astype(np.float32)
 
 
 class NetworkCostVolume:
@@ -46,6 +112,9 @@ class NetworkCostVolume:
 
     Parameters
     ----------
+    window, step : float
+        Half-width and label spacing (px) of the search of the plain cost volume (step 3 of the module
+        doc); ``window=0`` skips it.
     passes : sequence of (half_width, n_labels)
         Residual searches, each around the weighted median of the previous estimate.
     weights, precision, tile, device, tta, progress
@@ -58,7 +127,8 @@ class NetworkCostVolume:
 
     name = "cnn3d2d-cv"
 
-    def __init__(self, *, passes=DEFAULT_PASSES, weights=None, precision: str = "auto", tile: int = 512,
+    def __init__(self, *, window: float = DEFAULT_WINDOW, step: float = DEFAULT_STEP, passes=DEFAULT_PASSES,
+                 weights=None, precision: str = "auto", tile: int = 512,
                  device: str = "auto", tta: bool = False, progress: bool = False, cost: dict | None = None,
                  wmf_radius: int = 7, wmf_sigma: float = 25.5, net_method: Any = None) -> None:
         from iimdepth.classical.cost_volume import StarCostVolume
@@ -67,7 +137,15 @@ class NetworkCostVolume:
             self.passes = tuple((float(r), int(n)) for r, n in passes)
         except (TypeError, ValueError):
             raise InputError(f"cnn3d2d-cv: passes must be (half_width, n_labels) pairs, got {passes!r}") from None
-        if not self.passes or any(not (r > 0 and n >= 3 and n % 2 == 1) for r, n in self.passes):
+        try:
+            self.window, self.step = float(window), float(step)
+        except (TypeError, ValueError):
+            raise InputError(f"cnn3d2d-cv: window and step must be numbers, got {window!r}, {step!r}") from None
+        if self.window < 0 or (self.window > 0 and not self.window >= self.step > 0):
+            raise InputError(f"cnn3d2d-cv: need window = 0 or window >= step > 0, got {window!r}, {step!r}")
+        if not self.passes and self.window == 0:
+            raise InputError("cnn3d2d-cv: nothing to search (window = 0 and no passes)")
+        if any(not (r > 0 and n >= 3 and n % 2 == 1) for r, n in self.passes):
             raise InputError(f"cnn3d2d-cv: each pass needs half_width > 0 and an odd n_labels >= 3, got {passes!r}")
         if net_method is None:
             from iimdepth.models.inference import CNNMethod
@@ -88,13 +166,19 @@ class NetworkCostVolume:
         from iimdepth.classical.cost_volume import subpixel_argmin
         from iimdepth.refine import weighted_median
 
-        d = self.net.estimate(lf, interval=interval)
+        d = np.asarray(self.net.estimate(lf, interval=interval), np.float32)
         guide = lf.centre_view
-        for half, n in self.passes:
+
+        def smoothed(d, half):
             smooth = weighted_median(d, guide, radius=self.wmf_radius, sigma=self.wmf_sigma)
             # where the median moved the estimate by more than the search half-width it has erased a
             # structure thinner than its window (bars, wires): keep the estimate there
-            base = np.where(np.abs(smooth - d) <= half, smooth, d).astype(np.float32)
+            return np.where(np.abs(smooth - d) <= half, smooth, d).astype(np.float32)
+
+        if self.window > 0:
+            d = windowed_argmin(self.cv, lf, smoothed(d, self.window), self.window, self.step, interval=interval)
+        for half, n in self.passes:
+            base = smoothed(d, half)
             offsets = np.linspace(-half, half, n)
             cost = self.cv.cost_volume(lf, interval=interval, base=base, labels=offsets)
             d = base + subpixel_argmin(cost, offsets)

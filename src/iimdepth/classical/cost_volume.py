@@ -109,6 +109,21 @@ class StarCostVolume:
         With ``base`` (H, W), the candidates are ``base + label`` per pixel (a residual volume around a
         first estimate, `labels` being the offsets); the views are then resampled with `cv2.remap`.
         """
+        labels = self.labels if labels is None else np.asarray(labels, np.float64)
+        h, w = lf.size
+        out = np.empty((labels.size, h, w), np.float32)
+        for li, c in self.cost_slices(lf, labels, interval=interval, base=base):
+            out[li] = c
+        return out
+
+    def cost_slices(self, lf: LightField, labels, *, interval: int | None = None, base: np.ndarray | None = None,
+                    needed=None):
+        """Yield ``(index, slice)`` of the aggregated cost volume label by label, (H, W) float32 each.
+
+        What `cost_volume` stacks; a caller that reduces the volume as it goes (`iimdepth.hybrid`) keeps
+        O(H W) memory. ``needed(index) -> bool`` skips labels no pixel will look at. The slice buffer is
+        fresh per label (callers may keep it).
+        """
         import cv2
 
         k = check_lightfield(lf, self.n_views, interval)
@@ -123,19 +138,20 @@ class StarCostVolume:
         gf = None
         if self.radius > 0:
             gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
-        labels = self.labels if labels is None else np.asarray(labels, np.float64)
+        labels = np.asarray(labels, np.float64)
         if base is not None:
             base = np.asarray(base, np.float32)
             if base.shape != (h, w) or not np.isfinite(base).all():
                 raise InputError(f"base disparity must be a finite {h}x{w} map, got {base.shape}")
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-        out = np.empty((labels.size, h, w), np.float32)
         tau = float(self.truncation)
         n_c = centre.shape[-1]
         to_mean = np.full((1, n_c), 1.0 / n_c, np.float32)  # channel mean (cv2.transform)
         win = 2 * self.arm_radius + 1
         src = [[np.ascontiguousarray(views[di, i]) for i in range(n)] for di in range(4)]
         for li, d in enumerate(tqdm(labels, desc="cost volume", unit="label", leave=False, disable=None)):
+            if needed is not None and not needed(li):
+                continue
             dd = None if base is None else base + np.float32(d)  # per-pixel candidate, once per label
             dir_cost = np.zeros((h, w), np.float32)
             for di in range(4):
@@ -163,8 +179,7 @@ class StarCostVolume:
                 else:
                     cv2.add(dir_cost, 0.5 * (arms[0] + arms[1]), dst=dir_cost)
             c = dir_cost * np.float32(0.25)
-            out[li] = gf.filter(c) if gf is not None else c
-        return out
+            yield li, (gf.filter(c) if gf is not None else c)
 
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""

@@ -115,7 +115,9 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *, bits: int = 8) ->
         if suffix in _TIFF:
             import tifffile
 
-            tifffile.imwrite(tmp, a)
+            # colour explicitly: tifffile's default for (H, W, 3) floats will change to MINISBLACK pages
+            photometric = "rgb" if a.ndim == 3 and a.shape[-1] in (3, 4) else "minisblack"
+            tifffile.imwrite(tmp, a, photometric=photometric)
         else:
             import cv2
 
