@@ -209,17 +209,25 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
     t_copy_alloc = best_time(lambda: eia.copy(), repeat=5)
     rows, out = [], {"eia": f"{size}x{size}x{eia.shape[2]} float32 ({eia.nbytes / 2**20:.0f} MiB), "
                             f"{n}x{n} lenses of {pitch} px", "copy_s": t_copy, "copy_alloc_s": t_copy_alloc, "cases": []}
-    cases = [("known lattice, no white/dark", lambda: decode(cap_plain, lattice=lattice, normalize=None)),
-             ("known lattice, white + dark (flat field)", lambda: decode(cap_ff, lattice=lattice)),
-             ("lattice estimated from the white frame", lambda: decode(cap_ff, pitch=float(pitch)))]
-    for label, fn in cases:
+    # a series of frames decoded into one kept buffer (decode(out=)) skips the fresh pages
+    kept = np.empty_like(eia)
+    # (label, call, full frames the pass reads + writes: the bandwidth it needs at the least)
+    cases = [("known lattice, no white/dark", lambda: decode(cap_plain, lattice=lattice, normalize=None), 2),
+             ("same, into a kept buffer (out=)",
+              lambda: decode(cap_plain, lattice=lattice, normalize=None, out=kept), 2),
+             ("known lattice, white + dark (flat field)", lambda: decode(cap_ff, lattice=lattice), 4),
+             ("same, into a kept buffer (out=)", lambda: decode(cap_ff, lattice=lattice, out=kept), 4),
+             ("lattice estimated from the white frame", lambda: decode(cap_ff, pitch=float(pitch)), 4)]
+    for label, fn, frames in cases:
         with PeakMemory(trace=False) as pm:
             lf = fn()
         views_shape = lf.views.shape
         exact = lf.meta.get("exact")
         del lf
         t = best_time(fn, repeat=repeat, warmup=0)
-        case = {"case": label, "best_s": t, "copy_ratio": t_copy / t, "copy_alloc_ratio": t_copy_alloc / t, "rss_delta_mib": pm.rss_delta_mib,
+        case = {"case": label, "best_s": t, "copy_ratio": t_copy / t, "copy_alloc_ratio": t_copy_alloc / t,
+                "frames_moved": frames, "bandwidth_ratio": frames * eia.nbytes / t / ref["copy_Bps"],
+                "rss_delta_mib": pm.rss_delta_mib,
                 "rss_x_input": pm.rss_delta_mib * 2**20 / eia.nbytes, "views": views_shape, "exact": exact}
         out["cases"].append(case)
     return out
@@ -298,11 +306,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"the same float32 EIA copied: np.copyto into an existing array {r['copy_s'] * 1e3:.1f} ms "
               f"(reference copy bandwidth {bw / 1e9:.2f} GB/s), .copy() into a new array "
               f"{r['copy_alloc_s'] * 1e3:.1f} ms; issue 9 target: decode at >= 50 % of copy bandwidth "
-              f"(copy time / decode time >= 0.5); issue 4: <= 1 s, peak <= 3x input\n")
-        rows = [[c["case"], c["best_s"], 100 * c["copy_ratio"], 100 * c["copy_alloc_ratio"], c["rss_delta_mib"],
-                 c["rss_x_input"], "x".join(map(str, c["views"])), c["exact"]] for c in r["cases"]]
-        print(table(rows, ["case", "best s", "% of copyto speed", "% of .copy() speed", "RSS +MiB", "x input",
-                           "views", "exact reshape"]))
+              f"(copy time / decode time >= 0.5); issue 4: <= 1 s, peak <= 3x input. 'bandwidth %': the "
+              f"frames the pass must read and write (EIA + output; + white + dark with the flat field) "
+              f"per second, against the reference copy bandwidth\n")
+        rows = [[c["case"], c["best_s"], 100 * c["copy_ratio"], 100 * c["copy_alloc_ratio"],
+                 100 * c["bandwidth_ratio"], c["rss_delta_mib"], c["rss_x_input"], "x".join(map(str, c["views"])),
+                 c["exact"]] for c in r["cases"]]
+        print(table(rows, ["case", "best s", "% of copyto speed", "% of .copy() speed", "bandwidth %", "RSS +MiB",
+                           "x input", "views", "exact reshape"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(results, indent=2, default=str))

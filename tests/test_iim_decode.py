@@ -249,3 +249,36 @@ def test_auto_normalisation_scales_a_dim_capture_to_one():
     out = decode(dim)
     assert out.meta["scale"] > 2  # p99.9 of the corrected EIA was ~0.2 of the white target
     assert 0.9 < np.percentile(out.views, 99.9) <= 1.0
+
+
+def test_decode_into_a_kept_buffer():
+    """A series decoded into one buffer: the same views as fresh decodes; the exact views alias `out`."""
+    lf = _shifted_lf(channels=3)
+    frames = [simulate_capture(lf, seed=s) for s in (1, 2)]
+    out = np.empty(frames[0].eia.shape if frames[0].eia.ndim == 3 else frames[0].eia.shape + (1,), np.float32)
+    first = decode(frames[0], out=out)
+    assert first.meta["exact"] and np.shares_memory(first.views, out)
+    expected = decode(frames[1])
+    second = decode(frames[1], out=out)
+    assert np.array_equal(second.views, expected.views)
+    assert second.meta["view_levels"].shape == expected.meta["view_levels"].shape
+    np.testing.assert_array_equal(second.meta["view_levels"], expected.meta["view_levels"])
+    # a non-exact decode (views resampled) only uses `out` as scratch
+    frac = simulate_capture(lf, seed=1, pitch=9.37)
+    buf = np.empty(frac.eia.shape if frac.eia.ndim == 3 else frac.eia.shape + (1,), np.float32)
+    assert np.array_equal(decode(frac, out=buf).views, decode(frac).views)
+
+
+def test_decode_out_is_checked():
+    cap = simulate_capture(_shifted_lf(size=16), seed=0)
+    shape = cap.eia.shape if cap.eia.ndim == 3 else cap.eia.shape + (1,)
+    for bad in (np.empty(shape, np.float64), np.empty(shape[:2] + (2,), np.float32),
+                np.empty(shape[::-1], np.float32).T, [0.0]):
+        with pytest.raises(InputError, match="out must be"):
+            decode(cap, out=bad)
+    alias = Capture(eia=np.ascontiguousarray(cap.eia, np.float32), white=cap.white, dark=cap.dark, meta=cap.meta)
+    with pytest.raises(InputError, match="shares memory"):
+        decode(alias, out=alias.eia)
+    # a grey capture's (H, W) buffer is accepted
+    grey_buf = np.empty(cap.shape, np.float32)
+    assert np.array_equal(decode(cap, out=grey_buf).views, decode(cap).views)

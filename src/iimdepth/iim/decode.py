@@ -181,6 +181,7 @@ def decode(
     roi_threshold: float = ROI_THRESHOLD,
     n_star: int = 9,
     progress: bool = False,
+    out: np.ndarray | None = None,
 ) -> LightField:
     """Decode a capture into a `LightField` of orthographic views.
 
@@ -206,6 +207,11 @@ def decode(
         Views per star direction for ``meta['star_interval']`` (the largest interval that fits the ROI).
     progress : bool
         Show a progress bar while resampling.
+    out : ndarray, optional
+        A C-contiguous float32 ``(H, W, C)`` buffer (``(H, W)`` for a grey capture) for the corrected EIA, kept
+        by the caller across the frames of a series (`iimdepth.iim.flatfield.correct`). On the exact
+        path (integer pitch, one view per pixel) the returned views *are* a reshaped view of `out`:
+        decoding the next frame into it overwrites them, so copy what must outlive the next call.
 
     Returns
     -------
@@ -282,7 +288,7 @@ def decode(
             raise InputError(f"normalize must be 'auto', a positive number or None, got {normalize!r}")
         scale = float(normalize)
     corr, eia_max = correct(capture.eia, white=white, dark=capture.dark, constants=consts, gain=scale, clip=True,
-                            raw_max=True)
+                            raw_max=True, out=out)
     # saturation: per lens, counted on the raw frame (its maximum came with the correction's pass)
     sat_info = {"saturated_pixels": 0, "saturated_lenses": 0}
     if eia_max >= sat_level:

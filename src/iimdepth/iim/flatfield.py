@@ -94,8 +94,9 @@ def correct(
     constants: dict | None = None,
     workers: int | None = None,
     raw_max: bool = False,
+    out: np.ndarray | None = None,
 ) -> np.ndarray | tuple[np.ndarray, float]:
-    """Dark-subtract and flat-field a raw EIA into one new float32 ``(H, W, C)`` array.
+    """Dark-subtract and flat-field a raw EIA into one float32 ``(H, W, C)`` array (new, or `out`).
 
     ``(eia - dark) / max(white - dark, floor * p99(white - dark))`` with a white frame (1 = as bright
     as the white target), ``(eia - dark) / (white_level - dark)`` without one. Pixels where the white
@@ -116,11 +117,20 @@ def correct(
         `flat_field_constants` of these frames, when the caller has them already.
     raw_max : bool
         Also return the largest raw EIA value (for the saturation check), read in the same pass.
+    out : ndarray, optional
+        A C-contiguous float32 ``(H, W, C)`` array (``(H, W)`` for a grey frame) to write into, sharing no memory with the inputs:
+        a series of frames decoded into one kept buffer skips the page faults of a new 186 MiB array
+        each time (about 40 ms of the 68 ms of a plain 4028 x 4028 decode, benchmarks/bench_pipeline.py).
     """
     if constants is None:
         constants = flat_field_constants(white, dark, white_level=white_level, floor=floor)
     e, d, w = _as3(eia), _as3(dark), _as3(white)
-    out = np.empty(e.shape, np.float32)
+    if out is None:
+        out = np.empty(e.shape, np.float32)
+    else:
+        if isinstance(out, np.ndarray) and out.ndim == 2 and e.shape[2] == 1:
+            out = out[..., None]  # a grey frame's (H, W) buffer
+        check_out(out, e.shape, [a for a in (e, d, w) if a is not None])
     if w is None:
         factor = np.float32(constants["inv"] * gain)
     else:
@@ -152,6 +162,16 @@ def correct(
 
     tops = for_row_chunks(e.shape[0], out[0].nbytes, run, workers=workers)
     return (out, max(tops)) if raw_max else out
+
+
+def check_out(out, shape: tuple, inputs) -> None:
+    """`out` must be a writeable C-contiguous float32 array of `shape` that shares no memory with `inputs`."""
+    if not isinstance(out, np.ndarray) or out.dtype != np.float32 or out.shape != tuple(shape) \
+            or not out.flags.c_contiguous or not out.flags.writeable:
+        got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+        raise InputError(f"out must be a writeable C-contiguous float32 array of shape {tuple(shape)}, got {got}")
+    if any(np.shares_memory(out, a) for a in inputs):
+        raise InputError("out shares memory with the capture's frames: decode into a separate buffer")
 
 
 def saturation_threshold(white_level: float) -> float:
