@@ -68,6 +68,8 @@ def windowed_argmin(cost_volume, lf: LightField, base: np.ndarray, half: float, 
     dense volume outside each pixel's window and taking `subpixel_argmin` (the neighbours of a minimum at
     a window edge are real costs, so it is refined too), computed slice by slice.
     """
+    from iimdepth.classical.cost_volume import parabola_delta
+
     base = np.asarray(base, np.float32)
     if not (half >= step > 0):
         raise InputError(f"cnn3d2d-cv: the window half-width ({half}) must be >= its label step ({step}) > 0")
@@ -100,10 +102,7 @@ def windowed_argmin(cost_volume, lf: LightField, base: np.ndarray, half: float, 
         c_plus[better] = np.nan
         c_minus[better] = prev[better] if prev_i == i - 1 else np.nan
         prev, prev_i = c, i
-    den = c_minus - 2.0 * best + c_plus
-    with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.where(np.isfinite(den) & (den > 1e-12), (c_minus - c_plus) / (2.0 * den), 0.0)
-    delta = np.clip(delta, -0.5, 0.5)
+    delta = parabola_delta(c_minus, best, c_plus)
     return (labels[best_i] + delta * step).astype(np.float32)
 
 

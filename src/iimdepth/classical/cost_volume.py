@@ -28,6 +28,15 @@ from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
 
+def parabola_delta(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarray:
+    """Offset (label steps, within +-0.5) of the vertex of the parabola through the costs at labels -1,
+    0, +1; 0 where it is not convex (or a neighbour is missing, NaN)."""
+    den = cm - 2.0 * c0 + cp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        delta = np.where(den > 1e-12, (cm - cp) / (2.0 * den), 0.0)  # NaN > x is False
+    return np.clip(delta, -0.5, 0.5)
+
+
 def subpixel_argmin(cost: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """Per pixel, the parabola-refined minimum of ``cost`` (L, H, W) over evenly spaced ``labels``."""
     n = cost.shape[0]
@@ -36,11 +45,7 @@ def subpixel_argmin(cost: np.ndarray, labels: np.ndarray) -> np.ndarray:
     c0 = np.take_along_axis(cost, i0[None], 0)[0]
     cm = np.take_along_axis(cost, (i0 - 1)[None], 0)[0]
     cp = np.take_along_axis(cost, (i0 + 1)[None], 0)[0]
-    den = cm - 2.0 * c0 + cp
-    with np.errstate(divide="ignore", invalid="ignore"):
-        delta = np.where(den > 1e-12, (cm - cp) / (2.0 * den), 0.0)
-    delta = np.clip(delta, -0.5, 0.5)
-    delta = np.where(idx == i0, delta, 0.0)  # the minimum on the first/last label: no refinement
+    delta = np.where(idx == i0, parabola_delta(cm, c0, cp), 0.0)  # the minimum on the first/last label: no refinement
     step = labels[1] - labels[0] if n > 1 else 0.0
     return (labels[idx] + delta * step).astype(np.float32)
 
