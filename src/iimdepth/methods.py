@@ -32,7 +32,7 @@ _REGISTRY: dict[str, str] = {
     "epi-st": "iimdepth.classical.structure_tensor:make",
     "cost-volume": "iimdepth.classical.cost_volume:make",
     "cnn3d2d": "iimdepth.models.inference:cnn3d2d_method",
-    "cnn3d2d-cv": "iimdepth.hybrid:make",  # the network refined by a residual cost volume (beyond the paper)
+    "cnn3d2d-cv": "iimdepth.hybrid:make",  # the network refined by the star cost volume around it (beyond the paper)
     "epinet": "iimdepth.models.epinet:method",
     "cnn3dlf": "iimdepth.models.cnn3dlf:method",
     "epiorm": "iimdepth.models.epiorm:method",

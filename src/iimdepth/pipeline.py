@@ -48,12 +48,12 @@ __all__ = ["RunSettings", "RunResult", "LoadedInput", "run", "run_batch", "load_
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
 
 #: Default methods, in order (the first that can be built is used; the choice is recorded). First the
-#: shipped network refined by a residual cost volume (`iimdepth.hybrid`): on antinous (never trained on)
-#: MSE x100 14.5 vs 39.2 for cost-volume, BadPix(0.07) 20.4 vs 19.8 %, BadPix(0.03) 39.8 vs 41.0 %; on
-#: six synthetic test scenes MSE x100 1.7-6.8x lower, BadPix(0.07) 2.1-2.2 points better on the two
-#: microscope-like ones and 1.3-10.6 worse on the four benchmark-like ones (README). The network alone
-#: (`--method cnn3d2d`) has the lowest MSE on some scenes but BadPix(0.07) 60 % on antinous. Without the
-#: weights (or torch) the fallback is cost-volume, then epi-st.
+#: shipped network refined by the star cost volume around its estimate (`iimdepth.hybrid`): on antinous
+#: (never trained on) MSE x100 15.1 vs 39.2 for cost-volume, BadPix(0.07) 18.2 vs 19.8 %, BadPix(0.03)
+#: 36.0 vs 41.0 %; on six synthetic test scenes MSE x100 1.5-6.1x lower and BadPix(0.07) lower on five
+#: (README "Beyond the paper"). The network alone (`--method cnn3d2d`) has the lowest MSE on some scenes
+#: but BadPix(0.07) 60 % on antinous. Without the weights (or torch) the fallback is cost-volume, then
+#: epi-st.
 DEFAULT_METHODS = ("cnn3d2d-cv", "cost-volume", "epi-st")
 #: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
 #: The network has seen no real microscope views (synthetic training data only): on the real antleg

@@ -32,7 +32,7 @@ def _parse_option(text: str):
 @click.option("--dark", type=click.Path(path_type=Path), help="Dark frame (sensor bias) of a raw capture.")
 @click.option("--optics", help="Optics: a preset (paper-iim, antleg) or a TOML file. Default: found with the input.")
 @click.option("--method", help="Depth method (see 'iimdepth evaluate --help' or iimdepth.methods). "
-                               "Default: cnn3d2d-cv (the shipped network refined by a residual cost volume) for "
+                               "Default: cnn3d2d-cv (the shipped network refined by the star cost volume) for "
                                "view folders, cost-volume for raw captures and when the network cannot be loaded.")
 @click.option("-o", "--method-option", "method_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the method, TOML value, e.g. -o disparity_range=[-1,1]. Repeatable.")

@@ -37,6 +37,10 @@ LOG_FIELDS = ("epoch", "step", "patches", "train_mae", "lr", "wall_s", "patches_
               "val_badpix_0.07", "val_badpix_0.03", "val_badpix_0.01", "val_s")
 
 
+#: why a run stops early, in the order of precedence when ranks disagree (index 0: not stopping)
+_STOP_REASONS = ("done", "max_steps", "max_minutes", "budget_minutes", "signal")
+
+
 class _Stop(Exception):
     pass
 
@@ -343,10 +347,13 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
                     stop, reason = True, "max_steps"
                 if stop_flag["stop"]:
                     reason = "signal"
-                if distributed:  # every rank stops together
-                    flag = torch.tensor([1.0 if stop else 0.0])
-                    dist.all_reduce(flag)
-                    stop = flag.item() > 0
+                if distributed:  # every rank stops together, and names the same reason (each rank
+                    # times its own steps, so one may cross the budget a step before the others)
+                    code = torch.tensor([float(_STOP_REASONS.index(reason)) if stop else 0.0])
+                    dist.all_reduce(code, op=dist.ReduceOp.MAX)
+                    stop = code.item() > 0
+                    if stop:
+                        reason = _STOP_REASONS[int(code.item())]
                 if is_main and (stop or time.time() - last_ckpt > 60 * t_cfg.checkpoint_minutes):
                     _save(ckpt_path, snapshot())
                     last_ckpt = time.time()
