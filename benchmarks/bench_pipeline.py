@@ -211,7 +211,8 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
                             f"{n}x{n} lenses of {pitch} px", "copy_s": t_copy, "copy_alloc_s": t_copy_alloc, "cases": []}
     # a series of frames decoded into one kept buffer (decode(out=)) skips the fresh pages
     kept = np.empty_like(eia)
-    # (label, call, full frames the pass reads + writes: the bandwidth it needs at the least)
+    # (label, call, full frames the pass reads + writes: the traffic it needs at the least; a copy
+    # reads one and writes one, and the reference bandwidth counts that as one array's bytes)
     cases = [("known lattice, no white/dark", lambda: decode(cap_plain, lattice=lattice, normalize=None), 2),
              ("same, into a kept buffer (out=)",
               lambda: decode(cap_plain, lattice=lattice, normalize=None, out=kept), 2),
@@ -226,7 +227,7 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
         del lf
         t = best_time(fn, repeat=repeat, warmup=0)
         case = {"case": label, "best_s": t, "copy_ratio": t_copy / t, "copy_alloc_ratio": t_copy_alloc / t,
-                "frames_moved": frames, "bandwidth_ratio": frames * eia.nbytes / t / ref["copy_Bps"],
+                "frames_moved": frames, "bandwidth_ratio": (frames / 2) * eia.nbytes / t / ref["copy_Bps"],
                 "rss_delta_mib": pm.rss_delta_mib,
                 "rss_x_input": pm.rss_delta_mib * 2**20 / eia.nbytes, "views": views_shape, "exact": exact}
         out["cases"].append(case)
@@ -307,8 +308,8 @@ def main(argv: list[str] | None = None) -> int:
               f"(reference copy bandwidth {bw / 1e9:.2f} GB/s), .copy() into a new array "
               f"{r['copy_alloc_s'] * 1e3:.1f} ms; issue 9 target: decode at >= 50 % of copy bandwidth "
               f"(copy time / decode time >= 0.5); issue 4: <= 1 s, peak <= 3x input. 'bandwidth %': the "
-              f"frames the pass must read and write (EIA + output; + white + dark with the flat field) "
-              f"per second, against the reference copy bandwidth\n")
+              f"frames the pass must read and write at the least (EIA + output = one copy; + white + dark "
+              f"with the flat field = two copies) per second, against the reference copy bandwidth\n")
         rows = [[c["case"], c["best_s"], 100 * c["copy_ratio"], 100 * c["copy_alloc_ratio"],
                  100 * c["bandwidth_ratio"], c["rss_delta_mib"], c["rss_x_input"], "x".join(map(str, c["views"])),
                  c["exact"]] for c in r["cases"]]
