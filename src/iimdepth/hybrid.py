@@ -107,7 +107,7 @@ def windowed_argmin(cost_volume, lf: LightField, base: np.ndarray, half: float, 
 
 
 class NetworkCostVolume:
-    """A `DepthMethod`: network estimate, then residual cost-volume passes (see the module doc).
+    """A `DepthMethod`: network estimate, a windowed search of the plain cost volume, residual passes (module doc).
 
     Parameters
     ----------
