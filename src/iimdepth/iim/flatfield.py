@@ -118,9 +118,10 @@ def correct(
     raw_max : bool
         Also return the largest raw EIA value (for the saturation check), read in the same pass.
     out : ndarray, optional
-        A C-contiguous float32 ``(H, W, C)`` array (``(H, W)`` for a grey frame) to write into, sharing no memory with the inputs:
-        a series of frames decoded into one kept buffer skips the page faults of a new 186 MiB array
-        each time (about 40 ms of the 68 ms of a plain 4028 x 4028 decode, benchmarks/bench_pipeline.py).
+        A C-contiguous float32 ``(H, W, C)`` array (``(H, W)`` for a grey frame) to write into, sharing
+        no memory with the inputs: a series of frames decoded into one kept buffer skips the page faults
+        of a new array each time (plain 4028 x 4028 x 3 decode 0.072-0.085 -> 0.052-0.056 s,
+        benchmarks/bench_pipeline.py).
     """
     if constants is None:
         constants = flat_field_constants(white, dark, white_level=white_level, floor=floor)
@@ -170,7 +171,7 @@ def check_out(out, shape: tuple, inputs) -> None:
             or not out.flags.c_contiguous or not out.flags.writeable:
         got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
         raise InputError(f"out must be a writeable C-contiguous float32 array of shape {tuple(shape)}, got {got}")
-    if any(np.shares_memory(out, a) for a in inputs):
+    if any(np.may_share_memory(out, a) for a in inputs):  # bounds only: no exhaustive overlap search
         raise InputError("out shares memory with the capture's frames: decode into a separate buffer")
 
 
