@@ -77,3 +77,15 @@ def test_hci_folder_errors_reach_the_user_as_one_line(tmp_path):
     (tmp_path / "s" / "input_Cam007.png").unlink()
     r = run_cli("info", tmp_path / "s")
     assert r.returncode == 2 and "input_Cam007.png" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_info_on_weights_prints_the_parameter_count(tmp_path):
+    """Every shipped network's weights name their model, parameter count and training record."""
+    weights = SRC / "iimdepth" / "models" / "weights"
+    r = run_cli("info", weights / "epinet.safetensors")
+    assert r.returncode == 0, r.stderr
+    assert "model 'epinet'" in r.stdout and "trainable parameters: 5,118,681" in r.stdout  # the paper: ~5.1 M
+    assert "trained: config configs/epinet.toml" in r.stdout
+    (tmp_path / "bad.safetensors").write_bytes(b"not weights")
+    r = run_cli("info", tmp_path / "bad.safetensors")
+    assert r.returncode == 2 and "safetensors" in r.stderr and "Traceback" not in r.stderr

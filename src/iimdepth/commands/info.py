@@ -1,4 +1,4 @@
-"""`iimdepth info PATH`: what a path holds (views, size, GT range, cfg fields; image or PFM facts)."""
+"""`iimdepth info PATH`: what a path holds (views, size, GT range, cfg fields; image, PFM or weights facts)."""
 
 from __future__ import annotations
 
@@ -41,6 +41,8 @@ def describe(path: Path) -> list[str]:
         for section, values in lf.meta.get("params", {}).items():
             lines.append(f"[{section}] " + ", ".join(f"{k}={v}" for k, v in values.items()))
         return lines
+    if path.suffix.lower() == ".safetensors":
+        return lines + _describe_weights(path)
     if path.suffix.lower() == ".pfm":
         from iimdepth.io.pfm import read_pfm
 
@@ -54,9 +56,31 @@ def describe(path: Path) -> list[str]:
     return lines + [f"kind: image, {w} x {h} px, {c} channel(s), dtype {a.dtype}", f"values: {_range(a.astype('float64'))}"]
 
 
+def _describe_weights(path: Path) -> list[str]:
+    """Network, options, trainable parameters (of the model the file builds) and its training record."""
+    from iimdepth.models.comparison import count_parameters
+    from iimdepth.models.inference import load_weights, read_weights_info
+
+    info = read_weights_info(path)
+    model = load_weights(path)  # checks that the tensors fit the recorded model
+    opts = ", ".join(f"{k}={v}" for k, v in sorted(info.get("options", {}).items())) or "defaults"
+    lines = [f"kind: network weights ({info.get('dtype', 'float32')}), model {info['model']!r} ({opts})",
+             f"trainable parameters: {count_parameters(model):,}"]
+    tr = info.get("trained") or {}
+    if tr:
+        lines.append(f"trained: config {tr.get('config')} (digest {tr.get('config_digest')}), epoch {tr.get('epoch')}, "
+                     f"step {tr.get('global_step')}, {float(tr.get('wall_s', 0)) / 60:.1f} min on {tr.get('world_size')} "
+                     f"process(es)")
+        last = tr.get("last_log") or {}
+        if last.get("val_mse_x100") is not None:
+            lines.append(f"last validation: MSE x100 {last['val_mse_x100']:.2f}, BadPix(0.07) "
+                         f"{last.get('val_badpix_0.07', float('nan')):.2f} % (epoch {last.get('epoch')})")
+    return lines
+
+
 @click.command("info")
 @click.argument("path", type=click.Path(path_type=Path))
 def command(path: Path) -> None:
-    """Describe what PATH holds: a light-field folder, an image (capture) or a PFM map."""
+    """Describe what PATH holds: a light-field folder, an image (capture), a PFM map or network weights."""
     for line in describe(path):
         click.echo(line)
