@@ -195,7 +195,7 @@ def test_lattice_with_too_small_a_pitch_is_rejected():
 
 
 def test_view_levels_of_the_strided_reshape_equal_the_plain_mean():
-    """The memory-order reduction used for exact-reshape views gives the plain mean."""
+    """Levels of the exact-reshape (strided) views are the plain per-view mean, relative to the centre."""
     from iimdepth.iim.decode import relative_view_levels
 
     rng = np.random.default_rng(3)
@@ -209,10 +209,71 @@ def test_view_levels_of_the_strided_reshape_equal_the_plain_mean():
     np.testing.assert_allclose(relative_view_levels(plain), expected, rtol=1e-12)
 
 
+@pytest.mark.parametrize("grey_frames", [False, True])
+def test_correction_pass_counts_saturation_and_sums_the_views(grey_frames):
+    """The single pass's by-products: the count of raw values at full scale, and per-view sums over an
+    exact lens block (with margins around it) of the output or of white - dark."""
+    from iimdepth.iim.flatfield import correct
+
+    rng = np.random.default_rng(5)
+    y0, x0, py, px, rows, cols = 3, 2, 5, 4, 6, 7
+    h, w = y0 + rows * py + 4, x0 + cols * px + 3
+    fc = 1 if grey_frames else 3
+    dark = (100 + rng.normal(0, 2, (h, w, fc))).astype(np.float32)
+    white = (3000 * rng.random((h, w, fc)) + 500).astype(np.float32)
+    eia = (dark + 3600 * rng.random((h, w, 3))).astype(np.float32)
+    eia[0, 0, 0] = eia[-1, -1, 2] = eia[10, 10, 1] = 4095.0  # at full scale (two outside the block)
+    block = (y0, x0, py, px, rows, cols)
+
+    def per_view(a):  # (H, W, C) -> (py, px) sums over the block's lenses and channels
+        blk = np.broadcast_to(a, eia.shape)[y0:y0 + rows * py, x0:x0 + cols * px].astype(np.float64)
+        return blk.reshape(rows, py, cols, px, 3).sum(axis=(0, 2, 4))
+
+    for workers in (1, 2, 3):
+        out, stats = correct(eia, dark=dark, white_level=4095.0, clip=True, saturation_level=4094.5,
+                             view_block=block, workers=workers)
+        assert stats["n_saturated"] == 3
+        np.testing.assert_allclose(stats["view_sums"], per_view(out), rtol=1e-6)
+        out, stats = correct(eia, white=white, dark=dark, view_block=block, view_sums_of="white", workers=workers)
+        assert stats["n_saturated"] is None
+        np.testing.assert_allclose(stats["view_sums"], per_view(white - dark), rtol=1e-6)
+    with pytest.raises(InputError, match="does not fit"):
+        correct(eia, view_block=(y0, x0, py, px, rows + 2, cols))
+    with pytest.raises(InputError, match="need a white frame"):
+        correct(eia, view_block=block, view_sums_of="white")
+    with pytest.raises(InputError, match="dark frame is"):
+        correct(eia, dark=dark[:-1], white_level=4095.0)
+
+
+def test_decode_levels_from_the_fused_pass_equal_those_of_the_views():
+    """On the exact path the view levels come from the correction's pass: the same as averaging the
+    decoded views (no white frame) or the white frame's views."""
+    from iimdepth.iim.decode import relative_view_levels
+
+    rng = np.random.default_rng(8)
+    pitch, n = 7, 9
+    lattice = Lattice(pitch_x=float(pitch), pitch_y=float(pitch), offset=((pitch - 1) / 2 + 2, (pitch - 1) / 2 + 1),
+                      n_lenses=(n, n), image_shape=(n * pitch + 4, n * pitch + 5))
+    h, w = lattice.image_shape
+    yy, xx = np.mgrid[0:pitch, 0:pitch]
+    vignette = 1 - 0.03 * ((yy - 3) ** 2 + (xx - 3) ** 2)  # corners at 0.49 of the centre
+    white = np.full((h, w), 200.0, np.float32)
+    white[1:1 + n * pitch, 2:2 + n * pitch] = 200 + 3000 * np.tile(vignette, (n, n))
+    eia = (white[..., None] * rng.random((h, w, 3))).astype(np.float32)
+    meta = {"white_level": 4095.0, "bits": 12}
+    plain = decode(Capture(eia, meta=meta), lattice=lattice)
+    assert plain.meta["exact"]
+    np.testing.assert_allclose(plain.meta["view_levels"], relative_view_levels(plain.views), rtol=1e-6)
+    flat = decode(Capture(eia, white=white, meta=meta), lattice=lattice)
+    wviews = white[1:1 + n * pitch, 2:2 + n * pitch, None].reshape(n, pitch, n, pitch, 1).transpose(1, 3, 0, 2, 4)
+    np.testing.assert_allclose(flat.meta["view_levels"], relative_view_levels(wviews), rtol=1e-6)
+    assert flat.meta["view_levels"][0, 0] < 0.5 <= flat.meta["view_levels"][1, 1]
+    assert flat.meta["roi_views"] == 5  # the corners of the 7x7 cell are below the 0.5 threshold
+
+
 @pytest.mark.parametrize("frames", ["white+dark", "white", "dark", "none"])
-def test_fused_correction_equals_the_formula(frames, monkeypatch):
-    """The chunked, threaded correction is the plain formula, whatever the chunking and thread count."""
-    from iimdepth.iim import flatfield
+def test_fused_correction_equals_the_formula(frames):
+    """The compiled, threaded correction is the plain formula, whatever the thread count."""
     from iimdepth.iim.flatfield import correct, flat_field_constants
 
     rng = np.random.default_rng(3)
@@ -230,9 +291,8 @@ def test_fused_correction_equals_the_formula(frames, monkeypatch):
     else:
         ref = (eia - d3) / np.maximum(wt[..., None] - d3, consts["min_white"])
     ref = np.clip(ref * 0.7, 0, 1)
-    monkeypatch.setattr(flatfield, "CHUNK_BYTES", 5 * w * 3 * 4)  # 5-row chunks: 13 of them, uneven end
     one = correct(eia, white=wt, dark=dk, white_level=4095.0, gain=0.7, clip=True, workers=1)
-    two = correct(eia, white=wt, dark=dk, white_level=4095.0, gain=0.7, clip=True, workers=2)
+    two = correct(eia, white=wt, dark=dk, white_level=4095.0, gain=0.7, clip=True, workers=3)  # uneven spans
     assert one.dtype == np.float32 and one.shape == (h, w, 3)
     assert np.array_equal(one, two)
     assert np.abs(one - ref).max() < 1e-5

@@ -78,12 +78,21 @@ def lens_labels(lattice, shape: tuple[int, int] | None = None) -> np.ndarray:
     return out
 
 
-def _fast_block(img: np.ndarray, lattice) -> np.ndarray:
-    """The exact reshape: ``(p_y, p_x, rows, cols, C)`` strided view of `img` (H, W, C)."""
-    rows, cols = lattice.n_lenses
+def exact_block(lattice, n_v: int, n_u: int) -> tuple[int, int, int, int, int, int] | None:
+    """``(y0, x0, py, px, rows, cols)`` of the lens block when the views are an exact reshape (integer,
+    axis-aligned pitch and one view per pixel of the lens cell), else None (the views are resampled)."""
     py, px = int(round(lattice.pitch_y)), int(round(lattice.pitch_x))
+    if not (lattice.is_integer_aligned() and (n_v, n_u) == (py, px)):
+        return None
+    rows, cols = lattice.n_lenses
     x0 = int(round(lattice.offset[0] - (px - 1) / 2))
     y0 = int(round(lattice.offset[1] - (py - 1) / 2))
+    return y0, x0, py, px, rows, cols
+
+
+def _fast_block(img: np.ndarray, block) -> np.ndarray:
+    """The exact reshape: ``(p_y, p_x, rows, cols, C)`` strided view of `img` (H, W, C)."""
+    y0, x0, py, px, rows, cols = block
     blk = img[y0:y0 + rows * py, x0:x0 + cols * px]
     return blk.reshape(rows, py, cols, px, img.shape[-1]).transpose(1, 3, 0, 2, 4)
 
@@ -129,31 +138,22 @@ def _remap(img: np.ndarray, lattice, n_v: int, n_u: int, labels: np.ndarray, pro
 
 
 def _views(img, lattice, n_v, n_u, labels_fn, progress, lens_step: int = 1):
-    py, px = int(round(lattice.pitch_y)), int(round(lattice.pitch_x))
-    if lattice.is_integer_aligned() and (n_v, n_u) == (py, px):
-        return _fast_block(img, lattice), True
+    block = exact_block(lattice, n_v, n_u)
+    if block is not None:
+        return _fast_block(img, block), True
     return _remap(img, lattice, n_v, n_u, labels_fn(), progress, lens_step), False
 
 
-def relative_view_levels(white_views: np.ndarray) -> np.ndarray:
-    """``(V, U)`` mean level of each view relative to the centre view (white-frame views, dark removed)."""
-    v = white_views
-    if v.ndim == 5 and v.strides[2] > v.strides[0]:
-        # The exact-reshape views are a strided view whose lens rows are outermost in memory; a mean over
-        # axes 2-4 of that layout jumps through memory (0.44 s at 4028x4028x3). Summing lens rows first
-        # reads it in order (rows of whole EIA lines), then the small (V, cols, U, C) rest: 0.05 s.
-        from iimdepth.iim.flatfield import for_row_chunks
+def relative_view_levels(views: np.ndarray) -> np.ndarray:
+    """``(V, U)`` mean level of each view relative to the centre view (of white-frame views, dark removed,
+    or of the EIA's own views)."""
+    return levels_from_sums(views.sum(axis=(2, 3, 4), dtype=np.float64))
 
-        t = v.transpose(2, 0, 3, 1, 4)  # (rows, V, cols, U, C), memory order
-        # float32 over the lens rows (<= a few hundred terms of [0, 1] values), float64 for the rest;
-        # one block of lens rows per thread (2 cores, 4028x4028x3: 21.5 -> 12.4 ms)
-        parts = for_row_chunks(t.shape[0], 0, lambda a, b: np.add.reduce(t[a:b], axis=0, dtype=np.float32)
-                               .sum(axis=(1, 3), dtype=np.float64), one_per_worker=True)
-        m = np.sum(parts, axis=0) / (v.shape[2] * v.shape[3] * v.shape[4])
-    else:
-        m = v.mean(axis=(2, 3, 4), dtype=np.float64)
-    vc, uc = m.shape[0] // 2, m.shape[1] // 2
-    return m / max(m[vc, uc], 1e-30)
+
+def levels_from_sums(sums: np.ndarray) -> np.ndarray:
+    """``(V, U)`` per-view sums (any common count per view) -> levels relative to the centre view."""
+    vc, uc = sums.shape[0] // 2, sums.shape[1] // 2
+    return sums / max(sums[vc, uc], 1e-30)
 
 
 def usable_views(levels: np.ndarray, *, threshold: float = ROI_THRESHOLD) -> int:
@@ -287,17 +287,25 @@ def decode(
         if not isinstance(normalize, (int, float)) or not normalize > 0:
             raise InputError(f"normalize must be 'auto', a positive number or None, got {normalize!r}")
         scale = float(normalize)
-    corr, eia_max = correct(capture.eia, white=white, dark=capture.dark, constants=consts, gain=scale, clip=True,
-                            raw_max=True, out=out)
-    # saturation: per lens, counted on the raw frame (its maximum came with the correction's pass)
+    # On the exact path the per-view levels (of the white frame when there is one, else of the EIA's
+    # own views) are summed in the correction's single pass; a white frame not used for the flat field
+    # is read separately below.
+    block = exact_block(lattice, n_v, n_u)
+    fuse_levels = block is not None and (capture.white is None or white is not None)
+    corr, stats = correct(capture.eia, white=white, dark=capture.dark, constants=consts, gain=scale, clip=True,
+                          saturation_level=sat_level, view_block=block if fuse_levels else None,
+                          view_sums_of="output" if capture.white is None else "white", out=out)
+    # saturation: per lens, counted on the raw frame (the correction's pass says whether there is any)
     sat_info = {"saturated_pixels": 0, "saturated_lenses": 0}
-    if eia_max >= sat_level:
+    if stats["n_saturated"]:
         sat_info = check_saturation(capture.eia, level, name="capture", labels=labels(),
                                     n_labels=int(np.prod(lattice.n_lenses)))
     views, exact = _views(corr, lattice, n_v, n_u, labels, progress)
 
     # relative white level of each view -> ROI
-    if capture.white is not None:
+    if fuse_levels:
+        levels = levels_from_sums(stats["view_sums"])
+    elif capture.white is not None:
         wv = capture.white if capture.white.ndim == 3 else capture.white[..., None]
         if capture.dark is not None:
             dk = capture.dark if capture.dark.ndim == 3 else capture.dark[..., None]

@@ -14,13 +14,6 @@ class CaptureWarning(UserWarning):
     """A capture is usable but something in it degrades the result (saturation, a weak white frame)."""
 
 
-#: Rows per chunk of the fused correction: about 1 MiB of float32 output, so the three or four ufunc
-#: passes over a chunk hit the cache and the frame goes through memory once. 4028x4028x3, no white
-#: frame, 2 cores: correction + scale + clip 45 ms in 2 threads, 55 ms in one (a copy into a new array:
-#: 56 ms); the whole decode 92 -> 66 ms with the raw maximum taken in the same pass.
-CHUNK_BYTES = 1 << 20
-
-
 def thread_budget() -> int:
     """Threads a numpy/OpenCV stage may use: OpenCV's setting (the batch pool lowers it per process)."""
     try:
@@ -31,19 +24,17 @@ def thread_budget() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def for_row_chunks(n_rows: int, row_bytes: int, fn, *, workers: int | None = None,
-                   one_per_worker: bool = False) -> list:
-    """``fn(r0, r1)`` over consecutive row ranges of about `CHUNK_BYTES` each (or, with
-    `one_per_worker`, one range per worker), in `workers` threads (numpy's ufuncs release the GIL); the
-    results in row order."""
+def for_row_chunks(n_rows: int, fn, *, workers: int | None = None) -> list:
+    """``fn(r0, r1)`` over one consecutive row range per worker, in `workers` threads (default
+    `thread_budget`; the kernels and numpy's ufuncs release the GIL); the results in row order."""
     workers = thread_budget() if workers is None else max(1, int(workers))
-    step = -(-n_rows // workers) if one_per_worker else max(1, CHUNK_BYTES // max(1, row_bytes))
+    step = -(-n_rows // workers)
     spans = [(r, min(n_rows, r + step)) for r in range(0, n_rows, step)]
-    if workers == 1 or len(spans) < 2:
+    if len(spans) < 2:
         return [fn(a, b) for a, b in spans]
     from concurrent.futures import ThreadPoolExecutor
 
-    with ThreadPoolExecutor(min(workers, len(spans))) as ex:
+    with ThreadPoolExecutor(len(spans)) as ex:
         return list(ex.map(lambda ab: fn(*ab), spans))
 
 
@@ -93,9 +84,11 @@ def correct(
     clip: bool = False,
     constants: dict | None = None,
     workers: int | None = None,
-    raw_max: bool = False,
+    saturation_level: float | None = None,
+    view_block: tuple[int, int, int, int, int, int] | None = None,
+    view_sums_of: str = "output",
     out: np.ndarray | None = None,
-) -> np.ndarray | tuple[np.ndarray, float]:
+) -> np.ndarray | tuple[np.ndarray, dict]:
     """Dark-subtract and flat-field a raw EIA into one float32 ``(H, W, C)`` array (new, or `out`).
 
     ``(eia - dark) / max(white - dark, floor * p99(white - dark))`` with a white frame (1 = as bright
@@ -103,11 +96,12 @@ def correct(
     frame is below `floor` of its 99th percentile (gaps between lenses) are not amplified beyond
     ``1 / floor``. Then times `gain`, and clipped to [0, 1] with `clip`.
 
-    One fused pass: row chunks of `CHUNK_BYTES` in `workers` threads (default `thread_budget`).
+    One pass over memory (`iimdepth.iim.kernels.correct_rows`), one row range per thread
+    (`workers`, default `thread_budget`).
 
     Parameters
     ----------
-    eia, white, dark : ndarray (H, W) or (H, W, C), raw units
+    eia, white, dark : ndarray (H, W) or (H, W, C), raw units (white and dark may be grey for an RGB EIA)
     white_level : float
         Full-scale value of the raw data (used without a white frame).
     floor : float
@@ -115,54 +109,77 @@ def correct(
     gain, clip : the normalisation `iimdepth.iim.decode.decode` applies, folded into the same pass
     constants : dict, optional
         `flat_field_constants` of these frames, when the caller has them already.
-    raw_max : bool
-        Also return the largest raw EIA value (for the saturation check), read in the same pass.
+    saturation_level : float, optional
+        Also count the raw EIA values ``>= saturation_level`` (``stats["n_saturated"]``).
+    view_block : (y0, x0, py, px, rows, cols), optional
+        An exact lens block (`iimdepth.iim.decode.exact_block`): also sum, per view (pixel of the lens
+        cell), over all its lenses and channels (``stats["view_sums"]``, float64 ``(py, px)``) the
+        corrected output (`view_sums_of` = "output") or ``white - dark`` ("white").
     out : ndarray, optional
         A C-contiguous float32 ``(H, W, C)`` array (``(H, W)`` for a grey frame) to write into, sharing
         no memory with the inputs: a series of frames decoded into one kept buffer skips the page faults
-        of a new array each time (plain 4028 x 4028 x 3 decode 0.072-0.085 -> 0.052-0.056 s,
-        benchmarks/bench_pipeline.py).
+        of a new array each time (benchmarks/bench_pipeline.py).
+
+    Returns
+    -------
+    out, or ``(out, stats)`` when `saturation_level` or `view_block` is given.
     """
+    from iimdepth.iim import kernels
+
     if constants is None:
         constants = flat_field_constants(white, dark, white_level=white_level, floor=floor)
-    e, d, w = _as3(eia), _as3(dark), _as3(white)
+    # the kernel reads whole rows as flat runs: C-contiguous float32 (a Capture's frames already are;
+    # a row sample e[::k] is copied here, it is small)
+    e, d, w = (None if a is None else np.ascontiguousarray(a, np.float32) for a in (_as3(eia), _as3(dark), _as3(white)))
+    for name, a in (("dark", d), ("white", w)):
+        if a is not None and (a.shape[:2] != e.shape[:2] or a.shape[2] not in (1, e.shape[2])):
+            raise InputError(f"the {name} frame is {a.shape[1]}x{a.shape[0]}x{a.shape[2]} but the EIA is "
+                             f"{e.shape[1]}x{e.shape[0]}x{e.shape[2]}")
     if out is None:
         out = np.empty(e.shape, np.float32)
     else:
         if isinstance(out, np.ndarray) and out.ndim == 2 and e.shape[2] == 1:
             out = out[..., None]  # a grey frame's (H, W) buffer
         check_out(out, e.shape, [a for a in (e, d, w) if a is not None])
+    if view_sums_of not in ("output", "white"):
+        raise InputError(f"view_sums_of must be 'output' or 'white', got {view_sums_of!r}")
+    if view_sums_of == "white" and view_block is not None and w is None:
+        raise InputError("view sums of the white frame need a white frame")
     if w is None:
-        factor = np.float32(constants["inv"] * gain)
+        mode = kernels.SCALE if d is None else kernels.DARK_SCALE
+        factor, min_white = constants["inv"] * gain, 0.0
     else:
-        min_white, g = np.float32(constants["min_white"]), np.float32(gain)
+        mode = kernels.FLAT if d is not None else kernels.FLAT_NO_DARK
+        factor, min_white = 1.0, constants["min_white"]
+    # (fastmath assumes finite numbers: no count wanted = the largest float32)
+    thr = np.float32(np.finfo(np.float32).max if saturation_level is None else saturation_level)
+    if view_block is None:
+        block, acc_shape = np.zeros(6, np.int64), (0, 0)
+    else:
+        block = np.asarray(view_block, np.int64)
+        y0, x0, py, px, rows, cols = (int(v) for v in block)
+        if min(y0, x0) < 0 or y0 + rows * py > e.shape[0] or x0 + cols * px > e.shape[1] or min(py, px, rows, cols) < 1:
+            raise InputError(f"view_block {tuple(block)} does not fit the {e.shape[1]}x{e.shape[0]} EIA")
+        acc_shape = (py, px * e.shape[2])
+    sum_of = kernels.SUM_OUTPUT if view_sums_of == "output" else kernels.SUM_WHITE
+    dummy = np.zeros((1, 1, 1), np.float32)
 
-    def run(r0: int, r1: int) -> float | None:
-        o = out[r0:r1]
-        top = float(e[r0:r1].max()) if raw_max else None  # while the chunk is in the cache
-        if w is None:
-            if d is not None:
-                np.subtract(e[r0:r1], d[r0:r1], out=o)
-                o *= factor
-            else:
-                np.multiply(e[r0:r1], factor, out=o, casting="unsafe")
-        else:
-            if d is not None:
-                np.subtract(e[r0:r1], d[r0:r1], out=o)
-                den = np.subtract(w[r0:r1], d[r0:r1], dtype=np.float32)
-            else:
-                o[...] = e[r0:r1]
-                den = w[r0:r1].astype(np.float32)
-            np.maximum(den, min_white, out=den)
-            np.divide(o, den, out=o)
-            if gain != 1.0:
-                o *= g
-        if clip:
-            np.clip(o, 0.0, 1.0, out=o)
-        return top
+    def run(r0: int, r1: int):
+        acc = np.zeros(acc_shape, np.float64)
+        n = kernels.correct_rows(e, dummy if d is None else d, dummy if w is None else w, out, r0, r1, mode,
+                                 np.float32(factor), np.float32(min_white), np.float32(gain), bool(clip),
+                                 thr, block, acc, sum_of)
+        return n, acc
 
-    tops = for_row_chunks(e.shape[0], out[0].nbytes, run, workers=workers)
-    return (out, max(tops)) if raw_max else out
+    parts = for_row_chunks(e.shape[0], run, workers=workers)
+    if saturation_level is None and view_block is None:
+        return out
+    stats = {"n_saturated": int(sum(n for n, _ in parts)) if saturation_level is not None else None,
+             "view_sums": None}
+    if view_block is not None:
+        acc = np.sum([a for _, a in parts], axis=0)
+        stats["view_sums"] = acc.reshape(acc_shape[0], -1, e.shape[2]).sum(axis=2)
+    return out, stats
 
 
 def check_out(out, shape: tuple, inputs) -> None:
