@@ -15,7 +15,8 @@ machine's reference figures (`reference.py`), then:
    lenses of 53x53 px) with a known lattice, against the measured copy bandwidth: the issue asks for
    >= 50 % of it, i.e. decode time <= 2x the time to copy the float32 EIA once; also with white and dark
    frames (flat-field path) and with the lattice estimated from the white frame; peak RSS against the
-   input size (issue 4: <= 3x).
+   input size (issue 4: <= 3x). The process's first decode (numba import and the compiled kernel's
+   load) is timed separately, on a small capture.
 
 Without shipped weights the network commands run with a seeded random initialisation saved to a
 temporary weights file (speed does not depend on the values). ``--skip`` leaves sections out.
@@ -194,6 +195,19 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
     from iimdepth.iim.decode import decode
     from iimdepth.iim.grid import Lattice
 
+    # The first decode of a process imports numba and loads the compiled correction kernel (from numba's
+    # on-disk cache; a cold cache compiles it, about 1.5 s): measured once on a small capture, so that
+    # the memory figures below are those of the decode itself.
+    small = synthetic_eia(4 * pitch, pitch)
+    small_lattice = Lattice(pitch_x=float(pitch), pitch_y=float(pitch), offset=((pitch - 1) / 2, (pitch - 1) / 2),
+                            n_lenses=(4, 4), image_shape=(4 * pitch, 4 * pitch))
+    with PeakMemory(trace=False) as pm:
+        t0 = time.perf_counter()
+        decode(Capture(small[0], white=small[1], dark=small[2], meta={"white_level": 4095.0, "bits": 12}),
+               lattice=small_lattice)
+        t_load = time.perf_counter() - t0
+    kernel_load = {"s": t_load, "rss_delta_mib": pm.rss_delta_mib}
+    del small
     eia, white, dark = synthetic_eia(size, pitch)
     n = size // pitch
     lattice = Lattice(pitch_x=float(pitch), pitch_y=float(pitch), offset=((pitch - 1) / 2, (pitch - 1) / 2),
@@ -208,7 +222,8 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
     # function that returns a new array does.
     t_copy_alloc = best_time(lambda: eia.copy(), repeat=5)
     rows, out = [], {"eia": f"{size}x{size}x{eia.shape[2]} float32 ({eia.nbytes / 2**20:.0f} MiB), "
-                            f"{n}x{n} lenses of {pitch} px", "copy_s": t_copy, "copy_alloc_s": t_copy_alloc, "cases": []}
+                            f"{n}x{n} lenses of {pitch} px", "copy_s": t_copy, "copy_alloc_s": t_copy_alloc, "kernel_load": kernel_load,
+                            "cases": []}
     # a series of frames decoded into one kept buffer (decode(out=)) skips the fresh pages
     kept = np.empty_like(eia)
     # (label, call, full frames the pass reads + writes: the traffic it needs at the least; a copy
@@ -309,7 +324,9 @@ def main(argv: list[str] | None = None) -> int:
               f"{r['copy_alloc_s'] * 1e3:.1f} ms; issue 9 target: decode at >= 50 % of copy bandwidth "
               f"(copy time / decode time >= 0.5); issue 4: <= 1 s, peak <= 3x input. 'bandwidth %': the "
               f"frames the pass must read and write at the least (EIA + output = one copy; + white + dark "
-              f"with the flat field = two copies) per second, against the reference copy bandwidth\n")
+              f"with the flat field = two copies) per second, against the reference copy bandwidth. The "
+              f"process's first decode (numba import, compiled kernel loaded) took {r['kernel_load']['s']:.2f} s "
+              f"and +{r['kernel_load']['rss_delta_mib']:.0f} MiB RSS, before these rows\n")
         rows = [[c["case"], c["best_s"], 100 * c["copy_ratio"], 100 * c["copy_alloc_ratio"],
                  100 * c["bandwidth_ratio"], c["rss_delta_mib"], c["rss_x_input"], "x".join(map(str, c["views"])),
                  c["exact"]] for c in r["cases"]]
