@@ -198,6 +198,11 @@ def test_predict_command(tmp_path, scene):
     d = read_pfm(tmp_path / "out" / "disparity.pfm")
     assert d.shape == (64, 64) and (tmp_path / "out" / "disparity.png").exists()
     assert "mse_x100" in res.output
+    res = CliRunner().invoke(cli, ["predict", str(folder), "--out", str(tmp_path / "tta"), "--tta"])
+    assert res.exit_code == 0 and "8-fold TTA" in res.output, res.output
+    d_tta = read_pfm(tmp_path / "tta" / "disparity.pfm")
+    assert d_tta.shape == d.shape and not np.array_equal(d_tta, d)  # a different estimate of the same scene
+    assert np.abs(d_tta - d).mean() < 0.5
     res = CliRunner().invoke(cli, ["predict", str(folder), "--out", str(tmp_path / "o2"),
                                    "--weights", str(tmp_path / "nope.safetensors")])
     assert res.exit_code == 2 and "not found" in res.output

@@ -22,8 +22,11 @@ import click
 @click.option("--tile", type=int, default=512, show_default=True, help="Output tile side (bounds memory).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
 @click.option("--pattern", default=None, help="View file pattern for non-HCI folders, e.g. '*_{v}_{u}.png'.")
+@click.option("--tta", is_flag=True, default=False,
+              help="Average the 8 rotations/transposes of the light field (8x the time; on antinous MSE x100 "
+                   "15.98 -> 12.55, BadPix(0.07) 60.5 -> 47.8 %).")
 def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int | None, precision: str, tile: int,
-            device: str, pattern: str | None) -> None:
+            device: str, pattern: str | None, tta: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""
     from iimdepth.errors import InputError
     from iimdepth.io.disparity import write_disparity_outputs
@@ -33,12 +36,13 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
     lf = read_lightfield(input_path, pattern=pattern)
-    method = CNNMethod(weights=weights, precision=precision, tile=tile, device=device, progress=True)
+    method = CNNMethod(weights=weights, precision=precision, tile=tile, device=device, progress=True, tta=tta)
     t0 = time.perf_counter()
     d = method.estimate(lf, interval=interval)
     dt = time.perf_counter() - t0
     paths = write_disparity_outputs(d, out_dir)
-    click.echo(f"disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}); wrote "
+    click.echo(f"disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
+               f"{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
     if lf.disparity is not None:
         from iimdepth.metrics import error_metrics

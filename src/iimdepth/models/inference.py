@@ -307,7 +307,8 @@ class CNNMethod:
     progress : bool, default False
     tta : bool, default False
         Test-time augmentation: average the predictions of the 8 rotations/transposes of the whole light
-        field (each mapped back), 8x the work.
+        field (each mapped back), 8x the work. Shipped weights on antinous (no WMF): MSE x100 15.98 ->
+        12.55, BadPix(0.07) 60.5 -> 47.8 % (each single rotation scores 12.6-17.4 / 56.8-60.5 %).
     """
 
     name = "cnn3d2d"
@@ -341,10 +342,13 @@ class CNNMethod:
             t = star_tensor(_match_channels(star.views, self.model.channels))
             d = predict_star(self.model, t, tile=self.tile, precision=self.precision, progress=self.progress)
             return d / np.float32(star.interval)
+        from tqdm.auto import tqdm
+
         from iimdepth.train.augment import N_DIHEDRAL, dihedral, dihedral_inverse_map
 
         acc = np.zeros(lf.size, np.float64)
-        for g in range(N_DIHEDRAL):  # transform the whole light field, extract the star, map back
+        # transform the whole light field, extract the star, map back
+        for g in tqdm(range(N_DIHEDRAL), desc="tta", unit="pass", disable=not self.progress, leave=False):
             views, _, _ = dihedral(lf.views, None, g)
             s_g = LightField(np.ascontiguousarray(views)).star(n_views=n, interval=star.interval)
             t = star_tensor(_match_channels(s_g.views, self.model.channels))
