@@ -100,3 +100,42 @@ def test_nothing_written_on_error(tmp_path, monkeypatch):
         write_capture(cap, tmp_path / "second")
     assert not (tmp_path / "second").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]  # no partial temporary folder left
+
+
+def test_folder_frames_sorts_calibration_frames_by_name(tmp_path):
+    from iimdepth.io.capture import folder_frames
+
+    for name in ("light_field.png", "Radiometry_Frame.PNG", "dark_frame.tif", "flatworm.png", "black_ant.png",
+                 "notes.txt", ".hidden_dark.png"):
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "white_sub").mkdir()  # folders are not frames
+    f = folder_frames(tmp_path)
+    assert f.white.name == "Radiometry_Frame.PNG" and f.dark.name == "dark_frame.tif"
+    assert [x.name for x in f.images] == ["black_ant.png", "flatworm.png", "light_field.png"]
+    (tmp_path / "flat-field.tif").write_bytes(b"")
+    with pytest.raises(InputError, match="several white frames.*--white"):
+        folder_frames(tmp_path)
+    (tmp_path / "flat-field.tif").unlink()
+    (tmp_path / "white_dark.png").write_bytes(b"")
+    with pytest.raises(InputError, match="both a white and a dark frame"):
+        folder_frames(tmp_path)
+
+
+def test_read_capture_of_a_raw_folder_equals_the_explicit_frames(tmp_path):
+    from iimdepth.io.images import write_image
+
+    rng = np.random.default_rng(0)
+    eia = rng.integers(0, 4000, (20, 30), dtype=np.uint16)
+    white = rng.integers(2000, 4000, (20, 30), dtype=np.uint16)
+    dark = rng.integers(90, 110, (20, 30), dtype=np.uint16)
+    write_image(tmp_path / "specimen.png", eia)
+    write_image(tmp_path / "white.png", white)
+    write_image(tmp_path / "bias.tif", dark)
+    cap = read_capture(tmp_path)
+    ref = read_capture(tmp_path / "specimen.png", white=tmp_path / "white.png", dark=tmp_path / "bias.tif")
+    for a, b in ((cap.eia, ref.eia), (cap.white, ref.white), (cap.dark, ref.dark)):
+        np.testing.assert_array_equal(a, b)
+    assert cap.meta["source"]["white"].endswith("white.png")
+    write_image(tmp_path / "specimen2.png", eia)  # two candidate EIAs: not one capture
+    with pytest.raises(InputError, match="found 2 other image"):
+        read_capture(tmp_path)

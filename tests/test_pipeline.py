@@ -448,6 +448,39 @@ def test_batch_of_image_files_sharing_one_calibration(tmp_path):
     assert m["input"]["flat_field"] is True and m["settings"]["white"].endswith("white.png")
 
 
+def test_batch_folder_uses_its_own_named_calibration_frames(tmp_path):
+    """Without --white/--dark, the folder's 'radiometry_frame' and 'dark_frame' calibrate every EIA in it
+    and are not inputs themselves; one EIA with them is a single capture."""
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+
+    root = tmp_path / "series"
+    root.mkdir()
+    for seed in (9, 10):
+        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
+        write_image(root / f"t{seed:03d}.png", np.rint(cap.eia).astype(np.uint16))
+    write_image(root / "radiometry_frame.png", np.rint(cap.white).astype(np.uint16))
+    write_image(root / "dark_frame.tif", np.rint(cap.dark).astype(np.uint16))
+    assert detect_input(root) == "batch"
+    settings = RunSettings(method="cost-volume", method_options={"n_labels": 21}, progress=False)
+    summary = run_batch(root, tmp_path / "out", settings, workers=1)
+    assert [Path(r["input"]).name for r in summary["complete"]] == ["t009.png", "t010.png"]
+    assert not summary["failed"]
+    m = json.loads((tmp_path / "out" / "t009" / "metrics.json").read_text())
+    assert m["input"]["flat_field"] is True
+    assert m["input"]["frames"]["white"].endswith("radiometry_frame.png")
+    assert m["input"]["frames"]["dark"].endswith("dark_frame.tif")
+
+    (root / "t010.png").unlink()  # one EIA beside its frames: one capture, decoded with them
+    assert detect_input(root) == "capture"
+    res = run(root, tmp_path / "single", settings)
+    assert res.metrics["input"]["frames"]["white"].endswith("radiometry_frame.png")
+    assert res.metrics["input"]["flat_field"] is True
+    (root / "t009.png").unlink()
+    with pytest.raises(InputError, match="calibration frames only"):
+        detect_input(root)
+
+
 def test_generic_view_folder_without_optics_gives_depth_in_pixels(tmp_path):
     from iimdepth.io.images import write_image
     from iimdepth.synth import generate

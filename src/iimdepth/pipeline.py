@@ -223,10 +223,18 @@ def detect_input(path: str | os.PathLike) -> str:
         return "hci"
     if _is_capture_folder(p):
         return "capture"
+    from iimdepth.io.capture import folder_frames
     from iimdepth.io.views import DEFAULT_PATTERNS, _match
 
     if any(_match(p, pat) for pat in DEFAULT_PATTERNS):
         return "views"
+    frames = folder_frames(p)
+    if frames.has_calibration:  # a raw capture with its white/dark frames, or a series sharing them
+        if len(frames.images) == 1:
+            return "capture"
+        if not frames.images and not any(e.is_dir() for e in p.iterdir() if not e.name.startswith(".")):
+            raise InputError(f"{p}: holds calibration frames only "
+                             f"({', '.join(f.name for f in (frames.white, frames.dark) if f)}), no capture")
     entries = [e for e in p.iterdir() if not e.name.startswith(".")]
     if not entries:
         raise InputError(f"{p}: empty folder")
@@ -311,6 +319,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         "roi_views": int(meta.get("roi_views", min(lf.grid))),
         "lattice": {k: lattice.get(k) for k in ("pitch_x", "pitch_y", "rotation_deg", "offset", "n_lenses",
                                                  "residual_px") if k in lattice},
+        "frames": {k: capture.meta["source"].get(k) for k in ("eia", "white", "dark")},
         "exact_reshape": bool(meta.get("exact", False)), "flat_field": bool(meta.get("flat_field", False)),
         "balanced": bool(balanced),
         "saturation": meta.get("saturation"),
@@ -679,7 +688,9 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
 
     ``settings.white`` / ``settings.dark`` apply to every capture (one calibration for many captures; a
-    capture folder's own frames are then overridden); those files are not inputs themselves.
+    capture folder's own frames are then overridden); those files are not inputs themselves. Without
+    them, a white and/or dark frame of `folder` itself, known by its name (`iimdepth.io.capture.
+    folder_frames`), is the calibration of every image file in it (a series shot with one white frame).
 
     Finished outputs (`is_finished`) are skipped unless `force`; a failing input is reported and the
     others go on. Runs in a process pool of `workers` (1 = in this process). Writes
@@ -698,7 +709,10 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         raise InputError(f"{folder}: not a folder")
     if not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers must be a positive integer, got {workers!r}")
-    items = _batch_items(folder, exclude=(settings.white, settings.dark))
+    from iimdepth.io.capture import folder_frames
+
+    own = folder_frames(folder)
+    items = _batch_items(folder, exclude=(settings.white, settings.dark, own.white, own.dark))
     if not items:
         raise InputError(f"{folder}: no inputs (image files or folders) to process")
     names = [i.stem if i.is_file() else i.name for i in items]
@@ -712,7 +726,11 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         if not force and is_finished(out):
             summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
         else:
-            todo.append((str(item), str(out), {**settings.to_dict(), "progress": False}))
+            item_settings = {**settings.to_dict(), "progress": False}
+            if item.is_file():  # the folder's own calibration frames, where none are given
+                item_settings["white"] = settings.white or (str(own.white) if own.white else None)
+                item_settings["dark"] = settings.dark or (str(own.dark) if own.dark else None)
+            todo.append((str(item), str(out), item_settings))
     bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
     if workers == 1 or len(todo) <= 1:
         for job in todo:

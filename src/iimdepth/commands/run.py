@@ -82,6 +82,10 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     result = run(input_path, out_dir, settings)
     m = result.metrics
     click.echo(f"{m['input']['path']} -> {result.out_dir}")
+    frames = m["input"].get("frames")
+    if frames:
+        click.echo(f"  capture {frames['eia']}; white frame {frames['white'] or 'none'}; dark frame "
+                   f"{frames['dark'] or 'none'}")
     click.echo(f"  method {m['method']['name']} ({m['method']['choice']}), star interval {m['method']['interval']}")
     d = m["depth"]
     click.echo(f"  depth {d.get('min', float('nan')):.4g} .. {d.get('max', float('nan')):.4g} {d['unit']}; "

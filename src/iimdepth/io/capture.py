@@ -26,6 +26,54 @@ from iimdepth.io.atomic import atomic_dir, to_jsonable, write_json_atomic
 
 CAPTURE_JSON = "capture.json"
 
+#: Words of a file name (its stem split at anything but letters and digits, case-insensitive) that mark a
+#: folder's white (radiometry / flat-field) and dark (bias) frames, as microscope software saves them
+#: ("radiometry_frame.png", "dark_frame.tif", "flat-field.tif", "White.png").
+WHITE_FRAME_WORDS = frozenset({"white", "whiteframe", "radiometry", "flat", "flatfield"})
+DARK_FRAME_WORDS = frozenset({"dark", "darkframe", "bias"})
+
+
+@dataclass(frozen=True)
+class FolderFrames:
+    """The image files of a folder, sorted into calibration frames (by name) and the rest."""
+
+    images: list[Path]
+    white: Path | None = None
+    dark: Path | None = None
+
+    @property
+    def has_calibration(self) -> bool:
+        return self.white is not None or self.dark is not None
+
+
+def folder_frames(folder: str | os.PathLike) -> FolderFrames:
+    """Sort the (non-hidden) image files of `folder` into its white frame, its dark frame and the others,
+    by the words of their names (`WHITE_FRAME_WORDS`, `DARK_FRAME_WORDS`).
+
+    Raises `InputError` when the names are ambiguous: two white (or two dark) frames, or one name with
+    both kinds of word.
+    """
+    import re
+
+    from iimdepth.io.images import IMAGE_SUFFIXES
+
+    folder = Path(folder)
+    images, whites, darks = [], [], []
+    for f in sorted(folder.iterdir()):
+        if f.name.startswith(".") or not f.is_file() or f.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        words = set(re.split(r"[^a-z0-9]+", f.stem.lower()))
+        is_white, is_dark = bool(words & WHITE_FRAME_WORDS), bool(words & DARK_FRAME_WORDS)
+        if is_white and is_dark:
+            raise InputError(f"{f}: the name marks it as both a white and a dark frame; rename it or pass "
+                             f"--white/--dark")
+        (whites if is_white else darks if is_dark else images).append(f)
+    for kind, found in (("white", whites), ("dark", darks)):
+        if len(found) > 1:
+            raise InputError(f"{folder}: several {kind} frames by their names ({', '.join(x.name for x in found)}); "
+                             f"pass the one to use with --{kind}")
+    return FolderFrames(images=images, white=whites[0] if whites else None, dark=darks[0] if darks else None)
+
 
 def _as_frame(a, name: str) -> np.ndarray:
     if not isinstance(a, np.ndarray):
@@ -128,7 +176,9 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     Parameters
     ----------
     path : path
-        The EIA image file (PNG/TIFF, 8/16-bit or float), or a capture folder.
+        The EIA image file (PNG/TIFF, 8/16-bit or float), or a capture folder: one written by
+        `write_capture` (with its ``capture.json``), or a folder of one EIA image and its white and/or
+        dark frame named as such (`folder_frames`: "radiometry_frame.png", "dark_frame.tif", ...).
     white, dark : path or ndarray, optional
         White and dark frames; they override those of a capture folder.
     white_level : float, optional
@@ -147,7 +197,15 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     if p.is_dir():
         j = p / CAPTURE_JSON
         if not j.is_file():
-            raise InputError(f"{p}: a capture folder needs {CAPTURE_JSON} (written by write_capture)")
+            frames = folder_frames(p)
+            if not (frames.has_calibration and len(frames.images) == 1):
+                raise InputError(f"{p}: a capture folder needs {CAPTURE_JSON} (written by write_capture), or one "
+                                 f"EIA image beside its white and/or dark frame named as such (e.g. "
+                                 f"'radiometry_frame.png', 'dark_frame.tif'); found {len(frames.images)} other "
+                                 f"image(s), white {frames.white.name if frames.white else 'none'}, dark "
+                                 f"{frames.dark.name if frames.dark else 'none'}")
+            return read_capture(frames.images[0], white=frames.white if white is None else white,
+                                dark=frames.dark if dark is None else dark, white_level=white_level)
         try:
             desc = json.loads(j.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
