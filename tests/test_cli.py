@@ -79,6 +79,18 @@ def test_hci_folder_errors_reach_the_user_as_one_line(tmp_path):
     assert r.returncode == 2 and "input_Cam007.png" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_info_on_a_raw_capture_folder_names_its_frames(tmp_path):
+    from iimdepth.io.images import write_image
+
+    rng = np.random.default_rng(1)
+    write_image(tmp_path / "light_field.png", rng.integers(0, 60000, (20, 30), dtype=np.uint16))
+    write_image(tmp_path / "radiometry_frame.png", rng.integers(30000, 60000, (20, 30), dtype=np.uint16))
+    r = run_cli("info", tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "raw capture (EIA), 30 x 20 px, 1 channel(s), full scale 65535" in r.stdout
+    assert "white frame: " in r.stdout and "radiometry_frame.png" in r.stdout and "dark frame: none" in r.stdout
+
+
 def test_info_on_weights_prints_the_parameter_count(tmp_path):
     """Every shipped network's weights name their model, parameter count and training record."""
     weights = SRC / "iimdepth" / "models" / "weights"

@@ -25,6 +25,15 @@ def describe(path: Path) -> list[str]:
     lines: list[str] = [f"path: {path}"]
     if path.is_dir():
         from iimdepth.io.views import read_lightfield
+        from iimdepth.pipeline import detect_input
+
+        kind = detect_input(path)
+        if kind == "capture":
+            return lines + _describe_capture(path)
+        if kind == "batch":
+            from iimdepth.pipeline import _batch_items
+
+            return lines + [f"kind: a folder of {len(_batch_items(path))} inputs (`iimdepth run` runs it as a batch)"]
 
         lf = read_lightfield(path)
         (n_v, n_u), (h, w) = lf.grid, lf.size
@@ -54,6 +63,19 @@ def describe(path: Path) -> list[str]:
     h, w = a.shape[:2]
     c = 1 if a.ndim == 2 else a.shape[2]
     return lines + [f"kind: image, {w} x {h} px, {c} channel(s), dtype {a.dtype}", f"values: {_range(a.astype('float64'))}"]
+
+
+def _describe_capture(path: Path) -> list[str]:
+    """A raw capture folder: the frames it is made of, their size and the sensor's full scale."""
+    from iimdepth.io.capture import read_capture
+
+    cap = read_capture(path)
+    h, w = cap.shape
+    src = cap.meta.get("source", {})
+    c = 1 if cap.eia.ndim == 2 else cap.eia.shape[2]
+    return [f"kind: raw capture (EIA), {w} x {h} px, {c} channel(s), full scale {cap.white_level:g}",
+            f"EIA: {src.get('eia')}", f"white frame: {src.get('white') or 'none'}",
+            f"dark frame: {src.get('dark') or 'none'}", f"EIA values: {_range(cap.eia)}"]
 
 
 def _describe_weights(path: Path) -> list[str]:
