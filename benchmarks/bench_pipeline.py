@@ -213,6 +213,10 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
     lattice = Lattice(pitch_x=float(pitch), pitch_y=float(pitch), offset=((pitch - 1) / 2, (pitch - 1) / 2),
                       n_lenses=(n, n), image_shape=(size, size))
     meta = {"white_level": 4095.0, "bits": 12}
+    fp = pitch - 0.3
+    nf = int(size // fp) - 1
+    fractional = Lattice(pitch_x=fp, pitch_y=fp, offset=(fp / 2 + 3, fp / 2 + 3), n_lenses=(nf, nf),
+                         image_shape=(size, size))
     cap_plain = Capture(eia, meta=meta)
     cap_ff = Capture(eia, white=white, dark=dark, meta=meta)
     copy_dst = np.empty_like(eia)
@@ -233,7 +237,11 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
               lambda: decode(cap_plain, lattice=lattice, normalize=None, out=kept), 2),
              ("known lattice, white + dark (flat field)", lambda: decode(cap_ff, lattice=lattice), 4),
              ("same, into a kept buffer (out=)", lambda: decode(cap_ff, lattice=lattice, out=kept), 4),
-             ("lattice estimated from the white frame", lambda: decode(cap_ff, pitch=float(pitch)), 4)]
+             ("lattice estimated from the white frame", lambda: decode(cap_ff, pitch=float(pitch)), 4),
+             # a real lens array's pitch is no whole number of pixels: views resampled per lens (the
+             # frames' content does not change the work)
+             (f"non-integer pitch {pitch - 0.3:g} px (resampled), known lattice, white + dark",
+              lambda: decode(cap_ff, lattice=fractional), 4)]
     for label, fn, frames in cases:
         with PeakMemory(trace=False) as pm:
             lf = fn()

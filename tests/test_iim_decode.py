@@ -342,3 +342,61 @@ def test_decode_out_is_checked():
     # a grey capture's (H, W) buffer is accepted
     grey_buf = np.empty(cap.shape, np.float32)
     assert np.array_equal(decode(cap, out=grey_buf).views, decode(cap).views)
+
+
+@pytest.mark.parametrize("lens_step, channels", [(1, 3), (3, 1)])
+def test_compiled_remap_equals_the_numpy_reference(lens_step, channels):
+    """The kernel resampling of the non-integer-pitch path equals the numpy implementation it replaced, on a
+    rotated, non-integer lattice (some samples fall outside their lens and are renormalised)."""
+    from iimdepth.iim.decode import _remap, lens_labels
+    from iimdepth.iim.grid import lattice_from_basis
+
+    def _numpy_remap(img: np.ndarray, lattice, n_v: int, n_u: int, labels: np.ndarray, progress: bool = False,
+               lens_step: int = 1) -> np.ndarray:
+        """The numpy implementation the compiled `_remap` replaced (2.33 s per call at 4028x4028x3 against
+        0.29 s), kept as the reference it must equal."""
+
+        h, w, ch = img.shape
+        rows, cols = lattice.n_lenses
+        cen = lattice.centres()[::lens_step, ::lens_step]
+        basis = lattice.basis
+        target = (np.arange(rows)[:, None] * cols + np.arange(cols)[None, :]).astype(np.int32)[::lens_step, ::lens_step]
+        rows, cols = target.shape
+        du = (np.arange(n_u) - (n_u - 1) / 2) / n_u
+        out = np.empty((n_v, n_u, rows, cols, ch), np.float32)
+        for a in range(n_v):
+            dv = (a - (n_v - 1) / 2) / n_v
+            X = cen[None, :, :, 0] + basis[0, 0] * du[:, None, None] + basis[0, 1] * dv
+            Y = cen[None, :, :, 1] + basis[1, 0] * du[:, None, None] + basis[1, 1] * dv
+            x0 = np.floor(X).astype(np.int64)
+            y0 = np.floor(Y).astype(np.int64)
+            fx = (X - x0).astype(np.float32)
+            fy = (Y - y0).astype(np.float32)
+            acc = np.zeros((n_u, rows, cols, ch), np.float32)
+            wsum = np.zeros((n_u, rows, cols), np.float32)
+            for oy, ox, wgt in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+                yi = np.clip(y0 + oy, 0, h - 1)
+                xi = np.clip(x0 + ox, 0, w - 1)
+                wv = wgt * (labels[yi, xi] == target[None])
+                acc += wv[..., None] * img[yi, xi]
+                wsum += wv
+            bad = wsum < 1e-6
+            if bad.any():  # no neighbour inside the lens (cannot happen for n <= pitch): nearest pixel
+                yi = np.clip(np.rint(Y), 0, h - 1).astype(np.int64)
+                xi = np.clip(np.rint(X), 0, w - 1).astype(np.int64)
+                acc[bad] = img[yi[bad], xi[bad]]
+                wsum[bad] = 1.0
+            out[a] = acc / wsum[..., None]
+        return out
+
+    rng = np.random.default_rng(4)
+    a = np.deg2rad(1.5)
+    basis = 9.3 * np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    lat = lattice_from_basis(basis, (10.0, 11.0), (100, 110))
+    img = rng.random((100, 110, channels), dtype=np.float32)
+    labels = lens_labels(lat, (100, 110))
+    n = 8
+    got = _remap(img, lat, n, n, labels, lens_step=lens_step)
+    want = _numpy_remap(img, lat, n, n, labels, lens_step=lens_step)
+    assert got.shape == want.shape == (n, n, *lat.centres()[::lens_step, ::lens_step].shape[:2], channels)
+    np.testing.assert_allclose(got, want, atol=2e-6)

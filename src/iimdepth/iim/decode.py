@@ -100,40 +100,33 @@ def _fast_block(img: np.ndarray, block) -> np.ndarray:
 def _remap(img: np.ndarray, lattice, n_v: int, n_u: int, labels: np.ndarray, progress: bool = False,
            lens_step: int = 1) -> np.ndarray:
     """Lens-aware bilinear sampling of `img` (H, W, C) -> ``(n_v, n_u, rows, cols, C)`` float32
-    (every `lens_step`-th lens along each axis)."""
+    (every `lens_step`-th lens along each axis): `iimdepth.iim.kernels.remap_rows`, a few lens rows per
+    thread at a time. 4028x4028x3, 52x52 views of 75x75 lenses (pitch 52.7 px), 2 threads: 2.33 s in
+    numpy (four fancy-indexed gathers and their temporaries per view row), 0.29 s compiled."""
     from tqdm.auto import tqdm
 
-    h, w, ch = img.shape
+    from iimdepth.iim import kernels
+    from iimdepth.iim.flatfield import for_row_chunks, thread_budget
+
+    img = np.ascontiguousarray(img, np.float32)
     rows, cols = lattice.n_lenses
-    cen = lattice.centres()[::lens_step, ::lens_step]
-    basis = lattice.basis
-    target = (np.arange(rows)[:, None] * cols + np.arange(cols)[None, :]).astype(np.int32)[::lens_step, ::lens_step]
-    rows, cols = target.shape
+    centres = np.ascontiguousarray(lattice.centres()[::lens_step, ::lens_step], np.float64)
+    target = np.ascontiguousarray((np.arange(rows)[:, None] * cols + np.arange(cols)[None, :])
+                                  .astype(np.int32)[::lens_step, ::lens_step])
     du = (np.arange(n_u) - (n_u - 1) / 2) / n_u
-    out = np.empty((n_v, n_u, rows, cols, ch), np.float32)
-    for a in tqdm(range(n_v), desc="decode", unit="view row", disable=not progress, leave=False):
-        dv = (a - (n_v - 1) / 2) / n_v
-        X = cen[None, :, :, 0] + basis[0, 0] * du[:, None, None] + basis[0, 1] * dv
-        Y = cen[None, :, :, 1] + basis[1, 0] * du[:, None, None] + basis[1, 1] * dv
-        x0 = np.floor(X).astype(np.int64)
-        y0 = np.floor(Y).astype(np.int64)
-        fx = (X - x0).astype(np.float32)
-        fy = (Y - y0).astype(np.float32)
-        acc = np.zeros((n_u, rows, cols, ch), np.float32)
-        wsum = np.zeros((n_u, rows, cols), np.float32)
-        for oy, ox, wgt in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
-            yi = np.clip(y0 + oy, 0, h - 1)
-            xi = np.clip(x0 + ox, 0, w - 1)
-            wv = wgt * (labels[yi, xi] == target[None])
-            acc += wv[..., None] * img[yi, xi]
-            wsum += wv
-        bad = wsum < 1e-6
-        if bad.any():  # no neighbour inside the lens (cannot happen for n <= pitch): nearest pixel
-            yi = np.clip(np.rint(Y), 0, h - 1).astype(np.int64)
-            xi = np.clip(np.rint(X), 0, w - 1).astype(np.int64)
-            acc[bad] = img[yi[bad], xi[bad]]
-            wsum[bad] = 1.0
-        out[a] = acc / wsum[..., None]
+    dv = (np.arange(n_v) - (n_v - 1) / 2) / n_v
+    basis = np.ascontiguousarray(lattice.basis, np.float64)
+    labels = np.ascontiguousarray(labels, np.int32)
+    out = np.empty((n_v, n_u, *target.shape, img.shape[2]), np.float32)
+    workers = thread_budget()
+    n_rows = target.shape[0]
+    step = max(workers, -(-n_rows // 16))  # lens rows per round: a progress bar that moves, threads kept busy
+    with tqdm(total=n_rows, desc="decode", unit="lens row", disable=not progress, leave=False) as bar:
+        for r in range(0, n_rows, step):
+            e = min(n_rows, r + step)
+            for_row_chunks(e - r, lambda r0, r1: kernels.remap_rows(img, labels, centres, basis, du, dv, target, out,
+                                                                     r + r0, r + r1), workers=workers)
+            bar.update(e - r)
     return out
 
 
@@ -306,15 +299,19 @@ def decode(
     if fuse_levels:
         levels = levels_from_sums(stats["view_sums"])
     elif capture.white is not None:
-        wv = capture.white if capture.white.ndim == 3 else capture.white[..., None]
-        if capture.dark is not None:
-            dk = capture.dark if capture.dark.ndim == 3 else capture.dark[..., None]
-            wv = np.subtract(wv, dk, dtype=np.float32)
-        # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty
+        # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty. Resampling
+        # is linear, so the dark frame's views are subtracted from the white frame's (a full-size
+        # white - dark was +1x the input at the peak).
         step = 3 if min(lattice.n_lenses) >= 30 else 1
-        wviews, _ = _views(wv, lattice, n_v, n_u, labels, False, step)
+
+        def frame_views(frame):
+            return _views(frame if frame.ndim == 3 else frame[..., None], lattice, n_v, n_u, labels, False, step)[0]
+
+        wviews = frame_views(capture.white)
+        if capture.dark is not None:
+            wviews = wviews - frame_views(capture.dark)
         levels = relative_view_levels(wviews)
-        del wviews, wv
+        del wviews
     else:
         levels = relative_view_levels(views)
     roi = usable_views(levels, threshold=roi_threshold)

@@ -120,3 +120,51 @@ def correct_rows(e, d, w, o, r0, r1, mode, factor, min_white, gain, clip, thr, b
             for k in range(m):
                 a[k] += cell[k]
     return count
+
+
+@njit(nogil=True, fastmath=True, cache=True)
+def remap_rows(img, labels, centres, basis, du, dv, target, out, r0, r1):
+    """Lens-aware bilinear sampling of the lens rows ``r0:r1`` into `out` ``(n_v, n_u, rows, cols, C)``.
+
+    View (a, b) of lens (r, c) samples `img` (H, W, C) at ``centres[r, c] + basis @ (du[b], dv[a])``
+    from the four neighbouring pixels that belong to that lens (``labels == target[r, c]``), their
+    bilinear weights renormalised; where none does (impossible for n <= pitch), the nearest pixel.
+    Lens row by lens row, so that the image rows read (one lens row's band) stay in the cache while
+    every view's output row ``out[a, b, r]`` is written in order.
+    """
+    h, w, ch = img.shape
+    n_v, n_u = dv.shape[0], du.shape[0]
+    cols = target.shape[1]
+    acc = np.zeros(ch, np.float32)
+    for r in range(r0, r1):
+        for a in range(n_v):
+            for b in range(n_u):
+                ox = basis[0, 0] * du[b] + basis[0, 1] * dv[a]
+                oy = basis[1, 0] * du[b] + basis[1, 1] * dv[a]
+                for c in range(cols):
+                    x = centres[r, c, 0] + ox
+                    y = centres[r, c, 1] + oy
+                    x0 = int(np.floor(x))
+                    y0 = int(np.floor(y))
+                    fx = np.float32(x - x0)
+                    fy = np.float32(y - y0)
+                    lens = target[r, c]
+                    acc[:] = 0.0
+                    wsum = np.float32(0.0)
+                    for k in range(4):
+                        dy, dx = k // 2, k % 2
+                        wgt = (fy if dy else np.float32(1.0) - fy) * (fx if dx else np.float32(1.0) - fx)
+                        yi = min(max(y0 + dy, 0), h - 1)
+                        xi = min(max(x0 + dx, 0), w - 1)
+                        if labels[yi, xi] == lens:
+                            for q in range(ch):
+                                acc[q] += wgt * img[yi, xi, q]
+                            wsum += wgt
+                    if wsum < 1e-6:
+                        yi = min(max(int(np.rint(y)), 0), h - 1)
+                        xi = min(max(int(np.rint(x)), 0), w - 1)
+                        for q in range(ch):
+                            out[a, b, r, c, q] = img[yi, xi, q]
+                    else:
+                        for q in range(ch):
+                            out[a, b, r, c, q] = acc[q] / wsum
