@@ -514,3 +514,34 @@ def test_batch_workers_share_the_cores(monkeypatch):
         assert os.environ["OMP_NUM_THREADS"] == "1" and cv2.getNumThreads() == 1
     finally:
         cv2.setNumThreads(before)
+
+
+def test_captures_sharing_a_white_frame_fit_its_lattice_once(tmp_path, monkeypatch):
+    """A series with one white frame: the lattice is fitted on the first capture and reused (same views),
+    and fitted again when the white frame file changes."""
+    from iimdepth import pipeline
+    from iimdepth.iim import grid
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+
+    monkeypatch.setattr(pipeline, "_LATTICES", {})
+    fits = []
+    real = grid.estimate_lattice
+    monkeypatch.setattr(grid, "estimate_lattice", lambda *a, **k: fits.append(1) or real(*a, **k))
+    paths = []
+    for seed in (3, 4):
+        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
+        paths.append(tmp_path / f"eia{seed}.png")
+        write_image(paths[-1], np.rint(cap.eia).astype(np.uint16))
+    white = tmp_path / "white.png"
+    write_image(white, np.rint(cap.white).astype(np.uint16))
+    settings = RunSettings(white=str(white), progress=False)
+    first = pipeline.load_input(paths[0], settings)
+    again = pipeline.load_input(paths[0], settings)
+    pipeline.load_input(paths[1], settings)
+    assert len(fits) == 1
+    np.testing.assert_array_equal(first.lightfield.views, again.lightfield.views)
+    assert first.info["lattice"] == again.info["lattice"]
+    os.utime(white, ns=(1, 1))  # the white frame changed on disk: fitted again
+    pipeline.load_input(paths[0], settings)
+    assert len(fits) == 2

@@ -289,6 +289,37 @@ def _capture_optics(spec: Any, base: Path):
     raise InputError(f"{base}: meta.optics must be a preset name, a TOML path or a table, got {spec!r}")
 
 
+#: Lens lattices fitted in this process, by white frame file (resolved path, mtime, size) and pitch
+#: hint: the captures of a series share one white frame, and the fit (1.1-1.5 s on the 2592x2160 antleg
+#: frame, 1.9 s at 4028x4028) is then done once per worker instead of once per capture.
+_LATTICES: dict[tuple, Any] = {}
+
+
+def _white_frame_lattice(capture, pitch: float | None):
+    """The lattice of `capture`'s white frame, from `_LATTICES` when the same file was fitted before;
+    None where the white frame is no file (decode then fits it itself)."""
+    import warnings
+
+    src = (capture.meta.get("source") or {}).get("white")
+    if capture.white is None or not src or not os.path.isfile(src):
+        return None
+    st = os.stat(src)
+    key = (str(Path(src).resolve()), st.st_mtime_ns, st.st_size, capture.white.shape, pitch)
+    if key not in _LATTICES:
+        from iimdepth.iim.grid import estimate_lattice
+
+        if len(_LATTICES) >= 8:
+            _LATTICES.clear()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name="white frame")
+        _LATTICES[key] = (lattice, [(w.message, w.category) for w in caught])
+    lattice, fit_warnings = _LATTICES[key]
+    for message, category in fit_warnings:  # every capture reports what its fit said
+        warnings.warn(message, category, stacklevel=2)
+    return lattice
+
+
 def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     """Decode a raw capture with the front end: `iimdepth.io.capture.read_capture`, then
     `iimdepth.iim.decode.decode` (lattice, flat field, pixel mapping), its ROI of usable views and the
@@ -302,8 +333,8 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     capture = read_capture(path, white=settings.white, dark=settings.dark)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        full = decode(capture, pitch=settings.pitch, n_star=settings.n_views,
-                      progress=settings.progress and sys.stderr.isatty())
+        full = decode(capture, lattice=_white_frame_lattice(capture, settings.pitch), pitch=settings.pitch,
+                      n_star=settings.n_views, progress=settings.progress and sys.stderr.isatty())
     lf = roi(full)
     balanced = settings.balance == "on" or (settings.balance == "auto" and not full.meta.get("flat_field"))
     if balanced:
