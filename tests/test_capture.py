@@ -110,11 +110,13 @@ def test_folder_frames_sorts_calibration_frames_by_name(tmp_path):
         (tmp_path / name).write_bytes(b"")
     (tmp_path / "white_sub").mkdir()  # folders are not frames
     f = folder_frames(tmp_path)
-    assert f.white.name == "Radiometry_Frame.PNG" and f.dark.name == "dark_frame.tif"
+    assert f.frame("white").name == "Radiometry_Frame.PNG" and f.frame("dark").name == "dark_frame.tif"
     assert [x.name for x in f.images] == ["black_ant.png", "flatworm.png", "light_field.png"]
     (tmp_path / "flat-field.tif").write_bytes(b"")
+    f = folder_frames(tmp_path)  # two white frames: only asking for the one is an error
+    assert len(f.whites) == 2 and f.frame("dark").name == "dark_frame.tif"
     with pytest.raises(InputError, match="several white frames.*--white"):
-        folder_frames(tmp_path)
+        f.frame("white")
     (tmp_path / "flat-field.tif").unlink()
     (tmp_path / "white_dark.png").write_bytes(b"")
     with pytest.raises(InputError, match="both a white and a dark frame"):

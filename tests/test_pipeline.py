@@ -471,6 +471,15 @@ def test_batch_folder_uses_its_own_named_calibration_frames(tmp_path):
     assert m["input"]["frames"]["white"].endswith("radiometry_frame.png")
     assert m["input"]["frames"]["dark"].endswith("dark_frame.tif")
 
+    (root / "flat_field.png").write_bytes((root / "radiometry_frame.png").read_bytes())
+    with pytest.raises(InputError, match="several white frames"):  # which one? only --white can say
+        run_batch(root, tmp_path / "out2", settings, workers=1)
+    chosen = RunSettings(method="cost-volume", method_options={"n_labels": 21}, progress=False,
+                         white=str(root / "flat_field.png"))
+    summary = run_batch(root, tmp_path / "out3", chosen, workers=1)
+    assert len(summary["complete"]) == 2  # neither white frame became an input
+    (root / "flat_field.png").unlink()
+
     (root / "t010.png").unlink()  # one EIA beside its frames: one capture, decoded with them
     assert detect_input(root) == "capture"
     res = run(root, tmp_path / "single", settings)

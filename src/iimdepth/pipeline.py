@@ -233,8 +233,8 @@ def detect_input(path: str | os.PathLike) -> str:
         if len(frames.images) == 1:
             return "capture"
         if not frames.images and not any(e.is_dir() for e in p.iterdir() if not e.name.startswith(".")):
-            raise InputError(f"{p}: holds calibration frames only "
-                             f"({', '.join(f.name for f in (frames.white, frames.dark) if f)}), no capture")
+            raise InputError(f"{p}: holds calibration frames only ({', '.join(f.name for f in frames.calibration)}), "
+                             f"no capture")
     entries = [e for e in p.iterdir() if not e.name.startswith(".")]
     if not entries:
         raise InputError(f"{p}: empty folder")
@@ -673,7 +673,7 @@ def _write_outputs(out: Path, *, centre, raw, disp, depth, optics, cloud, dense,
 
 # -- batch ---------------------------------------------------------------------------------------------------
 
-def _batch_items(folder: Path, exclude: tuple[str | None, ...] = ()) -> list[Path]:
+def batch_items(folder: Path, exclude: tuple[str | None, ...] = ()) -> list[Path]:
     """Image files and folders of `folder` (hidden ones and the `exclude` paths, e.g. the shared white and
     dark frames, left out)."""
     from iimdepth.io.images import IMAGE_SUFFIXES
@@ -742,8 +742,10 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         raise InputError(f"workers must be a positive integer, got {workers!r}")
     from iimdepth.io.capture import folder_frames
 
-    own = folder_frames(folder)
-    items = _batch_items(folder, exclude=(settings.white, settings.dark, own.white, own.dark))
+    own = folder_frames(folder)  # frames known by name are never inputs; used where none are given
+    own_white = None if settings.white else own.frame("white")
+    own_dark = None if settings.dark else own.frame("dark")
+    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration))
     if not items:
         raise InputError(f"{folder}: no inputs (image files or folders) to process")
     names = [i.stem if i.is_file() else i.name for i in items]
@@ -759,8 +761,8 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         else:
             item_settings = {**settings.to_dict(), "progress": False}
             if item.is_file():  # the folder's own calibration frames, where none are given
-                item_settings["white"] = settings.white or (str(own.white) if own.white else None)
-                item_settings["dark"] = settings.dark or (str(own.dark) if own.dark else None)
+                item_settings["white"] = settings.white or (str(own_white) if own_white else None)
+                item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
             todo.append((str(item), str(out), item_settings))
     bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
     if workers == 1 or len(todo) <= 1:

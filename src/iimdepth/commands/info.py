@@ -31,9 +31,9 @@ def describe(path: Path) -> list[str]:
         if kind == "capture":
             return lines + _describe_capture(path)
         if kind == "batch":
-            from iimdepth.pipeline import _batch_items
+            from iimdepth.pipeline import batch_items
 
-            return lines + [f"kind: a folder of {len(_batch_items(path))} inputs (`iimdepth run` runs it as a batch)"]
+            return lines + [f"kind: a folder of {len(batch_items(path))} inputs (`iimdepth run` runs it as a batch)"]
 
         lf = read_lightfield(path)
         (n_v, n_u), (h, w) = lf.grid, lf.size

@@ -1,4 +1,5 @@
-"""Compiled (numba) kernel of the EIA correction: one pass over memory for the whole decode.
+"""Compiled (numba) kernels of the decoder: the EIA correction in one pass over memory, and the per-lens
+resampling of non-integer pitches (`remap_rows`).
 
 Why compiled: the correction is memory-bound, and numpy can only express it as several ufunc passes
 (subtract, divide, clip, a max, then the view levels read the output again). Each pass over a chunk
@@ -10,10 +11,10 @@ view levels another 15 ms, this kernel 24 ms for all of it (np.copyto of the sam
 ``benchmarks/bench_pipeline.py`` has the whole-decode figures.
 
 Inputs are float32 and finite (`iimdepth.io.capture.Capture` converts and checks), which is what
-``fastmath`` assumes. The kernel is single-threaded and releases the GIL: the caller runs one row
+``fastmath`` assumes. The kernels are single-threaded and release the GIL: the caller runs one row
 range per thread (`iimdepth.iim.flatfield.for_row_chunks`), so the thread count follows the
 project's one budget (`thread_budget`) and no second threading runtime is started (numba's OpenMP
-layer is not fork-safe, and the batch pool forks).
+layer is not fork-safe: a process forked after it started, a data-loader worker say, can hang).
 """
 
 from __future__ import annotations

@@ -37,21 +37,34 @@ DARK_FRAME_WORDS = frozenset({"dark", "darkframe", "bias"})
 class FolderFrames:
     """The image files of a folder, sorted into calibration frames (by name) and the rest."""
 
+    folder: Path
     images: list[Path]
-    white: Path | None = None
-    dark: Path | None = None
+    whites: list[Path] = field(default_factory=list)
+    darks: list[Path] = field(default_factory=list)
 
     @property
     def has_calibration(self) -> bool:
-        return self.white is not None or self.dark is not None
+        return bool(self.whites or self.darks)
+
+    @property
+    def calibration(self) -> list[Path]:
+        return self.whites + self.darks
+
+    def frame(self, kind: str) -> Path | None:
+        """The folder's one ``"white"`` or ``"dark"`` frame (None if it has none); `InputError` when
+        several names qualify (the caller asks only where no frame was given explicitly)."""
+        found = self.whites if kind == "white" else self.darks
+        if len(found) > 1:
+            raise InputError(f"{self.folder}: several {kind} frames by their names "
+                             f"({', '.join(x.name for x in found)}); pass the one to use with --{kind}")
+        return found[0] if found else None
 
 
 def folder_frames(folder: str | os.PathLike) -> FolderFrames:
-    """Sort the (non-hidden) image files of `folder` into its white frame, its dark frame and the others,
-    by the words of their names (`WHITE_FRAME_WORDS`, `DARK_FRAME_WORDS`).
+    """Sort the (non-hidden) image files of `folder` into its white frames, its dark frames and the
+    others, by the words of their names (`WHITE_FRAME_WORDS`, `DARK_FRAME_WORDS`).
 
-    Raises `InputError` when the names are ambiguous: two white (or two dark) frames, or one name with
-    both kinds of word.
+    Raises `InputError` for a name with both kinds of word.
     """
     import re
 
@@ -68,11 +81,7 @@ def folder_frames(folder: str | os.PathLike) -> FolderFrames:
             raise InputError(f"{f}: the name marks it as both a white and a dark frame; rename it or pass "
                              f"--white/--dark")
         (whites if is_white else darks if is_dark else images).append(f)
-    for kind, found in (("white", whites), ("dark", darks)):
-        if len(found) > 1:
-            raise InputError(f"{folder}: several {kind} frames by their names ({', '.join(x.name for x in found)}); "
-                             f"pass the one to use with --{kind}")
-    return FolderFrames(images=images, white=whites[0] if whites else None, dark=darks[0] if darks else None)
+    return FolderFrames(folder=folder, images=images, whites=whites, darks=darks)
 
 
 def _as_frame(a, name: str) -> np.ndarray:
@@ -202,10 +211,9 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
                 raise InputError(f"{p}: a capture folder needs {CAPTURE_JSON} (written by write_capture), or one "
                                  f"EIA image beside its white and/or dark frame named as such (e.g. "
                                  f"'radiometry_frame.png', 'dark_frame.tif'); found {len(frames.images)} other "
-                                 f"image(s), white {frames.white.name if frames.white else 'none'}, dark "
-                                 f"{frames.dark.name if frames.dark else 'none'}")
-            return read_capture(frames.images[0], white=frames.white if white is None else white,
-                                dark=frames.dark if dark is None else dark, white_level=white_level)
+                                 f"image(s) and the frames [{', '.join(f.name for f in frames.calibration)}]")
+            return read_capture(frames.images[0], white=frames.frame("white") if white is None else white,
+                                dark=frames.frame("dark") if dark is None else dark, white_level=white_level)
         try:
             desc = json.loads(j.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError) as exc:
