@@ -423,21 +423,31 @@ def test_antleg_full_capture(antleg_dir, tmp_path):
     assert d["unit"] == "um" and -500 < d["min"] < d["max"] < 500  # within +-1 px/view of disparity
 
 
+def _eia_series(root: Path, seeds, *, name: str = "eia{seed}.png", white: str | None = "white.png",
+                dark: str | None = "dark.png") -> Path:
+    """A folder of raw 16-bit EIA images of simulated specimens, with the white and dark frames of the
+    last one beside them (the simulated optics share them)."""
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+
+    root.mkdir(parents=True, exist_ok=True)
+    for seed in seeds:
+        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
+        write_image(root / name.format(seed=seed), np.rint(cap.eia).astype(np.uint16))
+    if white:
+        write_image(root / white, np.rint(cap.white).astype(np.uint16))
+    if dark:
+        write_image(root / dark, np.rint(cap.dark).astype(np.uint16))
+    return root
+
+
 def test_batch_of_image_files_sharing_one_calibration(tmp_path):
     """A folder of raw EIA images with one white and one dark frame beside them (CLI, one worker)."""
     from click.testing import CliRunner
 
     from iimdepth.cli import cli
-    from iimdepth.iim.simulate import simulate_capture
-    from iimdepth.io.images import write_image
 
-    root = tmp_path / "eias"
-    root.mkdir()
-    for seed in (9, 10):
-        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
-        write_image(root / f"eia{seed}.png", np.rint(cap.eia).astype(np.uint16))
-    write_image(root / "white.png", np.rint(cap.white).astype(np.uint16))
-    write_image(root / "dark.png", np.rint(cap.dark).astype(np.uint16))
+    root = _eia_series(tmp_path / "eias", (9, 10))
     r = CliRunner().invoke(cli, ["run", str(root), "--white", str(root / "white.png"), "--dark",
                                  str(root / "dark.png"), "--out", str(tmp_path / "out"), "--workers", "1",
                                  "--method", "cost-volume", "-o", "n_labels=21", "--quiet"])
@@ -451,16 +461,8 @@ def test_batch_of_image_files_sharing_one_calibration(tmp_path):
 def test_batch_folder_uses_its_own_named_calibration_frames(tmp_path):
     """Without --white/--dark, the folder's 'radiometry_frame' and 'dark_frame' calibrate every EIA in it
     and are not inputs themselves; one EIA with them is a single capture."""
-    from iimdepth.iim.simulate import simulate_capture
-    from iimdepth.io.images import write_image
-
-    root = tmp_path / "series"
-    root.mkdir()
-    for seed in (9, 10):
-        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
-        write_image(root / f"t{seed:03d}.png", np.rint(cap.eia).astype(np.uint16))
-    write_image(root / "radiometry_frame.png", np.rint(cap.white).astype(np.uint16))
-    write_image(root / "dark_frame.tif", np.rint(cap.dark).astype(np.uint16))
+    root = _eia_series(tmp_path / "series", (9, 10), name="t{seed:03d}.png", white="radiometry_frame.png",
+                       dark="dark_frame.tif")
     assert detect_input(root) == "batch"
     settings = RunSettings(method="cost-volume", method_options={"n_labels": 21}, progress=False)
     summary = run_batch(root, tmp_path / "out", settings, workers=1)
@@ -530,20 +532,13 @@ def test_captures_sharing_a_white_frame_fit_its_lattice_once(tmp_path, monkeypat
     and fitted again when the white frame file changes."""
     from iimdepth import pipeline
     from iimdepth.iim import grid
-    from iimdepth.iim.simulate import simulate_capture
-    from iimdepth.io.images import write_image
 
     monkeypatch.setattr(pipeline, "_LATTICES", {})
     fits = []
     real = grid.estimate_lattice
     monkeypatch.setattr(grid, "estimate_lattice", lambda *a, **k: fits.append(1) or real(*a, **k))
-    paths = []
-    for seed in (3, 4):
-        cap = simulate_capture(_specimen(seed, size=24), seed=seed)
-        paths.append(tmp_path / f"eia{seed}.png")
-        write_image(paths[-1], np.rint(cap.eia).astype(np.uint16))
-    white = tmp_path / "white.png"
-    write_image(white, np.rint(cap.white).astype(np.uint16))
+    root = _eia_series(tmp_path / "series", (3, 4), dark=None)
+    paths, white = [root / "eia3.png", root / "eia4.png"], root / "white.png"
     settings = RunSettings(white=str(white), progress=False)
     first = pipeline.load_input(paths[0], settings)
     again = pipeline.load_input(paths[0], settings)
