@@ -54,6 +54,19 @@ def test_subdivision_rule_hand_values():
     np.testing.assert_allclose(_subdivide_axis(lin, 0), np.arange(11) / 2.0)
 
 
+def test_grid_subdivision_is_the_1d_rule_along_both_axes():
+    """The 2-D filter form (planes first, ghost rows) equals the 1-D rule applied along rows then columns."""
+    from iimdepth.reconstruct import _subdivide_grid
+
+    rng = np.random.default_rng(2)
+    planes = rng.random((3, 7, 9))
+    want = np.stack([_subdivide_axis(_subdivide_axis(p, 0), 1) for p in planes])
+    got = _subdivide_grid(planes)
+    assert got.shape == (3, 13, 17) and got.dtype == np.float64
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    np.testing.assert_allclose(_subdivide_grid(planes.astype(np.float32)), want, atol=1e-5)
+
+
 def test_subdivide_density_and_accuracy_on_smooth_surface():
     xyz, img = _surface(step=False)
     pc = point_cloud(xyz, img)
