@@ -50,6 +50,24 @@ def test_shipped_config_loads():
     assert all(s.kind == "synthetic" for s in cfg.data.sources)
 
 
+def test_gpu_stage3_config_continues_the_shipped_weights():
+    """The prepared GPU config (scripts/device_train.sh) loads, starts from the shipped weights, draws its
+    batches in worker processes and validates on antinous, which none of its sources contains."""
+    from pathlib import Path
+
+    from iimdepth.models.inference import load_weights
+    from iimdepth.train.loop import initial_weights
+
+    root = Path(__file__).resolve().parents[1]
+    cfg = load_config(root / "configs" / "cnn3d2d_gpu_stage3.toml")
+    assert Path(cfg.train.init) == root / "src" / "iimdepth" / "models" / "weights" / "cnn3d2d.safetensors"
+    assert cfg.data.workers > 0 and cfg.data.sampling == "random" and cfg.train.device == "auto"
+    assert cfg.validation.scenes[0].endswith("antinous") and all(s.kind == "synthetic" for s in cfg.data.sources)
+    model = load_weights(cfg.train.init)
+    state = initial_weights(cfg.train.init, model)
+    assert set(state) == set(model.state_dict())
+
+
 @pytest.mark.parametrize(
     "raw, match",
     [({"trian": {}}, "unknown section"), ({"train": {"lr_decya": 0.9}}, "unknown key.*lr_decya"),
@@ -58,7 +76,9 @@ def test_shipped_config_loads():
      ({"data": {"sources": [{"kind": "lytro"}]}}, "kind must be"),
      ({"data": {"sources": [{"kind": "synthetic", "count": 1, "colour": 3}]}}, "unknown key.*colour"),
      ({"augment": {"gamma": [2.0, 1.0]}}, "gamma"), ({"data": {"sampling": "sobol"}}, "sampling"),
-     ({"data": {"sources": [{"kind": "hci", "paths": ["x"]}]}, "validation": {"scenes": ["x"]}}, "never be trained on")],
+     ({"data": {"sources": [{"kind": "hci", "paths": ["x"]}]}, "validation": {"scenes": ["x"]}}, "never be trained on"),
+     ({"data": {"workers": -1}}, "workers must be an integer >= 0"),
+     ({"data": {"workers": 2, "sampling": "grid"}}, "needs sampling = 'random'")],
 )
 def test_config_errors(raw, match, tmp_path):
     with pytest.raises(InputError, match=match):
@@ -113,6 +133,43 @@ def test_train_resume_equals_uninterrupted(tmp_path, cache):
         train(make_cfg(tmp_path / "b", cache, epochs=1), resume=True, progress=False)
     with pytest.raises(InputError, match="no checkpoint"):
         train(make_cfg(tmp_path / "c", cache), resume=True, progress=False)
+
+
+def test_training_with_data_workers(tmp_path, cache):
+    """Batches drawn by 2 spawned DataLoader workers: the run trains, checkpoints and resumes (on a new
+    patch stream); the worker count is a runtime setting (the same run with 0 workers continues it)."""
+    import dataclasses
+
+    from iimdepth.train.loop import load_checkpoint, train
+
+    base = make_cfg(tmp_path, cache, epochs=2)
+    cfg = dataclasses.replace(base, data=dataclasses.replace(base.data, workers=2))
+    assert cfg.digest() == base.digest()
+    s1 = train(cfg, progress=False, max_steps=3)
+    assert s1["global_step"] == 3 and s1["reason"] == "max_steps"
+    ck = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    assert ck["sampler"] is None  # worker streams are not resumed exactly
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+    s2 = train(base, resume=True, progress=False)
+    assert s2["global_step"] == 4 and s2["epoch"] == 2
+    rows = list(csv.DictReader(open(tmp_path / "run" / "log.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2] and all(float(r["train_mae"]) > 0 for r in rows)
+
+
+def test_missing_synthetic_scenes_render_in_parallel_as_in_series(tmp_path):
+    from iimdepth.train.data import load_scenes
+
+    def cfg(cache, workers):
+        raw = {"data": {"cache": str(cache), "workers": workers, "patch": 16,
+                        "sources": [{"kind": "synthetic", "count": 2, "seed": 5, "size": 24}]}}
+        return config_from_dict(raw, base=tmp_path).data
+
+    par = load_scenes(cfg(tmp_path / "par", 2), progress=False)
+    ser = load_scenes(cfg(tmp_path / "ser", 0), progress=False)
+    assert [s.name for s in par] == [s.name for s in ser] and len(par) == 2
+    for a, b in zip(par, ser):
+        np.testing.assert_array_equal(np.asarray(a.views), np.asarray(b.views))
+        np.testing.assert_array_equal(a.disparity, b.disparity)
 
 
 def test_budget_minutes_counts_all_sessions(tmp_path, cache):

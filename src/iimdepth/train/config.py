@@ -56,6 +56,11 @@ class DataConfig:
     sampling: str = "random"  # "grid": the paper's stride-13 grid, shuffled; "random": random positions
     context: int = 4  # real pixels around each patch (the network's 4 px padding is then not needed)
     patches_per_epoch: int = 0  # 0 = all grid patches of all scenes (the paper's epoch)
+    # Processes that draw the batches (and render missing scenes) beside the training step; 0 = in the
+    # training process, whose patch stream a resume continues exactly. With workers a resume draws a new
+    # stream (seeded by the step), and "grid" sampling is refused (each worker would walk its own grid).
+    # For a GPU, whose steps outrun one process's ~150-300 patches/s; on the 2-core CPU keep 0.
+    workers: int = 0
 
 
 @dataclass(frozen=True)
@@ -132,7 +137,8 @@ class Config:
 
 
 #: Settings that change speed or bookkeeping, not the trained weights.
-RUNTIME_KEYS = {"train": ("threads", "channels_last", "checkpoint_minutes", "max_minutes", "budget_minutes",
+RUNTIME_KEYS = {"data": ("workers",),
+                "train": ("threads", "channels_last", "checkpoint_minutes", "max_minutes", "budget_minutes",
                            "device", "out"),
                 "validation": ("tile",)}
 
@@ -249,6 +255,11 @@ def config_from_dict(
         raise InputError(f"{where} [data]: sampling must be 'grid' or 'random', got {data.sampling!r}")
     if data.patch < 8 or data.stride < 1 or data.context < 0:
         raise InputError(f"{where} [data]: need patch >= 8, stride >= 1, context >= 0")
+    if not isinstance(data.workers, int) or data.workers < 0:
+        raise InputError(f"{where} [data]: workers must be an integer >= 0, got {data.workers!r}")
+    if data.workers and data.sampling == "grid":
+        raise InputError(f"{where} [data]: workers > 0 needs sampling = 'random' (each worker would walk the "
+                         f"whole grid on its own)")
 
     aug = _build(AugmentConfig, raw.get("augment", {}), f"{where} [augment]")
     for k in ("scale_range", "gamma"):

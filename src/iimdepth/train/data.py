@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from iimdepth.epi import crop_with_context, patch_origins, star_views_from_lf
 from iimdepth.errors import InputError
@@ -90,6 +91,12 @@ def _lf_mask(lf: LightField) -> np.ndarray | None:
     return None
 
 
+def synthetic_key(seed: int, *, size: int, views: int, family: str, disparity_range=None, **_) -> str:
+    """The cache folder name of a synthetic scene."""
+    rng_txt = "" if not disparity_range else f"-d{disparity_range[0]:g}_{disparity_range[1]:g}"
+    return f"synth-{family}-{size}px-{views}v{rng_txt}-seed{seed}"
+
+
 def synthetic_scene(seed: int, *, size: int, views: int, family: str, cache: str | os.PathLike,
                     disparity_range: tuple[float, float] | None = None) -> Scene:
     """Generate (or load from `cache`) the synthetic scene of `seed`."""
@@ -97,8 +104,7 @@ def synthetic_scene(seed: int, *, size: int, views: int, family: str, cache: str
         from iimdepth.synth import generate
     except ImportError as exc:  # pragma: no cover - the synth package is part of iimdepth
         raise InputError(f"synthetic data source needs iimdepth.synth.generate ({exc})") from None
-    rng_txt = "" if not disparity_range else f"-d{disparity_range[0]:g}_{disparity_range[1]:g}"
-    key = f"synth-{family}-{size}px-{views}v{rng_txt}-seed{seed}"
+    key = synthetic_key(seed, size=size, views=views, family=family, disparity_range=disparity_range)
     folder = Path(cache) / key
     if (folder / "disparity.npy").exists():
         info = json.loads((folder / "info.json").read_text()) if (folder / "info.json").exists() else {}
@@ -133,8 +139,15 @@ def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike) -> Scene:
     return _load_scene(folder, f"hci-{path.name}")
 
 
+def _render_job(job: tuple) -> None:
+    """Render one synthetic scene into the cache (a process-pool job of `load_scenes`)."""
+    seed, kw = job
+    synthetic_scene(seed, **kw)
+
+
 def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
-    """All scenes of the config's ``[[data.sources]]`` (generating/caching what is missing)."""
+    """All scenes of the config's ``[[data.sources]]`` (generating/caching what is missing; with
+    ``[data] workers`` the missing synthetic scenes are rendered in that many processes first)."""
     from tqdm import tqdm
 
     jobs = []
@@ -147,12 +160,26 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
                 jobs.append(("hci", src, p))
     if not jobs:
         raise InputError("the config has no training data: add [[data.sources]]")
+    views = (data_cfg.n_views - 1) * data_cfg.interval + 1
+
+    def synth_kw(src) -> dict:
+        return {"size": src.size, "views": views, "family": src.family, "cache": data_cfg.cache,
+                "disparity_range": src.disparity_range or None}
+
+    missing = [(arg, synth_kw(src)) for kind, src, arg in jobs
+               if kind == "synthetic" and not (Path(data_cfg.cache) / synthetic_key(arg, **synth_kw(src))
+                                               / "disparity.npy").exists()]
+    if getattr(data_cfg, "workers", 0) > 1 and len(missing) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(data_cfg.workers, len(missing)), mp_context=mp.get_context("spawn")) as ex:
+            list(tqdm(ex.map(_render_job, missing), total=len(missing), desc="render", unit="scene",
+                      disable=not progress, leave=False))
     scenes = []
     for kind, src, arg in tqdm(jobs, desc="scenes", unit="scene", disable=not progress, leave=False):
         if kind == "synthetic":
-            views = (data_cfg.n_views - 1) * data_cfg.interval + 1
-            scenes.append(synthetic_scene(arg, size=src.size, views=views, family=src.family, cache=data_cfg.cache,
-                                          disparity_range=src.disparity_range or None))
+            scenes.append(synthetic_scene(arg, **synth_kw(src)))
         else:
             scenes.append(hci_scene(arg, cache=data_cfg.cache))
     need = (data_cfg.n_views - 1) * data_cfg.interval + 1
@@ -289,3 +316,45 @@ class PatchSampler:
             noise[:, 1:, mid] = noise[:, :1, mid]  # one draw for the centre view's four copies
             t.add_(noise.mul_(torch.from_numpy(sig)[:, None, None, None, None, None])).clamp_(0, 1)
         return x, np.stack(ys), np.stack(ms)
+
+
+def _stream_seed(*parts: int) -> int:
+    """A 32-bit seed from integers (the same in every process: tuples of ints hash deterministically)."""
+    return hash(tuple(int(p) for p in parts)) % 2**32
+
+
+class WorkerBatches(torch.utils.data.IterableDataset):
+    """Endless batches of one `PatchSampler` per DataLoader worker process: the worker memory-maps the
+    cached scenes itself, so nothing large is sent to it."""
+
+    def __init__(self, data_cfg, aug_cfg, batch_size: int, seed: int) -> None:
+        super().__init__()
+        self.data, self.aug, self.batch_size, self.seed = data_cfg, aug_cfg, batch_size, seed
+
+    def __iter__(self):
+        import dataclasses
+        import warnings
+
+        info = torch.utils.data.get_worker_info()
+        torch.set_num_threads(1)
+        with warnings.catch_warnings():  # the training process has said it once already
+            warnings.simplefilter("ignore")
+            scenes = load_scenes(dataclasses.replace(self.data, workers=0), progress=False)  # cached by now
+        sampler = PatchSampler(scenes, self.data, self.aug, seed=_stream_seed(self.seed, info.id if info else 0))
+        while True:
+            yield tuple(torch.from_numpy(a) for a in sampler.batch(self.batch_size))
+
+
+def batch_stream(sampler: PatchSampler, data_cfg, aug_cfg, batch_size: int, *, seed: int, pin_memory: bool = False):
+    """Training batches ``(x, y, mask)`` as CPU tensors, forever: from `sampler` in this process
+    (``[data] workers = 0``), or from ``workers`` spawned DataLoader processes, each with its own
+    sampler seeded by (`seed`, worker), batches handed over in shared memory."""
+    if not data_cfg.workers:
+        while True:
+            yield tuple(torch.from_numpy(a) for a in sampler.batch(batch_size))
+    import multiprocessing as mp
+
+    loader = torch.utils.data.DataLoader(WorkerBatches(data_cfg, aug_cfg, batch_size, seed), batch_size=None,
+                                         num_workers=data_cfg.workers, pin_memory=pin_memory, prefetch_factor=4,
+                                         persistent_workers=True, multiprocessing_context=mp.get_context("spawn"))
+    yield from loader

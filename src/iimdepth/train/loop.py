@@ -177,7 +177,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     import iimdepth.metrics  # noqa: F401
     from iimdepth.models import build_model
     from iimdepth.models.inference import resolve_device
-    from iimdepth.train.data import PatchSampler, load_scenes
+    from iimdepth.train.data import PatchSampler, batch_stream, load_scenes
 
     t_cfg, d_cfg = cfg.train, cfg.data
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -246,12 +246,14 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     if distributed and is_main:
         dist.barrier()
     sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=hash((t_cfg.seed, rank, global_step)) % 2**32)
-    if state is not None and is_main and state.get("sampler") is not None:
+    if state is not None and is_main and state.get("sampler") is not None and not d_cfg.workers:
         sampler.set_state(state["sampler"])  # rank 0 continues its patch stream exactly
     if t_cfg.batch_size % world:
         raise InputError(f"[train] batch_size {t_cfg.batch_size} is the global batch; it must be divisible by the "
                          f"{world} processes")
     per_rank = t_cfg.batch_size // world
+    batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=hash((t_cfg.seed, rank, global_step)) % 2**32,
+                           pin_memory=device.type == "cuda")
     per_epoch = d_cfg.patches_per_epoch or sampler.grid_patches
     steps_per_epoch = max(1, math.ceil(per_epoch / t_cfg.batch_size))
 
@@ -286,7 +288,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
             "step_in_epoch": step_in_epoch, "global_step": global_step, "wall_s": wall_s, "log": log_rows,
             "best": best, "ep_loss_sum": ep_loss_sum, "ep_loss_n": ep_loss_n, "config": cfg.to_dict(),
             "config_digest": cfg.digest(), "config_path": cfg.path, "model_name": cfg.model.name,
-            "model_options": dict(model.options), "world_size": world, "sampler": sampler.state(),
+            "model_options": dict(model.options), "world_size": world,
+            "sampler": None if d_cfg.workers else sampler.state(),  # worker streams are not resumed exactly
         }
 
     session_t0 = time.time()
@@ -308,8 +311,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
                 lr = lr_at(cfg, epoch, global_step)
                 for g in opt.param_groups:
                     g["lr"] = lr
-                x, y, m = sampler.batch(per_rank)
-                x, y, m = (torch.from_numpy(a).to(device, non_blocking=True) for a in (x, y, m))
+                x, y, m = (a.to(device, non_blocking=True) for a in next(batches))
                 model.train()
                 with autocast:
                     # Patches cut with exactly the network's own padding of real context skip the padding
@@ -401,6 +403,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
         raise
     finally:
         signal.signal(signal.SIGTERM, old_term)
+        batches.close()  # stops the data workers, if any
         if distributed and dist.is_initialized():
             dist.barrier()
             dist.destroy_process_group()
