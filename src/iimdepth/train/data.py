@@ -169,7 +169,7 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
     missing = [(arg, synth_kw(src)) for kind, src, arg in jobs
                if kind == "synthetic" and not (Path(data_cfg.cache) / synthetic_key(arg, **synth_kw(src))
                                                / "disparity.npy").exists()]
-    if getattr(data_cfg, "workers", 0) > 1 and len(missing) > 1:
+    if data_cfg.workers > 1 and len(missing) > 1:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
@@ -182,13 +182,12 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
             scenes.append(synthetic_scene(arg, **synth_kw(src)))
         else:
             scenes.append(hci_scene(arg, cache=data_cfg.cache))
-    need = (data_cfg.n_views - 1) * data_cfg.interval + 1
     for s in scenes:
         V, U = s.views.shape[:2]
-        if min(V, U) < need:
+        if min(V, U) < views:
             raise InputError(
                 f"scene {s.name}: {V}x{U} views, but a star of {data_cfg.n_views} views at interval "
-                f"{data_cfg.interval} needs {need}x{need}"
+                f"{data_cfg.interval} needs {views}x{views}"
             )
         if min(s.size) < data_cfg.patch:
             raise InputError(f"scene {s.name}: {s.size[0]}x{s.size[1]} px is smaller than the patch {data_cfg.patch}")
@@ -300,8 +299,6 @@ class PatchSampler:
 
     def batch(self, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """A batch: stars ``(B, 4, N, C, S, S)``, GT ``(B, P, P)``, masks ``(B, P, P)`` (noise included)."""
-        import torch
-
         xs, ys, ms, sig = [], [], [], []
         for _ in range(size):
             x, y, m = self.sample()
@@ -318,7 +315,7 @@ class PatchSampler:
         return x, np.stack(ys), np.stack(ms)
 
 
-def _stream_seed(*parts: int) -> int:
+def stream_seed(*parts: int) -> int:
     """A 32-bit seed from integers (the same in every process: tuples of ints hash deterministically)."""
     return hash(tuple(int(p) for p in parts)) % 2**32
 
@@ -340,7 +337,7 @@ class WorkerBatches(torch.utils.data.IterableDataset):
         with warnings.catch_warnings():  # the training process has said it once already
             warnings.simplefilter("ignore")
             scenes = load_scenes(dataclasses.replace(self.data, workers=0), progress=False)  # cached by now
-        sampler = PatchSampler(scenes, self.data, self.aug, seed=_stream_seed(self.seed, info.id if info else 0))
+        sampler = PatchSampler(scenes, self.data, self.aug, seed=stream_seed(self.seed, info.id if info else 0))
         while True:
             yield tuple(torch.from_numpy(a) for a in sampler.batch(self.batch_size))
 

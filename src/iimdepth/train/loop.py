@@ -177,7 +177,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     import iimdepth.metrics  # noqa: F401
     from iimdepth.models import build_model
     from iimdepth.models.inference import resolve_device
-    from iimdepth.train.data import PatchSampler, batch_stream, load_scenes
+    from iimdepth.train.data import PatchSampler, batch_stream, load_scenes, stream_seed
 
     t_cfg, d_cfg = cfg.train, cfg.data
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -245,15 +245,15 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     scenes = load_scenes(d_cfg, progress=progress and is_main)
     if distributed and is_main:
         dist.barrier()
-    sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=hash((t_cfg.seed, rank, global_step)) % 2**32)
+    seed = stream_seed(t_cfg.seed, rank, global_step)
+    sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=seed)
     if state is not None and is_main and state.get("sampler") is not None and not d_cfg.workers:
         sampler.set_state(state["sampler"])  # rank 0 continues its patch stream exactly
     if t_cfg.batch_size % world:
         raise InputError(f"[train] batch_size {t_cfg.batch_size} is the global batch; it must be divisible by the "
                          f"{world} processes")
     per_rank = t_cfg.batch_size // world
-    batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=hash((t_cfg.seed, rank, global_step)) % 2**32,
-                           pin_memory=device.type == "cuda")
+    batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=seed, pin_memory=device.type == "cuda")
     per_epoch = d_cfg.patches_per_epoch or sampler.grid_patches
     steps_per_epoch = max(1, math.ceil(per_epoch / t_cfg.batch_size))
 
