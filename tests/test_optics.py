@@ -165,3 +165,53 @@ def test_bad_spec():
         PRESETS["antleg"].depth_from_disparity(0.1, view_step_px=0)
     with pytest.raises(InputError, match="2-D"):
         PRESETS["antleg"].backproject(np.zeros(5))
+
+
+README_TEXT = """An example capture.
+
+SUMMARY OF OPTICAL PARAMETERS
+-----------------------------
+
+pixel-size 4.55 um
+pitch 0.125 mm
+focal-length 2433 um
+magnification 20 x
+na 0.5
+medium-index 1.33
+
+Other notes follow.
+wavelength 510
+"""
+
+
+def test_optics_from_a_readme_section(tmp_path):
+    from iimdepth.optics import find_readme_optics, optics_from_readme
+
+    f = tmp_path / "README"
+    f.write_text(README_TEXT)
+    o = optics_from_readme(f)
+    assert (o.pitch_um, o.f_mla_um, o.sensor_pixel_um, o.objective_magnification) == (125.0, 2433.0, 4.55, 20.0)
+    assert o.medium_index == 1.33 and o.numerical_aperture == 0.5
+    assert o.lens_pitch_px == pytest.approx(125.0 / 4.55)  # the effective pixel: unit relay
+    assert find_readme_optics(tmp_path)[1] == f
+    (tmp_path / "README").write_text("no optics here\n")
+    assert optics_from_readme(f) is None and find_readme_optics(tmp_path) is None
+    f.write_text(README_TEXT.replace("magnification 20 x\n", ""))
+    with pytest.raises(InputError, match="lack 'magnification'"):
+        optics_from_readme(f)
+    f.write_text(README_TEXT.replace("pitch 0.125 mm", "pitch 125 furlong"))
+    with pytest.raises(InputError, match="unknown length unit"):
+        optics_from_readme(f)
+
+
+def test_the_antleg_readme_gives_the_antleg_preset_depth(antleg_dir):
+    """The shared capture's README describes the same microscope as the hand-made preset: same lens
+    pitch in pixels and the same depth for any disparity."""
+    from iimdepth.optics import optics_from_readme
+
+    o, preset = optics_from_readme(antleg_dir / "README"), PRESETS["antleg"]
+    assert o.lens_pitch_px == pytest.approx(preset.lens_pitch_px, rel=1e-6)
+    d = np.array([[-0.5, 0.0, 0.25, 1.0]])
+    step = preset.lens_pitch_px / 27
+    np.testing.assert_allclose(o.depth_from_disparity(d, view_step_px=step),
+                               preset.depth_from_disparity(d, view_step_px=step), rtol=1e-9)

@@ -487,6 +487,13 @@ def test_batch_folder_uses_its_own_named_calibration_frames(tmp_path):
     res = run(root, tmp_path / "single", settings)
     assert res.metrics["input"]["frames"]["white"].endswith("radiometry_frame.png")
     assert res.metrics["input"]["flat_field"] is True
+    assert res.metrics["optics"]["source"] == "none (depth in pixels)"
+    # a README with the microscope's optical parameters beside it: metric depth without --optics
+    (root / "README").write_text("SUMMARY OF OPTICAL PARAMETERS\n\npixel-size 1.0 um\npitch 7 um\n"
+                                 "focal-length 80 um\nmagnification 10 x\n")
+    res = run(root, tmp_path / "with_readme", settings)
+    assert res.metrics["optics"]["source"].startswith("found with the input") and "README" in res.metrics["optics"]["source"]
+    assert res.metrics["depth"]["unit"] == "um" and res.metrics["optics"]["pitch_um"] == 7.0
     (root / "t009.png").unlink()
     with pytest.raises(InputError, match="calibration frames only"):
         detect_input(root)

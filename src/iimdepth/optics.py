@@ -372,6 +372,76 @@ def optics_from_dict(data: dict, *, source: str = "optics") -> Optics:
         raise InputError(f"{source}: {exc}") from None
 
 
+#: File names of a capture folder's description whose "SUMMARY OF OPTICAL PARAMETERS" (the Stanford
+#: light-field microscope archive's README layout, e.g. ../shared/data/lfm/antleg/README) is read.
+README_NAMES = ("README", "README.txt", "README.md", "readme.txt")
+
+_UNIT_UM = {"um": 1.0, "µm": 1.0, "micron": 1.0, "microns": 1.0, "mm": 1000.0, "nm": 1e-3}
+
+
+def optics_from_readme(path: str | os.PathLike) -> IIMOptics | None:
+    """The microscope optics in a README's "SUMMARY OF OPTICAL PARAMETERS" section (lines such as
+    ``pixel-size 4.55 um``, ``pitch 125 um``, ``focal-length 2433 um``, ``magnification 20 x``,
+    ``na 0.5``, ``medium-index 1.33``), or None when the file has no such section.
+
+    ``pixel-size`` is the effective pixel (behind any relay), so the relay is modelled as unit
+    magnification (``f_C / (g - f_MLA) = 1``; depth does not depend on it: see Eq. 3). A section that
+    lacks a required field, or gives one in an unknown unit, is an `InputError` naming it.
+    """
+    import re
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc})") from None
+    m = re.search(r"summary of optical parameters\s*\n[-=\s]*\n?", text, flags=re.IGNORECASE)
+    if m is None:
+        return None
+    values: dict[str, tuple[float, str]] = {}
+    for line in text[m.end():].splitlines():
+        if not line.strip():
+            if values:
+                break  # the section ends at its first blank line
+            continue
+        hit = re.match(r"\s*([A-Za-z][A-Za-z_-]*)\s+([-+0-9.eE]+)\s*(\S*)", line)
+        if hit is None:
+            break
+        try:
+            values[hit.group(1).lower().replace("_", "-")] = (float(hit.group(2)), hit.group(3).lower())
+        except ValueError:
+            raise InputError(f"{path}: optical parameter line {line.strip()!r} has no number") from None
+
+    def length_um(key: str) -> float:
+        if key not in values:
+            raise InputError(f"{path}: its optical parameters lack {key!r} (have: {', '.join(sorted(values))})")
+        v, unit = values[key]
+        if unit not in _UNIT_UM:
+            raise InputError(f"{path}: {key} {v:g} {unit!r}: unknown length unit (um or mm)")
+        return v * _UNIT_UM[unit]
+
+    pixel, pitch, f_mla = length_um("pixel-size"), length_um("pitch"), length_um("focal-length")
+    if "magnification" not in values:
+        raise InputError(f"{path}: its optical parameters lack 'magnification' (have: {', '.join(sorted(values))})")
+    f_c_mm = 50.0  # any: only f_C / (g - f_MLA) = 1 matters
+    return IIMOptics(pitch_um=pitch, f_mla_um=f_mla, f_camera_mm=f_c_mm, gap_mm=f_c_mm + f_mla / 1000.0,
+                     sensor_pixel_um=pixel, objective_magnification=values["magnification"][0],
+                     medium_index=values.get("medium-index", (1.0, ""))[0],
+                     numerical_aperture=values["na"][0] if "na" in values else None,
+                     name=f"from {path.name} (optical parameters)")
+
+
+def find_readme_optics(folder: str | os.PathLike) -> tuple[IIMOptics, Path] | None:
+    """`optics_from_readme` of the first README (`README_NAMES`) in `folder` that has the section."""
+    for name in README_NAMES:
+        f = Path(folder) / name
+        if f.is_file():
+            o = optics_from_readme(f)
+            if o is not None:
+                return o, f
+    return None
+
+
 def _preset_path(name: str) -> Path:
     return Path(str(resources.files("iimdepth") / "data" / "optics" / f"{name}.toml"))
 

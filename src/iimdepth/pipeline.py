@@ -106,8 +106,9 @@ class RunSettings:
         Its window radius (px; None: ``min(H, W) // 16`` clipped to 2..7, i.e. 7 for 512 px benchmark
         views and 2..4 for microscope views of 30..76 px) and range sigma (8-bit grey levels).
     optics : str, optional
-        Preset name or TOML path; None: the capture folder's ``optics.toml``, else the HCI cfg, else
-        uncalibrated (depth in disparity pixels).
+        Preset name or TOML path; None: the capture folder's ``optics.toml``, else the optical
+        parameters of a README beside a capture (`iimdepth.optics.optics_from_readme`), else the HCI
+        cfg, else uncalibrated (depth in disparity pixels).
     white, dark : str, optional
         White (radiometry) and dark frames of a raw capture.
     pitch : float, optional
@@ -344,6 +345,13 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     lattice = meta.get("lattice", {})
     base = path if path.is_dir() else path.parent
     optics = _capture_optics(capture.meta.get("optics"), base)
+    optics_file = None
+    if optics is None:  # a README beside the capture with the microscope's optical parameters
+        from iimdepth.optics import find_readme_optics
+
+        found = find_readme_optics(base)
+        if found is not None:
+            optics, optics_file = found[0], str(found[1])
     info = {
         "grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
         "decoded_grid": list(full.grid), "views_per_lens": [int(n_v), int(n_u)],
@@ -351,6 +359,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         "lattice": {k: lattice.get(k) for k in ("pitch_x", "pitch_y", "rotation_deg", "offset", "n_lenses",
                                                  "residual_px") if k in lattice},
         "frames": {k: capture.meta["source"].get(k) for k in ("eia", "white", "dark")},
+        "optics_file": optics_file,
         "exact_reshape": bool(meta.get("exact", False)), "flat_field": bool(meta.get("flat_field", False)),
         "balanced": bool(balanced),
         "saturation": meta.get("saturation"),
@@ -529,7 +538,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             loaded = load_input(src, settings)
             lf = loaded.lightfield
         optics = user_optics or loaded.optics or PixelOptics()
+        optics_file = loaded.info.get("optics_file")
         optics_source = ("--optics " + str(settings.optics) if user_optics else
+                         f"found with the input ({optics_file})" if optics_file else
                          "found with the input" if loaded.optics is not None else "none (depth in pixels)")
         view_step = _view_step_px(loaded, optics)
         if (loaded.kind == "capture" and "disparity_range" not in settings.method_options
