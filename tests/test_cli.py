@@ -91,6 +91,24 @@ def test_info_on_a_raw_capture_folder_names_its_frames(tmp_path):
     assert "white frame: " in r.stdout and "radiometry_frame.png" in r.stdout and "dark frame: none" in r.stdout
 
 
+def test_predict_on_a_capture_and_decode_on_views_say_which_command_fits(tmp_path):
+    from iimdepth.io.hci import write_hci
+    from iimdepth.io.images import write_image
+    from iimdepth.synth import generate
+
+    cap = tmp_path / "capture"
+    cap.mkdir()
+    rng = np.random.default_rng(2)
+    write_image(cap / "light_field.png", rng.integers(0, 60000, (40, 40), dtype=np.uint16))
+    write_image(cap / "white.png", rng.integers(30000, 60000, (40, 40), dtype=np.uint16))
+    r = run_cli("predict", cap, "--out", tmp_path / "p")
+    assert r.returncode == 2 and "a raw EIA capture, not light-field views" in r.stderr and "iimdepth run" in r.stderr
+    views = write_hci(generate(1, size=24, views=9), tmp_path / "views")
+    r = run_cli("decode", views, "--out", tmp_path / "d")
+    assert r.returncode == 2 and "already decoded" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "p").exists() and not (tmp_path / "d").exists()
+
+
 def test_info_on_weights_prints_the_parameter_count(tmp_path):
     """Every shipped network's weights name their model, parameter count and training record."""
     weights = SRC / "iimdepth" / "models" / "weights"

@@ -108,6 +108,12 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         raise InputError(f"{out_dir}: already exists (use --overwrite to replace it)")
     if not 0 < roi_threshold <= 1:
         raise InputError(f"--roi-threshold must be in (0, 1], got {roi_threshold}")
+    if Path(capture).is_dir():
+        from iimdepth.pipeline import detect_input
+
+        if detect_input(capture) in ("hci", "views"):
+            raise InputError(f"{capture}: a folder of light-field views, already decoded; decode takes a raw EIA "
+                             f"capture (use 'iimdepth run' or 'iimdepth predict' on views)")
     cap = read_capture(capture, white=white, dark=dark, white_level=white_level)
     given = Lattice.load(lattice_file) if lattice_file is not None else None
     click.echo(f"capture {cap.shape[1]}x{cap.shape[0]} px, white frame: {'yes' if cap.white is not None else 'no'}, "

@@ -35,6 +35,12 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
 
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
+    if pattern is None and Path(input_path).exists():
+        from iimdepth.pipeline import detect_input
+
+        if detect_input(input_path) == "capture":
+            raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
+                             f"estimates it in one go ('iimdepth decode' writes its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
     method = CNNMethod(weights=weights, precision=precision, tile=tile, device=device, progress=True, tta=tta)
     t0 = time.perf_counter()
