@@ -336,15 +336,17 @@ def _hann2(h: int, w: int) -> np.ndarray:
 def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=None, fmax_override=None):
     """Whitened power-spectrum peaks ``(fx, fy, prominence)`` of `img` with periods in [pmin, pmax],
     one of each +-f pair (fy > 0, or fy == 0 and fx > 0), strongest first."""
+    import cv2
     import scipy.fft as sfft
-    from scipy import ndimage as ndi
 
     h, w = img.shape
     a = (img - img.mean()) * _hann2(h, w)
     spec = sfft.fft2(a, workers=-1)
     raw = spec.real.astype(np.float64) ** 2 + spec.imag.astype(np.float64) ** 2
     del spec
-    power = ndi.uniform_filter(raw, size=3, mode="wrap")
+    # OpenCV on a wrap-padded copy: the same 3x3 mean and 5x5 maximum as scipy.ndimage's wrap mode
+    # (within 1e-14 / exactly) at 2592x2160: 92 -> 36 ms and 146 -> 27 ms
+    power = cv2.blur(np.pad(raw, 1, mode="wrap"), (3, 3))[1:-1, 1:-1]
     fy = np.fft.fftfreq(h)[:, None]
     fx = np.fft.fftfreq(w)[None, :]
     fr = np.hypot(fx, fy)
@@ -367,7 +369,7 @@ def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=Non
     hi = 1.0 / pmin if fmax_override is None else fmax_override
     band = (fr >= lo) & (fr <= hi)
     prom = np.where(band, prom, 0.0)
-    peaks = (prom == ndi.maximum_filter(prom, size=5, mode="wrap")) & (prom > 0)
+    peaks = (prom == cv2.dilate(np.pad(prom, 2, mode="wrap"), np.ones((5, 5), np.uint8))[2:-2, 2:-2]) & (prom > 0)
     half = (fy > 0) | ((fy == 0) & (fx > 0))
     peaks &= half
     idx = np.argwhere(peaks)
