@@ -420,14 +420,29 @@ def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=Non
     return out
 
 
+def _gaussian(img: np.ndarray, sigma: float) -> np.ndarray:
+    """scipy.ndimage.gaussian_filter(img, sigma) (its kernel: truncated at 4 sigma, reflect border) as
+    one OpenCV separable filter (equal within 1e-15)."""
+    import cv2
+
+    r = int(4.0 * sigma + 0.5)
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    k /= k.sum()
+    a = np.asarray(img, np.float64)
+    return cv2.sepFilter2D(a, cv2.CV_64F, k, k, borderType=cv2.BORDER_REFLECT)
+
+
 def _tile_keep(img: np.ndarray, tile: int, pitch: float, ratio: float = 0.6) -> np.ndarray:
     """Tiles (in `_tile_amplitudes` order) without a strong edge of the lit area: an edge (a field stop,
     the dark corners of a rotated lattice) has energy at every frequency and would bias the phases."""
-    from scipy import ndimage as ndi
+    import cv2
 
     h, w = img.shape
     size = max(3, int(round(2 * pitch)))
-    local = ndi.uniform_filter(img.astype(np.float32), size=size, mode="reflect")
+    # scipy.ndimage.uniform_filter(mode="reflect") is OpenCV's box filter with BORDER_REFLECT (the same
+    # window for odd and even sizes; equal within 6e-8 in float32)
+    local = cv2.blur(img.astype(np.float32), (size, size), borderType=cv2.BORDER_REFLECT)
     ny, nx = max(h // tile, 1), max(w // tile, 1)
     th, tw = h // ny, w // nx
     q = max(1, int(round(pitch / 2)))
@@ -628,7 +643,7 @@ def estimate_lattice(
     ty = -np.angle(zy.sum()) / (2 * np.pi)
     from scipy import ndimage as ndi
 
-    smooth = ndi.gaussian_filter(img, sigma=max(pitch0 / 8, 0.5))
+    smooth = _gaussian(img, max(pitch0 / 8, 0.5))
     best = None
     for sx in (0.0, 0.5):
         for sy in (0.0, 0.5):
