@@ -299,19 +299,19 @@ def decode(
     if fuse_levels:
         levels = levels_from_sums(stats["view_sums"])
     elif capture.white is not None:
-        # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty. Resampling
-        # is linear, so the dark frame's views are subtracted from the white frame's (a full-size
-        # white - dark was +1x the input at the peak).
+        # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty. Views and
+        # their sums are linear in the frame, so the dark frame's per-view sums are subtracted from the
+        # white frame's (no full-size white - dark: it was +1x the input at the peak).
         step = 3 if min(lattice.n_lenses) >= 30 else 1
 
-        def frame_views(frame):
-            return _views(frame if frame.ndim == 3 else frame[..., None], lattice, n_v, n_u, labels, False, step)[0]
+        def view_sums(frame):
+            v = _views(frame if frame.ndim == 3 else frame[..., None], lattice, n_v, n_u, labels, False, step)[0]
+            return v.sum(axis=(2, 3, 4), dtype=np.float64)
 
-        wviews = frame_views(capture.white)
+        sums = view_sums(capture.white)
         if capture.dark is not None:
-            wviews = wviews - frame_views(capture.dark)
-        levels = relative_view_levels(wviews)
-        del wviews
+            sums -= view_sums(capture.dark)
+        levels = levels_from_sums(sums)
     else:
         levels = relative_view_levels(views)
     roi = usable_views(levels, threshold=roi_threshold)
