@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 DEV_STAMP := $(VENV)/.installed-dev
 
-.PHONY: demo test setup setup-dev clean
+.PHONY: demo test test-avx2 setup setup-dev clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -26,6 +26,12 @@ demo: $(STAMP)
 
 test: $(DEV_STAMP)
 	$(BIN)/python -m pytest -q
+
+# The suite as an AVX2-only CPU sees it, on any x86-64 machine (an AMX one included): fp32 paths forced,
+# oneDNN and ATen limited to AVX2 kernels. Run it before committing a change to models, inference,
+# training or their tests on an AMX machine.
+test-avx2: $(DEV_STAMP)
+	IIMDEPTH_FP32=1 ONEDNN_MAX_CPU_ISA=AVX2 ATEN_CPU_CAPABILITY=avx2 $(BIN)/python -m pytest -q
 
 clean:
 	rm -rf $(VENV) demo_out

@@ -83,7 +83,7 @@ def load_model(weights: Path | None = None) -> tuple[Any, str]:
 
 # -- model variants (copies of the model; the fast paths themselves live in iimdepth.models.fast_cpu) --
 from iimdepth.models.fast_cpu import TwoStageCNN3D2D, fast_cpu_model  # noqa: E402
-from iimdepth.models.inference import to_channels_last  # noqa: E402
+from iimdepth.compute import to_channels_last  # noqa: E402
 
 
 class _Skip(Exception):

@@ -36,6 +36,7 @@ def test_two_stage_fp32_equals_forward(star, options, tile, workers):
     assert (out - ref).abs().max().item() < 1e-4
 
 
+@pytest.mark.bf16
 def test_two_stage_bf16_close(star):
     net = _net()
     with torch.inference_mode():
@@ -46,6 +47,7 @@ def test_two_stage_bf16_close(star):
     assert 0 < err < 0.02 * ref.abs().mean().item() + 1e-3
 
 
+@pytest.mark.bf16
 def test_two_stage_first_layer_in_fp32_is_closer(star):
     """The first 3D layer reads view differences: in fp32 (the default) it removes most of the bf16 error."""
     net = _net()
@@ -69,6 +71,7 @@ def test_fused_model_equals_forward(star):
         assert (fused(star) - net(star)).abs().max().item() < 1e-4
 
 
+@pytest.mark.bf16
 def test_predict_star_fast_path_matches(star):
     net = _net()
     s = star[0].numpy()

@@ -50,6 +50,7 @@ def test_tiled_equals_whole(net, star):
     assert np.abs(direct - whole).max() < 1e-4
 
 
+@pytest.mark.bf16
 def test_bf16_close_to_fp32(net, star):
     a = predict_star(net, star, precision="fp32")
     b = predict_star(net, star, precision="bf16")
@@ -118,7 +119,7 @@ def test_method_errors(net):
     grey = m.estimate(LightField(rng.random((9, 9, 16, 16, 1), dtype=np.float32)))
     assert grey.shape == (16, 16)
     # test-time augmentation over the 8 rotations/transposes makes the method exactly equivariant
-    from iimdepth.train.augment import dihedral
+    from iimdepth.lightfield import dihedral
 
     tta = CNNMethod(model=net, precision="fp32", tta=True)
     lf = LightField(rng.random((9, 9, 20, 20, 3), dtype=np.float32))
@@ -157,9 +158,9 @@ def test_registry_loads_the_shipped_weights():
 @shipped
 def test_rotated_input_predicts_the_rotated_output(scene):
     """Equivariance of the trained model under the whole-light-field rotations of the augmentation."""
-    from iimdepth.train.augment import dihedral
+    from iimdepth.lightfield import dihedral
 
-    m = CNNMethod(precision="bf16")
+    m = CNNMethod()  # the fast precision of this machine (bf16 where it has AMX/AVX512-BF16, else fp32)
     base = m.estimate(scene)
     err = np.abs(base - scene.disparity)[8:-8, 8:-8].mean()
     for g in (1, 4, 6):
@@ -173,6 +174,7 @@ def test_rotated_input_predicts_the_rotated_output(scene):
 
 
 @shipped
+@pytest.mark.bf16
 def test_bf16_matches_fp32_on_antinous_crop(antinous):
     from iimdepth.metrics import mse_x100
 

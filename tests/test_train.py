@@ -255,3 +255,15 @@ def test_train_command_errors(tmp_path):
     assert res.exit_code == 2 and "unknown key(s) epochz" in res.output
     res = CliRunner().invoke(cli, ["train", "--config", str(tmp_path / "none.toml")])
     assert res.exit_code == 2 and "no such config" in res.output
+
+
+def test_bf16_asked_for_without_fast_bf16_trains_in_fp32_and_says_so_once(tmp_path, cache, monkeypatch, capsys):
+    from iimdepth.compute import FORCE_FP32_ENV
+    from iimdepth.train.loop import train
+
+    monkeypatch.setenv(FORCE_FP32_ENV, "1")
+    cfg = make_cfg(tmp_path, cache, epochs=2, bf16=True)
+    s = train(cfg, progress=False)
+    assert s["reason"] == "done"
+    out = capsys.readouterr().out
+    assert out.count("training and validation run in fp32") == 1 and FORCE_FP32_ENV in out

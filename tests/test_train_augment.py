@@ -8,6 +8,7 @@ import pytest
 
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
+from iimdepth import lightfield as lfmod
 from iimdepth.train import augment as aug
 from iimdepth.warp import photometric_error
 
@@ -34,7 +35,7 @@ def test_reference_scene_is_consistent(scene):
 @pytest.mark.parametrize("g", range(8))
 def test_dihedral_keeps_the_warp_check(scene, g):
     base, _ = _check(scene.views, scene.disparity, scene.meta["visible"])
-    v, d, m = aug.dihedral(scene.views, scene.disparity, g, mask=scene.meta["visible"])
+    v, d, m = lfmod.dihedral(scene.views, scene.disparity, g, mask=scene.meta["visible"])
     good, wrong = _check(v, d, m)
     assert good < 1.5 * base + 1e-3 and wrong > 3 * good
     if g:
@@ -43,20 +44,20 @@ def test_dihedral_keeps_the_warp_check(scene, g):
 
 def test_dihedral_group_and_axes(scene):
     # g = 2 is a half turn: view (v, u) -> (V-1-v, U-1-u), pixel (y, x) -> (H-1-y, W-1-x)
-    v, d, _ = aug.dihedral(scene.views, scene.disparity, 2)
+    v, d, _ = lfmod.dihedral(scene.views, scene.disparity, 2)
     np.testing.assert_array_equal(v[0, 1], scene.views[8, 7][::-1, ::-1])
     # g = 4 is the transpose of both axis pairs
-    v, d, _ = aug.dihedral(scene.views, scene.disparity, 4)
+    v, d, _ = lfmod.dihedral(scene.views, scene.disparity, 4)
     np.testing.assert_array_equal(v[2, 5], scene.views[5, 2].transpose(1, 0, 2))
     np.testing.assert_array_equal(d, scene.disparity.T)
     with pytest.raises(InputError):
-        aug.dihedral(scene.views, scene.disparity, 8)
+        lfmod.dihedral(scene.views, scene.disparity, 8)
 
 
 @pytest.mark.parametrize("g", range(8))
 def test_dihedral_inverse_map(scene, g):
-    _, d, _ = aug.dihedral(scene.views, scene.disparity, g)
-    np.testing.assert_array_equal(aug.dihedral_inverse_map(d, g), scene.disparity)
+    _, d, _ = lfmod.dihedral(scene.views, scene.disparity, g)
+    np.testing.assert_array_equal(lfmod.dihedral_inverse_map(d, g), scene.disparity)
 
 
 def test_a_spatial_flip_alone_breaks_the_warp_check(scene):
@@ -67,7 +68,7 @@ def test_a_spatial_flip_alone_breaks_the_warp_check(scene):
 
 
 def test_negate_changes_the_sign(scene):
-    v, d = aug.negate(scene.views, scene.disparity)
+    v, d = lfmod.negate(scene.views, scene.disparity)
     good, wrong = _check(v, d, scene.meta["visible"])
     assert np.array_equal(d, -scene.disparity)
     assert wrong > 3 * good

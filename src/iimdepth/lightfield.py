@@ -229,3 +229,47 @@ class StarStack:
     @property
     def centre_view(self) -> np.ndarray:
         return self.views[0, self.n_views // 2]
+
+
+# -- geometric maps of the whole light field ---------------------------------------------------------
+# Spatial axes (H, W) and angular axes (V, U) turn *together*, so the disparity relation
+# ``p_view = p_centre - d * (a_view - a_centre)`` holds unchanged (one linear map R on both p and a).
+# The eight elements of the dihedral group are numbered g = 0..7: g % 4 quarter turns (numpy.rot90 on
+# (V, U) and on (H, W)), then a transpose when g >= 4; flips are among them (g = 6 is one). Reversing
+# both angular axes alone (`negate`) maps a - a_c to -(a - a_c) and so changes the sign of the disparity.
+#: Number of elements of the dihedral group of the square (rotations and transposes).
+N_DIHEDRAL = 8
+
+
+def dihedral(views: np.ndarray, disparity: np.ndarray | None, g: int, *, mask: np.ndarray | None = None):
+    """Apply dihedral element `g` (0..7) to a light field's views ``(V, U, H, W, C)`` and its maps ``(H, W)``.
+
+    Returns ``(views, disparity, mask)``; views are numpy views of the input (no copy), maps likewise.
+    Disparity values are unchanged (see the comment above `N_DIHEDRAL`).
+    """
+    if not 0 <= g < N_DIHEDRAL:
+        raise InputError(f"dihedral element must be in 0..7, got {g}")
+    k, t = g % 4, g >= 4
+    v = np.rot90(views, k, axes=(0, 1))
+    v = np.rot90(v, k, axes=(2, 3))
+    maps = [disparity, mask]
+    maps = [None if m is None else np.rot90(m, k, axes=(0, 1)) for m in maps]
+    if t:
+        v = v.transpose(1, 0, 3, 2, 4)
+        maps = [None if m is None else m.T for m in maps]
+    return v, maps[0], maps[1]
+
+
+def dihedral_inverse_map(a: np.ndarray, g: int) -> np.ndarray:
+    """Undo `dihedral` element `g` on a map ``(H, W, ...)``: ``dihedral_inverse_map(dihedral(.., m, g)[1], g) == m``."""
+    if not 0 <= g < N_DIHEDRAL:
+        raise InputError(f"dihedral element must be in 0..7, got {g}")
+    k, t = g % 4, g >= 4
+    if t:
+        a = np.swapaxes(a, 0, 1)
+    return np.rot90(a, -k, axes=(0, 1))
+
+
+def negate(views: np.ndarray, disparity: np.ndarray | None):
+    """Reverse both angular axes: the same scene with disparity ``-d`` (returns views, disparity)."""
+    return views[::-1, ::-1], None if disparity is None else -disparity

@@ -1,25 +1,21 @@
-"""Fast CPU inference paths (oneDNN, bf16 on AMX): same arithmetic as the models' own forward, organised
-for the CPU. Measurements behind each choice are in docs/performance.md (``benchmarks/bench_network.py``).
+"""Fast CPU inference paths (oneDNN): the same arithmetic as the models' own forward, organised for the CPU.
 
 * `fast_cpu_model(model)`: a copy with bf16 (or fp32) weights in channels-last layouts and every
   ``Conv + ReLU`` pair of an ``nn.Sequential`` fused into one oneDNN call
   (``torch.ops.mkldnn._convolution_pointwise``, the kernel ``torch.compile`` emits on CPU): the ReLU
-  becomes a post-op instead of a re-read of the whole activation (+25 % on this CPU).
+  becomes a post-op instead of a second pass over the whole activation.
 * `TwoStageCNN3D2D`: the paper's network (`iimdepth.models.paper.CNN3D2D`) run in two tiled stages --
   the four 3D branches tile by tile with only the 4 px of context their VALID convolutions need, into one
-  channels-last feature buffer per pair, then the 2D stacks tile by tile with their 7 px -- and tiles
-  run in parallel, one oneDNN thread each. 512x512 antinous: 1.39 s against 2.50 s for bf16 autocast with
-  channels-last weights (76 % vs 42 % of the measured bf16 matmul peak, 2 cores).
+  channels-last feature buffer per pair, then the 2D stacks tile by tile with their 7 px -- with tiles
+  run in parallel, one oneDNN thread each.
 
 Precision: bf16 weights and activations in the heavy layers; the zero-mean normalisation, the first 3D
-layer (`fp32_head`, 1.7 % of the FLOPs), the last `fp32_tail` 2D layers (1.4 % of the 2D work) and the merge
-stay fp32. A bf16 *input* to the first layer costs more accuracy than every other rounding together: its
-3x3x3 kernels take differences of neighbouring views, and 2^-9 of the intensity is a large share of those
-(antinous, bf16-exact weights: MSE x100 -0.041 vs fp32 with a bf16 first layer, +0.006 with an fp32 one;
-max |diff| 0.156 -> 0.027 px). A bf16 *output* alone is quantised in steps of 2^-6 = 0.016 px at |d| in
-[2, 4) (rms 0.0045 px), a floor that no training removes: hence the fp32 tail. The shipped weights are
-stored in bf16 (`iimdepth.models.inference.save_weights`), so the fp32 reference path and this one use the
-same weights.
+layer (`fp32_head`, 1.7 % of the FLOPs), the last `fp32_tail` 2D layers and the merge stay fp32. The first
+layer's 3x3x3 kernels take differences of neighbouring views, of which bf16's 2^-9 relative rounding is a
+large share; a bf16 output is quantised in steps of 2^-6 px at |d| in [2, 4). The shipped weights are
+stored in bf16, so the fp32 reference path and this one use the same weights. The bf16 paths are chosen
+only where `iimdepth.compute` finds fast bf16 kernels; the measurements behind every choice are in
+docs/performance.md (``benchmarks/bench_network.py``).
 """
 
 from __future__ import annotations
@@ -30,6 +26,8 @@ import functools
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from iimdepth.compute import require_bf16_kernels, to_channels_last
 
 
 @functools.lru_cache(maxsize=None)  # asked once per convolution call: look it up once
@@ -93,10 +91,9 @@ def fuse_conv_relu(model: nn.Module) -> int:
 def fast_cpu_model(model: nn.Module, *, dtype: str = "bf16") -> nn.Module:
     """A copy of `model` with bf16 (or fp32) weights in channels-last layouts and every conv+ReLU fused;
     it takes the same fp32 input (the normalisation stays in fp32)."""
-    from iimdepth.models.inference import to_channels_last
-
     fast = copy.deepcopy(model).eval()
     if dtype == "bf16":
+        require_bf16_kernels(torch.device("cpu"), "a bf16 model")
         fast = fast.to(torch.bfloat16)
     to_channels_last(fast)
     fuse_conv_relu(fast)
@@ -114,13 +111,12 @@ class TwoStageCNN3D2D:
 
     * stage 1, per direction and per output tile: the four 3D convolutions with their 4 px of context
       (not the 11 px of the whole network); the first layer runs as a 2D convolution over the three
-      neighbouring views stacked as channels (3 input channels fit oneDNN's AMX kernels poorly: 9.1 ->
-      3.6 ms per 150 px tile); each tile's 128 maps go into a whole-image channels-last buffer per pair
+      neighbouring views stacked as channels (3 input channels fit oneDNN's AMX kernels poorly); each tile's 128 maps go into a whole-image channels-last buffer per pair
       (bf16: 64 MB per direction at 512x512);
     * stage 2, per pair and per output tile: the seven 2D convolutions with their 7 px of context.
 
     ``workers`` tiles run at once, one oneDNN thread each: two threads on one small convolution
-    synchronise per layer, two tiles keep both cores busy (256x256 on a loaded machine: 4.1 -> 2.1 s).
+    synchronise per layer, two tiles keep both cores busy.
     In fp32 (``dtype="fp32"``) the result equals ``net(star)`` to float rounding (tested).
     """
 
@@ -130,6 +126,8 @@ class TwoStageCNN3D2D:
             raise ValueError("TwoStageCNN3D2D needs a cnn3d2d network whose branches end with one view")
         if dtype not in ("bf16", "fp32"):
             raise ValueError(f"dtype must be 'bf16' or 'fp32', got {dtype!r}")
+        if dtype == "bf16":
+            require_bf16_kernels(torch.device("cpu"), "the bf16 two-stage path")
         self.net, self.tile, self.workers = net, int(tile), max(1, int(workers))
         self.dt = torch.bfloat16 if dtype == "bf16" else torch.float32
         cl3, cl2 = torch.channels_last_3d, torch.channels_last

@@ -6,11 +6,11 @@
   centre of each tile is kept. The cuboid means used for the zero-mean normalisation are those of the
   whole image, so the result equals a whole-image pass up to float rounding, with peak memory bounded by
   the tile size (a 512 px tile of the paper's network needs about 2 GB in bf16).
-* Precision: ``"auto"`` uses bf16 autocast where the device supports it (CPUs with AMX or AVX512-BF16
-  through oneDNN, CUDA GPUs with bf16) and fp32 elsewhere; ``"fp32"`` is the reference path.
-* Weights: ``<name>.safetensors`` (tensors, stored as float16 to keep the file under 5 MB; loaded as
-  float32) and ``<name>.json`` (model name, constructor options, training summary). The shipped pair is
-  in ``iimdepth/models/weights/``.
+* Precision (`iimdepth.compute`): ``"auto"`` uses bf16 where it is the faster precision (CPUs with AMX or
+  AVX512-BF16, CUDA GPUs with bf16) and fp32 elsewhere; ``"fp32"`` is the reference path.
+* Weights: ``<name>.safetensors`` (tensors, stored as bfloat16 to keep the file small; loaded as float32)
+  and ``<name>.json`` (model name, constructor options, training summary). The shipped weights are in
+  ``iimdepth/models/weights/``.
 * `CNNMethod` wraps a network as a `iimdepth.methods.DepthMethod` (``get_method("cnn3d2d")``), loading
   the shipped weights by default.
 """
@@ -25,8 +25,9 @@ from typing import Any
 
 import numpy as np
 
+from iimdepth.compute import autocast, resolve_device, resolve_precision, to_channels_last
 from iimdepth.errors import InputError
-from iimdepth.lightfield import LightField
+from iimdepth.lightfield import N_DIHEDRAL, LightField, dihedral, dihedral_inverse_map
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "cnn3d2d.safetensors"
@@ -34,84 +35,12 @@ DEFAULT_WEIGHTS = WEIGHTS_DIR / "cnn3d2d.safetensors"
 FAST_CPU_TILE = 128
 
 
-# -- devices and precision ---------------------------------------------------------------------------
-def resolve_device(device: str | None = "auto"):
-    """``"auto"`` -> CUDA when available, else CPU; ``"cpu"``/``"cuda"``/``"cuda:N"`` as given."""
-    import torch
-
-    if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError) as exc:
-        raise InputError(f"device {device!r} is not a torch device ({exc})") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise InputError("device 'cuda' was asked for but no CUDA GPU is available")
-    return dev
-
-
-def bf16_supported(device) -> bool:
-    """Whether bf16 autocast is fast (not emulated) on `device`."""
-    import torch
-
-    if device.type == "cuda":
-        return bool(torch.cuda.is_bf16_supported())
-    if device.type != "cpu":
-        return False
-    try:
-        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            return False
-    except (AttributeError, RuntimeError):
-        return False
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return True  # oneDNN says yes; trust it where cpuinfo is not readable
-    return any(f in flags for f in ("amx_bf16", "avx512_bf16"))
-
-
-def resolve_precision(precision: str, device) -> str:
-    if precision not in ("auto", "bf16", "fp32"):
-        raise InputError(f"precision must be 'auto', 'bf16' or 'fp32', got {precision!r}")
-    if precision == "auto":
-        return "bf16" if bf16_supported(device) else "fp32"
-    return precision
-
-
-def _autocast(device, precision: str):
-    import contextlib
-
-    import torch
-
-    if precision == "bf16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
-def to_channels_last(model):
-    """Store conv weights channels-last (``channels_last_3d`` for 3D), in place; returns `model`.
-
-    oneDNN then keeps activations in its preferred layout between layers instead of reordering them
-    around every convolution: about 1.4x faster training steps and up to 2.5x faster inference on this
-    CPU (see docs/performance.md); the arithmetic is the same up to rounding order.
-    """
-    import torch
-
-    for m in model.modules():
-        if isinstance(m, torch.nn.Conv3d):
-            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last_3d)
-        elif isinstance(m, torch.nn.Conv2d):
-            m.weight.data = m.weight.data.contiguous(memory_format=torch.channels_last)
-    return model
-
-
 # -- weights ----------------------------------------------------------------------------------------
 def save_weights(model, path: str | os.PathLike, *, meta: dict | None = None, dtype: str = "bfloat16") -> Path:
     """Write ``path`` (.safetensors) and its ``.json`` metadata atomically.
 
     ``dtype``: ``"bfloat16"`` (default: half the size, and the bf16 paths then compute with exactly the
-    weights of the fp32 reference path -- rounding fp16 weights to bf16 at run time moved antinous' MSE x100
-    by -0.22, see `iimdepth.models.fast_cpu`), ``"float16"`` or ``"float32"``.
+    weights of the fp32 reference path; docs/performance.md), ``"float16"`` or ``"float32"``.
     """
     import torch
     from safetensors.torch import save_file
@@ -187,7 +116,7 @@ def load_weights(path: str | os.PathLike | None = None, *, device: str | None = 
 
     path = Path(DEFAULT_WEIGHTS if path is None else path)
     if not path.is_file():
-        hint = " (the package ships none: train with 'iimdepth train')" if path == DEFAULT_WEIGHTS else ""
+        hint = " (the installed package is incomplete: reinstall iimdepth)" if path == DEFAULT_WEIGHTS else ""
         raise InputError(f"{path}: weights file not found{hint}")
     info = read_weights_info(path)
     state = read_weights_state(path)
@@ -239,9 +168,10 @@ def predict_star(
     precision : {"auto", "bf16", "fp32"}
     device : torch device string, default: the model's device
     fast : bool, default True
-        On a CPU in bf16, run the paper's network through `iimdepth.models.fast_cpu.TwoStageCNN3D2D`
-        (bf16 weights, fused conv+ReLU, two tiled stages, tiles in parallel: 1.53 vs 2.63 s at 512x512);
-        other networks, other devices and fp32 use the model's own forward (under autocast for bf16).
+        On a CPU, run the paper's network through `iimdepth.models.fast_cpu.TwoStageCNN3D2D` (fused
+        conv+ReLU, two tiled stages, tiles in parallel; bf16 weights in bf16; in fp32 equal to the model's
+        forward to float rounding; docs/performance.md). ``fast=False``, other networks and other devices
+        use the model's own forward (under autocast for bf16): the reference path.
     """
     import torch
 
@@ -256,11 +186,11 @@ def predict_star(
     # float64 accumulation without a float64 copy of the star (the copy was +3.4 GB at 2048x2048)
     mean = torch.from_numpy(star.mean(axis=(1, 2, 3, 4), dtype=np.float64).astype(np.float32))[None].to(dev)
     runner = model
-    if fast and dev.type == "cpu" and prec == "bf16":
+    if fast and dev.type == "cpu":
         from iimdepth.models.fast_cpu import TwoStageCNN3D2D, supports_two_stage
 
         if supports_two_stage(model):
-            runner = TwoStageCNN3D2D(model, tile=FAST_CPU_TILE, workers=torch.get_num_threads())
+            runner = TwoStageCNN3D2D(model, tile=FAST_CPU_TILE, dtype=prec, workers=torch.get_num_threads())
     m = int(model.margin)
     out = np.empty((h, w), np.float32)
     spans = [(ys, xs) for ys in tile_spans(h, tile) for xs in tile_spans(w, tile)]
@@ -270,7 +200,7 @@ def predict_star(
     model.eval()
     try:
         # the fast path sets its own dtypes (its fp32 tail must not be autocast to bf16)
-        with torch.inference_mode(), _autocast(dev, prec if runner is model else "fp32"):
+        with torch.inference_mode(), autocast(dev, prec if runner is model else "fp32"):
             for (y0, y1), (x0, x1) in tqdm(spans, desc="tiles", unit="tile", disable=not progress or len(spans) == 1,
                                            leave=False):
                 a0, a1 = max(0, y0 - m), min(h, y1 + m)
@@ -307,8 +237,7 @@ class CNNMethod:
     progress : bool, default False
     tta : bool, default False
         Test-time augmentation: average the predictions of the 8 rotations/transposes of the whole light
-        field (each mapped back), 8x the work. Shipped weights on antinous (no WMF): MSE x100 15.98 ->
-        12.55, BadPix(0.07) 60.5 -> 47.8 % (each single rotation scores 12.6-17.4 / 56.8-60.5 %).
+        field (each mapped back), 8x the work (its scores: docs/model_card_cnn3d2d.md).
     """
 
     name = "cnn3d2d"
@@ -343,8 +272,6 @@ class CNNMethod:
             d = predict_star(self.model, t, tile=self.tile, precision=self.precision, progress=self.progress)
             return d / np.float32(star.interval)
         from tqdm.auto import tqdm
-
-        from iimdepth.train.augment import N_DIHEDRAL, dihedral, dihedral_inverse_map
 
         acc = np.zeros(lf.size, np.float64)
         # transform the whole light field, extract the star, map back

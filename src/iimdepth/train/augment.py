@@ -3,12 +3,9 @@
 Geometric augmentations act on the spatial axes (H, W) and the angular axes (V, U) *together*, with the
 same rotation/transpose, so the HCI disparity relation ``p_view = p_centre - d * (a_view - a_centre)``
 holds unchanged (apply one linear map R to both p and a: ``R p_view = R p_centre - d * R (a - a_c)``).
-The star is extracted afterwards; stacks are never permuted by hand. The eight elements of the
-dihedral group are numbered ``g = 0..7``: ``g % 4`` quarter turns (`numpy.rot90` on (V, U) and on (H, W)),
-then a transpose when ``g >= 4``; flips are among them (e.g. ``g = 6`` is a flip).
-
-Reversing both angular axes alone (``negate``) maps view ``a - a_c`` to ``-(a - a_c)`` and so changes the
-sign of the disparity; spatial scaling by s scales disparity by s.
+The star is extracted afterwards; stacks are never permuted by hand. The geometric maps themselves
+(`dihedral`, `dihedral_inverse_map`, `negate`) live with the light field (`iimdepth.lightfield`): test-time
+augmentation uses them too. Spatial scaling by s (`rescale`) scales disparity by s.
 
 Photometric augmentations (gain, colour, gamma, grey, noise) are the same for every view except the
 noise, which is drawn per pixel of every view.
@@ -21,43 +18,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from iimdepth.errors import InputError
-
-N_DIHEDRAL = 8
-
-
-def dihedral(views: np.ndarray, disparity: np.ndarray | None, g: int, *, mask: np.ndarray | None = None):
-    """Apply dihedral element `g` (0..7) to a light field's views ``(V, U, H, W, C)`` and its maps ``(H, W)``.
-
-    Returns ``(views, disparity, mask)``; views are numpy views of the input (no copy), maps likewise.
-    Disparity values are unchanged (see the module docstring).
-    """
-    if not 0 <= g < N_DIHEDRAL:
-        raise InputError(f"dihedral element must be in 0..7, got {g}")
-    k, t = g % 4, g >= 4
-    v = np.rot90(views, k, axes=(0, 1))
-    v = np.rot90(v, k, axes=(2, 3))
-    maps = [disparity, mask]
-    maps = [None if m is None else np.rot90(m, k, axes=(0, 1)) for m in maps]
-    if t:
-        v = v.transpose(1, 0, 3, 2, 4)
-        maps = [None if m is None else m.T for m in maps]
-    return v, maps[0], maps[1]
-
-
-def dihedral_inverse_map(a: np.ndarray, g: int) -> np.ndarray:
-    """Undo `dihedral` element `g` on a map ``(H, W, ...)``: ``dihedral_inverse_map(dihedral(.., m, g)[1], g) == m``."""
-    if not 0 <= g < N_DIHEDRAL:
-        raise InputError(f"dihedral element must be in 0..7, got {g}")
-    k, t = g % 4, g >= 4
-    if t:
-        a = np.swapaxes(a, 0, 1)
-    return np.rot90(a, -k, axes=(0, 1))
-
-
-def negate(views: np.ndarray, disparity: np.ndarray | None):
-    """Reverse both angular axes: the same scene with disparity ``-d`` (returns views, disparity)."""
-    return views[::-1, ::-1], None if disparity is None else -disparity
-
 
 def rescale(views: np.ndarray, disparity: np.ndarray, size: tuple[int, int], mask: np.ndarray | None = None):
     """Resize every view to ``size = (h, w)``; disparity is resampled (nearest) and multiplied by the scale.

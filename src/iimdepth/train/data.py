@@ -28,7 +28,7 @@ import torch
 
 from iimdepth.epi import crop_with_context, patch_origins, star_views_from_lf
 from iimdepth.errors import InputError
-from iimdepth.lightfield import LightField
+from iimdepth.lightfield import N_DIHEDRAL, LightField, dihedral, negate
 from iimdepth.train import augment as aug
 
 
@@ -279,9 +279,9 @@ class PatchSampler:
             disp = crop_with_context(s.disparity, y, x, P, c, axes=(0, 1))
             mask = None if s.mask is None else crop_with_context(s.mask, y, x, P, c, axes=(0, 1))
         if a.geometric:
-            views, disp, mask = aug.dihedral(views, disp, int(self.rng.integers(aug.N_DIHEDRAL)), mask=mask)
+            views, disp, mask = dihedral(views, disp, int(self.rng.integers(N_DIHEDRAL)), mask=mask)
         if a.negate and self.rng.random() < 0.5:
-            views, disp = aug.negate(views, disp)
+            views, disp = negate(views, disp)
         star = star_views_from_lf(views, n_views=d.n_views, interval=d.interval)  # (4, N, S, S, C)
         # Photometric changes are per view: applying them to the selected views equals applying them to
         # the whole light field and then selecting. Noise is added per batch (`batch`), drawn once per

@@ -60,8 +60,11 @@ def masked_mae(pred, gt, mask):
     return (torch.abs(pred.float() - gt) * m).sum() / m.sum().clamp_min(1.0)
 
 
-def validate(model, scenes: list, cfg: Config, *, device) -> dict:
-    """Metrics (mean over the validation scenes) of `model` on `scenes` [(name, LightField)]."""
+def validate(model, scenes: list, cfg: Config, *, device, precision: str = "fp32") -> dict:
+    """Metrics (mean over the validation scenes) of `model` on `scenes` [(name, LightField)].
+
+    `precision` is the training steps' (`iimdepth.compute.training_precision`), never bf16 on a CPU
+    without bf16 kernels."""
     from iimdepth.epi import star_tensor
     from iimdepth.models.inference import predict_star
 
@@ -74,7 +77,7 @@ def validate(model, scenes: list, cfg: Config, *, device) -> dict:
     for _, lf in scenes:
         star = lf.star(n_views=n, interval=cfg.data.interval)
         d = predict_star(model, star_tensor(star), tile=cfg.validation.tile,
-                         precision="bf16" if cfg.train.bf16 else "fp32", device=str(device))
+                         precision=precision, device=str(device))
         d = d / star.interval
         rows.append(error_metrics(d, lf.disparity, border=cfg.validation.border))
     return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
@@ -176,7 +179,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     import iimdepth.io.hci  # noqa: F401
     import iimdepth.metrics  # noqa: F401
     from iimdepth.models import build_model
-    from iimdepth.models.inference import resolve_device
+    from iimdepth.compute import resolve_device, to_channels_last, training_precision, why_not_bf16
     from iimdepth.train.data import PatchSampler, batch_stream, load_scenes, stream_seed
 
     t_cfg, d_cfg = cfg.train, cfg.data
@@ -222,8 +225,6 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     torch.manual_seed(t_cfg.seed)
     model = build_model(cfg.model.name, **cfg.model.options).to(device)
     if t_cfg.channels_last:
-        from iimdepth.models.inference import to_channels_last
-
         to_channels_last(model)
     opt = torch.optim.Adam(model.parameters(), lr=t_cfg.lr)
     epoch, step_in_epoch, global_step, wall_s, log_rows = 0, 0, 0, 0.0, []
@@ -269,8 +270,10 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     net = model
     if distributed:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    use_bf16 = t_cfg.bf16 and (device.type == "cuda" or _bf16_cpu())
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=use_bf16)
+    precision = training_precision(t_cfg.bf16, device)
+    if t_cfg.bf16 and precision == "fp32" and is_main:  # said once per run, not per step
+        tqdm.write(f"[train] bf16 = true, but {why_not_bf16(device)}: training and validation run in fp32")
+    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
 
     stop_flag = {"stop": False}
 
@@ -372,7 +375,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
                 if val_scenes and (epoch % cfg.validation.every == 0 or epoch == t_cfg.epochs):
                     tv = time.time()
                     try:
-                        metrics = validate(model, val_scenes, cfg, device=device)
+                        metrics = validate(model, val_scenes, cfg, device=device, precision=precision)
                     except Exception as exc:  # a validation failure must not kill a long run
                         tqdm.write(f"epoch {epoch}: validation failed ({type(exc).__name__}: {exc})")
                         metrics = {"mse_x100": math.inf, "badpix_0.07": math.nan}
@@ -409,14 +412,6 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
             dist.destroy_process_group()
     return {"epoch": epoch, "global_step": global_step, "wall_s": wall_s, "reason": reason if epoch < t_cfg.epochs else "done",
             "best_val_mse_x100": best, "steps_per_epoch": steps_per_epoch, "out": str(out), "world_size": world}
-
-
-def _bf16_cpu() -> bool:
-    import torch
-
-    from iimdepth.models.inference import bf16_supported
-
-    return bf16_supported(torch.device("cpu"))
 
 
 def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which: str = "best",
