@@ -14,8 +14,8 @@ from iimdepth.io.pfm import write_pfm
 SRC = Path(__file__).resolve().parents[1] / "src"
 
 
-def run_cli(*args, cwd=None):
-    env = dict(os.environ, PYTHONPATH=str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+def run_cli(*args, cwd=None, env_extra=None):
+    env = dict(os.environ, PYTHONPATH=str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""), **(env_extra or {}))
     return subprocess.run([sys.executable, "-m", "iimdepth", *map(str, args)], capture_output=True,
                           text=True, env=env, cwd=cwd, timeout=120)
 
@@ -119,3 +119,16 @@ def test_info_on_weights_prints_the_parameter_count(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"not weights")
     r = run_cli("info", tmp_path / "bad.safetensors")
     assert r.returncode == 2 and "safetensors" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_info_without_path_prints_the_compute_path():
+    """`iimdepth info` alone: version, device, precision and ISA the networks use here."""
+    import torch
+
+    res = run_cli("info")
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert lines[0].startswith("iimdepth ")
+    assert lines[1].startswith("compute: cpu, ") and f"ISA {torch.backends.cpu.get_cpu_capability()}" in lines[1]
+    forced = run_cli("info", env_extra={"IIMDEPTH_FP32": "1"})
+    assert "compute: cpu, fp32," in forced.stdout and "IIMDEPTH_FP32" in forced.stdout

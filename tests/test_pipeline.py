@@ -174,6 +174,7 @@ def test_outputs_metrics_and_report(tmp_path):
     assert m["method"] == {"name": "epi-st", "choice": "requested", "interval": 1, "n_views": 9, "options": {},
                            "defaults_for_captures": {"disparity_range": [-1.0, 1.0]}}
     assert m["settings"]["wmf"] is True and m["wmf"]["applied"] is True
+    assert m["compute"]["network"] is False and "cpu_flags" in m["compute"]  # a classical method
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") >= 7
     assert "http://" not in html and "https://" not in html  # self-contained
@@ -393,6 +394,13 @@ def test_the_network_runs_in_the_pipeline(tmp_path, monkeypatch):
                                                  progress=False))
     assert res.metrics["method"]["name"] == "cnn3d2d"
     assert "defaults_for_captures" not in res.metrics["method"]  # the network takes no disparity range
+    import torch
+
+    from iimdepth.compute import bf16_fast
+
+    compute = res.metrics["compute"]  # the network's compute path, as `iimdepth info` prints it
+    assert compute["network"] is True and compute["device"] == "cpu" and compute["isa"]
+    assert compute["precision"] == ("bf16" if bf16_fast(torch.device("cpu")) else "fp32")
     assert res.disparity_raw.shape == lf.size and np.isfinite(res.disparity_raw).all()
     assert is_finished(tmp_path / "out")
     _, info = choose_method("cnn3d2d", {"weights": str(weights)})

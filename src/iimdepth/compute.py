@@ -130,9 +130,9 @@ def why_not_bf16(device) -> str:
     if _torch_cpu_bf16() and not _onednn_isa_allows("AVX512_CORE"):
         return f"ONEDNN_MAX_CPU_ISA={os.environ.get('ONEDNN_MAX_CPU_ISA')} excludes the bf16 kernels"
     if not _torch_cpu_bf16():
-        return (f"this CPU (ISA {isa_name()}) has neither AVX512BW+AVX512VL+AVX512DQ nor AVX-NE-CONVERT, "
+        return (f"the CPU, ISA {isa_name()}, has neither AVX512BW+AVX512VL+AVX512DQ nor AVX-NE-CONVERT, "
                 "which oneDNN's bf16 kernels need")
-    return f"this CPU (ISA {isa_name()}) has no AMX or AVX512-BF16: bf16 would be slower than fp32"
+    return f"the CPU, ISA {isa_name()}, has no AMX or AVX512-BF16: bf16 would be slower than fp32"
 
 
 def resolve_precision(precision: str, device) -> str:
@@ -217,6 +217,17 @@ def compute_path(device: str | None = "auto", precision: str = "auto") -> dict:
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
     }
+
+
+def method_compute(method) -> dict:
+    """What metrics.json records: the method's network compute path (its ``compute`` property), or, for a
+    method without a network, the CPU alone (no torch import)."""
+    path = getattr(method, "compute", None)
+    if isinstance(path, dict):
+        return {"network": True, **path}
+    flags = cpu_flags()
+    return {"network": False, "cpu": _cpu_model(), "machine": platform.machine(),
+            "cpu_flags": [f for f in RELEVANT_FLAGS if f in flags]}
 
 
 def describe(path: dict) -> str:

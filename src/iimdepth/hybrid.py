@@ -160,6 +160,11 @@ class NetworkCostVolume:
             raise InputError(f"cnn3d2d-cv: bad cost options {sorted(cost)} ({exc})") from None
         self.wmf_radius, self.wmf_sigma = int(wmf_radius), float(wmf_sigma)
 
+    @property
+    def compute(self) -> dict:
+        """The compute path of the network inside (`iimdepth.models.inference.CNNMethod.compute`)."""
+        return self.net.compute
+
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
         from iimdepth.classical.cost_volume import subpixel_argmin

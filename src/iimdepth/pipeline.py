@@ -37,6 +37,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError
 from iimdepth.io.atomic import to_jsonable
 from iimdepth.lightfield import LightField
@@ -613,6 +614,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                       "view_step_px": view_step, **loaded.info},
             "method": {**method_info, "interval": int(interval), "n_views": settings.n_views,
                        "options": to_jsonable(settings.method_options)},
+            "compute": method_compute(method),
             "wmf": {"applied": settings.wmf, "radius": wmf_radius, "sigma": settings.wmf_sigma},
             "optics": {"source": optics_source, "unit": optics.unit, **to_jsonable(optics.to_dict()),
                        "derived": to_jsonable(optics.derived())},

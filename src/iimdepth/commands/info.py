@@ -100,9 +100,34 @@ def _describe_weights(path: Path) -> list[str]:
     return lines
 
 
+def describe_compute() -> list[str]:
+    """The compute path the networks take on this machine (`iimdepth.compute`), in a few lines."""
+    from iimdepth import __version__
+    from iimdepth.compute import compute_path, describe, why_not_bf16
+
+    import torch
+
+    path = compute_path()
+    lines = [f"iimdepth {__version__}", f"compute: {describe(path)}",
+             f"cpu: {path['cpu']} ({path['machine']}), flags: {', '.join(path['cpu_flags']) or 'none of note'}"]
+    if path["precision"] != "bf16":
+        lines.append(f"bf16: not used ({why_not_bf16(torch.device(path['device']))})")
+    return lines
+
+
 @click.command("info")
-@click.argument("path", type=click.Path(path_type=Path))
-def command(path: Path) -> None:
-    """Describe what PATH holds: a light-field folder, an image (capture), a PFM map or network weights."""
-    for line in describe(path):
+@click.argument("path", type=click.Path(path_type=Path), required=False)
+def command(path: Path | None) -> None:
+    """Describe what PATH holds: a light-field folder, an image (capture), a PFM map or network weights.
+
+    Without PATH: the version and the compute path (device, precision, CPU instruction set) that the
+    networks use on this machine; with PATH it ends with the compute line."""
+    if path is not None:
+        for line in describe(path):
+            click.echo(line)
+        from iimdepth.compute import compute_path, describe as describe_path
+
+        click.echo(f"compute: {describe_path(compute_path())}")
+        return
+    for line in describe_compute():
         click.echo(line)

@@ -251,6 +251,13 @@ class CNNMethod:
         self.progress = progress
         self.tta = bool(tta)
 
+    @property
+    def compute(self) -> dict:
+        """The compute path of this network (`iimdepth.compute.compute_path`): device, precision, ISA."""
+        from iimdepth.compute import compute_path
+
+        return compute_path(str(self.device), self.precision)
+
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity in pixels per step of `lf`'s view grid (HCI convention)."""
         from iimdepth.epi import star_tensor
