@@ -107,13 +107,13 @@ def tiled(model, x, mean, tile: int):
 
 
 def build_variants(net, x32: "torch.Tensor", *, compile_: bool, tiles: tuple[int, ...],
-                   jit: bool = False) -> list[dict[str, Any]]:
-    """Each variant: name, a zero-argument ``run`` returning the (H, W) fp32 map, setup seconds, note."""
+                   jit: bool = False, bf16: bool = True) -> list[dict[str, Any]]:
+    """Each variant: name, a zero-argument ``run`` returning the (H, W) fp32 map, setup seconds, note.
+
+    ``bf16=False`` (a CPU without fast bf16 kernels, `iimdepth.compute.bf16_fast`): the fp32 variants only."""
     import torch
 
     mean = net.cuboid_mean(x32)
-    xb = x32.to(torch.bfloat16)
-    auto = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
     out: list[dict[str, Any]] = []
 
     def add(name, fn, setup=0.0, note="", threads=None):
@@ -121,6 +121,22 @@ def build_variants(net, x32: "torch.Tensor", *, compile_: bool, tiles: tuple[int
 
     add("fp32 (reference path)", lambda: net(x32)[0].float())
     cl32 = to_channels_last(copy.deepcopy(net))
+    if not bf16:
+        add("fp32 + channels-last weights", lambda: cl32(x32)[0].float())
+        fused32 = fast_cpu_model(net, dtype="fp32")
+        add("fp32 + channels-last + fused conv+ReLU", lambda: fused32(x32)[0].float())
+        for t in tiles:
+            two = TwoStageCNN3D2D(net, tile=t, dtype="fp32")
+            add(f"fp32 two-stage, {t} px tiles", lambda two=two: two(x32, mean)[0],
+                note="TwoStageCNN3D2D(dtype='fp32')")
+        nthreads = torch.get_num_threads()
+        if tiles and nthreads > 1:
+            twop = TwoStageCNN3D2D(net, tile=tiles[0], dtype="fp32", workers=nthreads)
+            add(f"fp32 two-stage {tiles[0]} px, {nthreads} tiles in parallel x 1 thread (shipped fp32 path)",
+                lambda: twop(x32, mean)[0], note="predict_star(precision='fp32')")
+        return out
+    xb = x32.to(torch.bfloat16)
+    auto = lambda: torch.autocast("cpu", dtype=torch.bfloat16)  # noqa: E731
 
     def run_auto():
         with auto():
@@ -246,7 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     print(format_reference(ref))
     if training_running():
         print("\n** WARNING: an 'iimdepth train' process is running; the timings below are not representative **")
-    peak32, peak16 = ref["peak_fp32_flops"], ref["peak_bf16_flops"]
+    peak32, peak16 = ref["peak_fp32_flops"], ref.get("peak_bf16_flops")
+    from iimdepth.compute import bf16_fast
+
+    has_bf16 = bf16_fast(torch.device("cpu")) and peak16 is not None
+    pct16 = (lambda rate: 100 * rate / peak16) if peak16 else (lambda rate: float("nan"))  # noqa: E731
 
     net, weights_desc = load_model(args.weights)
     star, gt, scene_desc = load_scene(args.size, scene=args.scene)
@@ -258,10 +278,13 @@ def main(argv: list[str] | None = None) -> int:
                                "flop": flop, "shipped": {}, "variants": []}
     rows = []
     preds: dict[str, np.ndarray] = {}
-    # "bf16" = the default CPU path (iimdepth.models.fast_cpu); "bf16-autocast" = predict_star(fast=False)
-    modes = ["bf16", "bf16-autocast"] + ([] if args.no_fp32 else ["fp32"])
+    # "bf16" = the default CPU path where bf16 is fast (iimdepth.models.fast_cpu); "bf16-autocast" =
+    # predict_star(fast=False); "fp32" = the two-stage fp32 path (the default elsewhere); "fp32-plain" = the
+    # model's own forward (predict_star(fast=False), the reference)
+    modes = (["bf16", "bf16-autocast"] + ([] if args.no_fp32 else ["fp32"])) if has_bf16 else ["fp32", "fp32-plain"]
+    default_mode = modes[0]
     for mode in modes:
-        prec, fast = mode.split("-")[0], not mode.endswith("autocast")
+        prec, fast = mode.split("-")[0], not mode.endswith(("autocast", "plain"))
         fn = lambda prec=prec, fast=fast: predict_star(  # noqa: E731
             net, star, precision=prec, tile=max(star.shape[-2:]), fast=fast)
         with PeakMemory(trace=False) as pm:
@@ -272,17 +295,25 @@ def main(argv: list[str] | None = None) -> int:
         t = best_time(fn, repeat=args.repeat - (prec == "fp32"), warmup=0) if args.repeat > (prec == "fp32") else first
         t = min(t, first) if prec == "fp32" else t
         rate = flop / t
-        rows.append([f"predict_star {mode}", t, first, rate / 1e12, 100 * rate / peak32, 100 * rate / peak16,
+        rows.append([f"predict_star {mode}", t, first, rate / 1e12, 100 * rate / peak32, pct16(rate),
                      pm.rss_mib, pm.rss_delta_mib])
         results["shipped"][mode] = dict(best_s=t, first_s=first, flops=rate, rss_mib=pm.rss_mib,
                                         rss_delta_mib=pm.rss_delta_mib)
     print(table(rows, ["path", "best s", "first s", "TFLOP/s", "% fp32 peak", "% bf16 peak", "peak RSS MiB",
                        "RSS +MiB"]))
-    print(f"\nreference peaks: fp32 {peak32 / 1e12:.3f} TFLOP/s, bf16 {peak16 / 1e12:.3f} TFLOP/s; at the bf16 "
-          f"peak this pass would take {flop / peak16:.2f} s (issue target: >= 60 % of it, i.e. "
-          f"<= {flop / peak16 / 0.6:.2f} s)")
+    if has_bf16:
+        print(f"\nreference peaks: fp32 {peak32 / 1e12:.3f} TFLOP/s, bf16 {peak16 / 1e12:.3f} TFLOP/s; at the bf16 "
+              f"peak this pass would take {flop / peak16:.2f} s (issue target: >= 60 % of it, i.e. "
+              f"<= {flop / peak16 / 0.6:.2f} s)")
+    else:
+        print(f"\nreference peak: fp32 {peak32 / 1e12:.3f} TFLOP/s (bf16 not measured: "
+              f"{ref.get('bf16_skipped', 'not fast here')}); at the fp32 peak this pass would take "
+              f"{flop / peak32:.2f} s")
+        d = np.abs(preds["fp32"] - preds["fp32-plain"])
+        print(f"two-stage fp32 vs the plain forward: max |diff| {d.max():.2e} px")
+        results["fp32_vs_plain_max_abs"] = float(d.max())
 
-    if "fp32" in preds:
+    if has_bf16 and "fp32" in preds:
         diff = np.abs(preds["bf16"] - preds["fp32"])
         line = f"\nbf16 vs fp32: max |diff| {diff.max():.4f} px, mean {diff.mean():.5f} px"
         results["bf16_vs_fp32"] = dict(max_abs=float(diff.max()), mean_abs=float(diff.mean()))
@@ -300,16 +331,16 @@ def main(argv: list[str] | None = None) -> int:
         print(line)
 
     if args.memory_tiles:
-        mrows = [["whole image (tile %d)" % max(star.shape[-2:]), results["shipped"]["bf16"]["rss_delta_mib"],
-                  results["shipped"]["bf16"]["best_s"]]]
+        mrows = [["whole image (tile %d)" % max(star.shape[-2:]), results["shipped"][default_mode]["rss_delta_mib"],
+                  results["shipped"][default_mode]["best_s"]]]
         for t in args.memory_tiles:
             with PeakMemory(trace=False) as pm:
                 t0 = time.perf_counter()
-                predict_star(net, star, precision="bf16", tile=t)
+                predict_star(net, star, precision=default_mode, tile=t)
                 dt = time.perf_counter() - t0
             mrows.append([f"tile {t}", pm.rss_delta_mib, dt])
             results.setdefault("memory_tiles", {})[t] = dict(rss_delta_mib=pm.rss_delta_mib, s=dt)
-        print(f"\n## Peak memory of predict_star (bf16) by tile size, {args.size}x{args.size} input of "
+        print(f"\n## Peak memory of predict_star ({default_mode}) by tile size, {args.size}x{args.size} input of "
               f"{star.nbytes / 2**20:.0f} MiB (already resident)\n")
         print(table(mrows, ["tiling", "RSS +MiB", "s (one run)"]))
 
@@ -321,9 +352,11 @@ def main(argv: list[str] | None = None) -> int:
         vflop = total_flops(model_flops("cnn3d2d", s, s, **net.options))
         print(f"\n## Speed-up candidates on copies of the model, {vdesc} ({vflop / 1e12:.3f} TFLOP), "
               f"best of {args.repeat} interleaved rounds\n")
-        variants = build_variants(net, x32, compile_=args.compile, tiles=tuple(args.tiles), jit=args.jit)
+        variants = build_variants(net, x32, compile_=args.compile, tiles=tuple(args.tiles), jit=args.jit,
+                                  bf16=has_bf16)
         run_variants(variants, repeat=args.repeat)
-        base = next(v for v in variants if v["name"].startswith("bf16 autocast (predict_star"))
+        base_name = "bf16 autocast (predict_star" if has_bf16 else "fp32 (reference path)"
+        base = next(v for v in variants if v["name"].startswith(base_name))
         ref32 = variants[0]["result"]
         vrows = []
         if score:
@@ -338,11 +371,13 @@ def main(argv: list[str] | None = None) -> int:
             rate = vflop / v["best_s"]
             dmse = abs(mse_x100(v["result"], vgt) - mse_ref) if score else float("nan")
             v["mse_x100_diff"] = dmse
-            vrows.append([v["name"], v["best_s"], rate / 1e12, 100 * rate / peak16, base["best_s"] / v["best_s"],
+            vrows.append([v["name"], v["best_s"], rate / 1e12, pct16(rate) if has_bf16 else 100 * rate / peak32,
+                          base["best_s"] / v["best_s"],
                           float(np.abs(v["result"] - ref32).max()), dmse, v["setup_s"], v["note"]])
             results["variants"].append({k: v[k] for k in ("name", "best_s", "first_s", "setup_s", "note", "mse_x100_diff")}
                                        | {"flops": rate, "max_abs_vs_fp32": float(np.abs(v["result"] - ref32).max())})
-        print(table(vrows, ["variant", "best s", "TFLOP/s", "% bf16 peak", "speed-up vs autocast",
+        print(table(vrows, ["variant", "best s", "TFLOP/s", "% bf16 peak" if has_bf16 else "% fp32 peak",
+                            "speed-up vs autocast" if has_bf16 else "speed-up vs fp32 forward",
                             "max |d| vs fp32 px", "|dMSE x100| vs fp32", "setup s", "note"]))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -137,15 +137,19 @@ import json, sys, time
 t0 = time.perf_counter()
 from iimdepth.pipeline import run, RunSettings
 t_import = time.perf_counter() - t0
-res = run(sys.argv[1], sys.argv[2], RunSettings(method="cnn3d2d", method_options={"weights": sys.argv[3]},
-                                                progress=False))
+# argv[4] "default": the default method (the shipped weights); else that method with the weights argv[3]
+settings = (RunSettings(progress=False) if sys.argv[4] == "default" else
+            RunSettings(method=sys.argv[4], method_options={"weights": sys.argv[3]}, progress=False))
+res = run(sys.argv[1], sys.argv[2], settings)
 print("BENCH-JSON " + json.dumps({"import_s": t_import, "timings_s": res.metrics["timings_s"],
                                   "method": res.metrics["method"]["name"]}))
 """
 
 
-def bench_run(scene: Path, weights: Path, tmp: Path, repeat: int) -> dict[str, Any]:
-    r = best_child([sys.executable, "-c", RUN_SCRIPT, str(scene), str(tmp / "run"), str(weights)], repeat)
+def bench_run(scene: Path, weights: Path, tmp: Path, repeat: int, method: str = "cnn3d2d") -> dict[str, Any]:
+    """``iimdepth run`` in a fresh process with `method` (``"default"``: the command's default)."""
+    r = best_child([sys.executable, "-c", RUN_SCRIPT, str(scene), str(tmp / f"run_{method}"), str(weights), method],
+                   repeat)
     line = next(x for x in r["output"].splitlines() if x.startswith("BENCH-JSON "))
     r.update(json.loads(line[len("BENCH-JSON "):]))
     return r
@@ -271,6 +275,12 @@ def main(argv: list[str] | None = None) -> int:
 
     ref = get_reference(args)
     results["reference"] = ref
+    from iimdepth.compute import compute_path, describe
+
+    compute_line = compute_path("cpu")
+    results["compute"] = compute_line
+    isa_note = f"ISA {compute_line['isa']}, {compute_line['precision']}"
+    print(f"compute path: {describe(compute_line)}\n")
     print("## Reference figures of this machine\n")
     print(format_reference(ref))
     if training_running():
@@ -291,31 +301,38 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 rows = []
                 results["predict"] = {}
-                for prec in ("auto", "fp32"):
+                for prec in ("auto", "fp32") if compute_line["precision"] == "bf16" else ("auto",):
                     r = bench_predict(args.scene, weights, tmp, args.repeat if prec == "auto" else 1, prec)
                     results["predict"][prec] = {k: r[k] for k in ("wall_s", "network_s", "rss_mib", "cpu_s", "command")}
                     rows.append([r["command"], r["wall_s"], r["network_s"],
                                  r["wall_s"] - r["network_s"], r["rss_mib"]])
-                print(f"\n## iimdepth predict on {args.scene.name} (fresh process, {wdesc})\n")
+                print(f"\n## iimdepth predict on {args.scene.name} (fresh process, {wdesc}), {isa_note}\n")
                 print(table(rows, ["command", "wall s (start-up incl.)", "network s", "rest s", "peak RSS MiB"]))
-                print("\nissue 9 target: wall <= 6 s with the default precision (auto = bf16 here)")
+                print(f"\ntargets: wall <= 6 s with fast bf16 (issue 9), <= 20 s on an AVX2-only CPU (issue 17); "
+                      f"this run: {isa_note}")
         if "run" not in args.skip:
             if not scene_ok:
                 print(f"\n(run skipped: {args.scene} not found)")
             else:
-                try:
-                    r = bench_run(args.scene, weights, tmp, args.repeat)
-                except (RuntimeError, StopIteration) as exc:
-                    print(f"\n(run failed: {exc})")
-                else:
+                for method in ("cnn3d2d", "default"):
+                    try:
+                        r = bench_run(args.scene, weights, tmp, args.repeat, method)
+                    except (RuntimeError, StopIteration) as exc:
+                        print(f"\n(run --method {method} failed: {exc})")
+                        continue
                     t = r["timings_s"]
                     rows = [["process start + imports", r["wall_s"] - t["total"]]]
                     rows += [[k, v] for k, v in t.items() if k != "total"]
                     rows.append(["total (wall, fresh process)", r["wall_s"]])
-                    results["run"] = {k: r[k] for k in ("wall_s", "rss_mib", "cpu_s", "timings_s", "import_s")}
-                    print(f"\n## iimdepth run on {args.scene.name}, method cnn3d2d ({wdesc}), per stage\n")
+                    key = "run" if method == "cnn3d2d" else "run_default"
+                    results[key] = {k: r[k] for k in ("wall_s", "rss_mib", "cpu_s", "timings_s", "import_s", "method")}
+                    what = (f"method cnn3d2d ({wdesc})" if method == "cnn3d2d" else
+                            f"the default method ({r['method']}, shipped weights)")
+                    print(f"\n## iimdepth run on {args.scene.name}, {what}, per stage, {isa_note}\n")
                     print(table(rows, ["stage", "s"]))
                     print(f"\npeak RSS {r['rss_mib']:.0f} MiB; import of iimdepth.pipeline {r['import_s']:.2f} s")
+                    if method == "default":
+                        print(f"target (issue 17): the default run <= 30 s on an AVX2-only CPU; this run: {isa_note}")
         if "wmf" not in args.skip:
             r = bench_wmf(args.scene, max(2, args.repeat))
             results["wmf"] = r

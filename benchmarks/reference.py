@@ -4,14 +4,16 @@ What is measured (best of ``--repeat`` runs each, after one warm-up):
 
 * **matmul fp32 / bf16**: ``torch.mm`` of two square ``n x n`` matrices for several ``n``; throughput
   counted as ``2 n^3`` FLOP per product. The best over sizes is the *peak* quoted by the other scripts
-  (on CPUs with AMX, bf16 goes through oneDNN's AMX kernels; fp32 through AVX-512 FMA).
+  (on CPUs with AMX, bf16 goes through oneDNN's AMX kernels; fp32 through AVX-512 or AVX2 FMA). bf16 is
+  measured only where `iimdepth.compute.bf16_fast` holds: elsewhere a bf16 matmul is emulated and runs
+  for minutes, and ``peak_bf16_flops`` is ``None`` with the reason in ``bf16_skipped``.
 * **copy bandwidth**: a large array copied into a preallocated one with ``numpy.copyto`` and with
   ``torch.Tensor.copy_`` (all threads). Reported as **array bytes per second** (each byte is read once
   and written once, so the memory traffic is twice that figure; STREAM's "Copy" counts both, i.e. 2x).
   The decode benchmark compares its time with the time to copy its input at this rate.
-* **machine**: CPU model, cores visible to this process, torch threads, torch / numpy versions, the CPU
-  capability torch dispatches to, and the flags ``amx_bf16 / amx_tile / amx_int8 / avx512_bf16 /
-  avx512f`` from ``/proc/cpuinfo``.
+* **machine**: CPU model, cores visible to this process, torch threads, torch / numpy versions, the ISA
+  (torch's CPU capability) and the flags that decide the bf16 paths (`iimdepth.compute.RELEVANT_FLAGS`,
+  from ``/proc/cpuinfo``); every benchmark table is headed by this line.
 
 Run ``python benchmarks/reference.py`` (``--quick`` for fewer sizes, ``--json FILE`` to save). Other
 scripts call `measure_reference` (or `load_reference` on a saved JSON) and `format_reference`.
@@ -30,7 +32,10 @@ from typing import Any, Callable
 
 import numpy as np
 
-CPU_FLAGS = ("amx_bf16", "amx_tile", "amx_int8", "avx512_bf16", "avx512f", "avx2")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+from iimdepth import compute  # noqa: E402
+
+CPU_FLAGS = compute.RELEVANT_FLAGS
 
 
 # -- small utilities shared by the benchmark scripts -------------------------------------------------
@@ -192,8 +197,12 @@ def machine_info() -> dict[str, Any]:
         numpy=np.__version__,
         torch=torch.__version__,
         torch_threads=torch.get_num_threads(),
-        torch_cpu_capability=torch.backends.cpu.get_cpu_capability(),
+        torch_cpu_capability=compute.isa_name(),
         mkldnn=bool(torch.backends.mkldnn.is_available()),
+        bf16_kernels=compute.bf16_kernels(torch.device("cpu")),
+        bf16_fast=compute.bf16_fast(torch.device("cpu")),
+        forced_fp32=compute.forced_fp32(),
+        onednn_max_cpu_isa=os.environ.get("ONEDNN_MAX_CPU_ISA"),
         hostname=platform.node(),
         load_average=load_average(),
         training_running=training_running(),
@@ -247,15 +256,19 @@ def copy_bandwidth(*, mib: int = 512, repeat: int = 5) -> dict[str, float]:
 def measure_reference(*, quick: bool = False, repeat: int = 3) -> dict[str, Any]:
     """All reference figures as a JSON-able dict (``quick``: sizes 1024/2048 only, 256 MiB copies)."""
     sizes = (1024, 2048) if quick else (1024, 2048, 3072, 4096)
+    import torch
+
     ref: dict[str, Any] = {"machine": machine_info(), "quick": quick}
-    for dt in ("fp32", "bf16"):
+    cpu = torch.device("cpu")
+    has_bf16 = compute.bf16_fast(cpu)
+    for dt in ("fp32", "bf16") if has_bf16 else ("fp32",):
         by_size = matmul_throughput(dt, sizes, repeat=repeat)
         ref[f"matmul_{dt}"] = {str(k): v for k, v in by_size.items()}
         ref[f"peak_{dt}_flops"] = max(by_size.values())
-    import torch
-
+    if not has_bf16:
+        ref.update(matmul_bf16={}, peak_bf16_flops=None, bf16_skipped=compute.why_not_bf16(cpu))
     threads = torch.get_num_threads()
-    if threads > 1:  # one-thread figure, to read the one-thread rows of the other tables against
+    if threads > 1 and has_bf16:  # one-thread figure, to read the one-thread rows of the other tables against
         torch.set_num_threads(1)
         try:
             ref["peak_bf16_1thread_flops"] = max(matmul_throughput("bf16", (2048,), repeat=repeat).values())
@@ -270,7 +283,7 @@ def load_reference(path: str | os.PathLike) -> dict[str, Any]:
     """Reference figures saved by ``reference.py --json`` (no re-measuring)."""
     with open(path) as f:
         ref = json.load(f)
-    for key in ("peak_fp32_flops", "peak_bf16_flops", "copy_Bps", "machine"):
+    for key in ("peak_fp32_flops", "copy_Bps", "machine"):
         if key not in ref:
             raise ValueError(f"{path}: not a reference.py JSON (missing {key!r})")
     return ref
@@ -291,18 +304,23 @@ def add_reference_args(p: argparse.ArgumentParser) -> None:
 
 def format_machine(m: dict[str, Any]) -> str:
     flags = ", ".join(f for f, on in m["flags"].items() if on) or "none"
+    bf16 = ("fast" if m.get("bf16_fast") else "kernels, not faster than fp32" if m.get("bf16_kernels")
+            else "not available") if "bf16_fast" in m else "not recorded"
     la = ", ".join(f"{x:.2f}" for x in m["load_average"])
     warn = "  ** a training run was active: timings are not representative **" if m.get("training_running") else ""
     return (f"machine: {m['cpu_model']}, {m['cores_visible']} core(s) visible, torch {m['torch']} "
-            f"({m['torch_threads']} threads, {m['torch_cpu_capability']}, oneDNN={m['mkldnn']}), "
-            f"numpy {m['numpy']}\nflags: {flags}\nmeasured {m['time_utc']} UTC, load average {la}{warn}")
+            f"({m['torch_threads']} threads, ISA {m['torch_cpu_capability']}, oneDNN={m['mkldnn']}), "
+            f"numpy {m['numpy']}\nflags: {flags}; bf16: {bf16}\nmeasured {m['time_utc']} UTC, load average {la}{warn}")
 
 
 def format_reference(ref: dict[str, Any]) -> str:
     """The reference figures as a short Markdown block (machine line + one table)."""
     rows = []
     for dt in ("fp32", "bf16"):
-        sizes = ref[f"matmul_{dt}"]
+        sizes = ref.get(f"matmul_{dt}") or {}
+        if not sizes:
+            rows.append([f"matmul {dt} peak", "not measured", ref.get(f"{dt}_skipped", "")])
+            continue
         detail = ", ".join(f"{k}: {v / 1e12:.2f}" for k, v in sizes.items())
         rows.append([f"matmul {dt} peak", f"{ref[f'peak_{dt}_flops'] / 1e12:.3f} TFLOP/s", f"n = {detail}"])
     if "peak_bf16_1thread_flops" in ref:
