@@ -1,6 +1,7 @@
 """PFM, images, disparity writers: exact round trips and rejection of corrupt files."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -119,3 +120,38 @@ def test_writers_reject_bad_maps(tmp_path):
     with pytest.raises(InputError, match="2-D"):
         write_colour_png(tmp_path / "c.png", np.zeros((2, 2, 2)))
     assert not (tmp_path / "c.png").exists()
+
+
+def test_file_names_that_are_not_utf8(tmp_path):
+    """Linux file names are bytes: a name that is not valid UTF-8 reads, writes and is named in messages.
+    OpenCV segfaults on such a path, so the check runs in a child process (a crash fails the test, not the
+    suite)."""
+    import os
+    import subprocess
+    import sys
+
+    folder = os.fsencode(tmp_path)
+    script = (
+        "import os, sys, numpy as np\n"
+        "from iimdepth.io.images import read_raw, write_image\n"
+        "folder = os.fsdecode(sys.argv[1].encode('utf-8', 'surrogateescape'))\n"
+        "name = os.path.join(folder, os.fsdecode(b'caf\\xe9_views.png'))\n"
+        "a = (np.arange(48, dtype=np.uint8).reshape(4, 4, 3) * 5)\n"
+        "write_image(name, a)\n"
+        "assert np.array_equal(read_raw(name), a)\n"
+        "print('ok')\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    r = subprocess.run([sys.executable, "-c", script, os.fsdecode(folder)], capture_output=True, text=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-500:])
+    bad = tmp_path / os.fsdecode(b"caf\xe9_views.png")
+    assert bad.is_file()
+    # the command line names the file, escaped, instead of crashing on the message
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "info", os.fsencode(bad)], capture_output=True,
+                       env=env, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert b"caf\\udce9_views.png" in r.stdout and b"kind: image, 4 x 4 px, 3 channel(s)" in r.stdout
+    missing = os.fsencode(tmp_path) + b"/no\xff.png"
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "info", missing], capture_output=True, env=env, timeout=120)
+    assert r.returncode == 2 and r.stderr.count(b"\n") == 1 and b"no\\udcff.png: no such file" in r.stderr

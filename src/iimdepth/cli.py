@@ -49,6 +49,11 @@ _register_commands()
 
 
 def main(argv: list[str] | None = None) -> None:
+    # File names need not be valid UTF-8 on Linux (Python keeps their bytes as surrogates): print them
+    # escaped instead of failing on the message that names them.
+    for stream in (sys.stdout, sys.stderr):
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
     cli.main(args=argv, prog_name="iimdepth")
 
 

@@ -31,9 +31,11 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
             a = tifffile.imread(path)
         else:
             # OpenCV, not Pillow: Pillow cannot write, and silently truncates on reading, 16-bit RGB PNG.
+            # Python reads the bytes and OpenCV decodes them: cv2.imread segfaults on a str path whose
+            # bytes are not valid UTF-8 (a legal Linux file name).
             import cv2
 
-            a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            a = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
             if a is None:
                 raise ValueError("not a decodable image")
             if a.ndim == 3 and a.shape[2] >= 3:
@@ -123,6 +125,11 @@ def write_image(path: str | os.PathLike, image: np.ndarray, *, bits: int = 8) ->
 
             if a.ndim == 3 and a.shape[2] >= 3:
                 a = cv2.cvtColor(a, cv2.COLOR_RGBA2BGRA if a.shape[2] == 4 else cv2.COLOR_RGB2BGR)
-            if not cv2.imwrite(str(tmp), np.ascontiguousarray(a)):
+            try:  # encoded in memory, written by Python: OpenCV never sees the path (see read_raw)
+                ok, encoded = cv2.imencode(suffix, np.ascontiguousarray(a))
+            except cv2.error:
+                ok = False
+            if not ok:
                 raise InputError(f"{path}: cannot write a {a.dtype} image of shape {a.shape} as {suffix}")
+            Path(tmp).write_bytes(encoded.tobytes())
     return path
