@@ -141,3 +141,34 @@ def test_read_capture_of_a_raw_folder_equals_the_explicit_frames(tmp_path):
     write_image(tmp_path / "specimen2.png", eia)  # two candidate EIAs: not one capture
     with pytest.raises(InputError, match="found 2 other image"):
         read_capture(tmp_path)
+
+
+@pytest.mark.parametrize("eia_bits, frame_bits", [(8, 16), (16, 8)])
+def test_frames_of_another_bit_depth_are_read_in_the_eia_units(tmp_path, eia_bits, frame_bits):
+    """Each file has its own full scale: an 8-bit EIA with 16-bit white/dark frames (or the reverse)
+    gives the same corrected capture as frames of the EIA's depth (a constant centre view was the bug)."""
+    from iimdepth.iim.decode import decode
+
+    cap = _cap(bits=8)  # values on the 8-bit scale
+    top = {8: 255, 16: 65535}
+
+    def stored(a, b):
+        q = np.rint(np.clip(a / 255 * top[b], 0, top[b]))
+        return q.astype(np.uint8 if b == 8 else np.uint16)
+
+    write_image(tmp_path / "eia.png", stored(cap.eia, eia_bits))
+    for name in ("white", "dark"):
+        write_image(tmp_path / f"{name}_same.png", stored(getattr(cap, name), eia_bits))
+        write_image(tmp_path / f"{name}_other.png", stored(getattr(cap, name), frame_bits))
+    same = read_capture(tmp_path / "eia.png", white=tmp_path / "white_same.png", dark=tmp_path / "dark_same.png")
+    other = read_capture(tmp_path / "eia.png", white=tmp_path / "white_other.png", dark=tmp_path / "dark_other.png")
+    from iimdepth.iim.grid import Lattice
+
+    lat = Lattice.from_dict(cap.meta["lattice"])
+    v_same, v_other = decode(same, lattice=lat).views, decode(other, lattice=lat).views
+    assert v_other.std() > 0.05  # not a black / constant light field
+    assert np.abs(v_other - v_same).mean() < 0.01
+    step = top[eia_bits] / 255  # one 8-bit level in EIA units: the coarser file's rounding
+    np.testing.assert_allclose(other.white, same.white, atol=step)
+    np.testing.assert_allclose(other.dark, same.dark, atol=step)
+    assert other.white_level == top[eia_bits] and set(other.meta["frame_scaling"]) == {"white", "dark"}

@@ -179,6 +179,20 @@ def _load(src, name: str, base: Path | None = None) -> tuple[np.ndarray | None, 
     return raw, str(p), bits
 
 
+def _in_eia_units(frame, frame_bits: int | None, eia_bits: int | None, eia_level: float, name: str, meta: dict):
+    """A calibration frame from a file of another bit depth than the EIA, in the EIA's units.
+
+    Each integer file has its own full scale (255, 65535): an 8-bit EIA with 16-bit white and dark frames
+    reads them as fractions of 65535, rescaled to the EIA's full scale. Frames of the EIA's bit depth,
+    float frames and arrays are taken as they are (the EIA's units). The factor is kept in
+    ``meta['frame_scaling']``."""
+    if frame is None or frame_bits is None or frame_bits == eia_bits:
+        return frame
+    factor = float(eia_level) / float(2**frame_bits - 1)
+    meta.setdefault("frame_scaling", {})[name] = factor
+    return np.asarray(frame, np.float32) * np.float32(factor)
+
+
 def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level: float | None = None) -> Capture:
     """Read a capture: an image file, or a folder written by `write_capture`.
 
@@ -228,8 +242,8 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
             dark = p / desc["dark"]
     else:
         eia, eia_src, bits = _load(p, "eia")
-    wh, wh_src, _ = _load(white, "white")
-    dk, dk_src, _ = _load(dark, "dark")
+    wh, wh_src, wh_bits = _load(white, "white")
+    dk, dk_src, dk_bits = _load(dark, "dark")
     if bits is not None:
         meta["bits"] = bits
         meta["white_level"] = float(2**bits - 1)
@@ -237,6 +251,9 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         if not (isinstance(white_level, (int, float)) and white_level > 0):
             raise InputError(f"white_level must be a positive number, got {white_level!r}")
         meta["white_level"] = float(white_level)
+    level = meta.get("white_level") or _guess_level(np.asarray(eia, np.float32))
+    wh = _in_eia_units(wh, wh_bits, bits, level, "white", meta)
+    dk = _in_eia_units(dk, dk_bits, bits, level, "dark", meta)
     meta.setdefault("source", {})
     meta["source"] = {**meta.get("source", {}), "eia": eia_src or str(p), "white": wh_src, "dark": dk_src}
     try:
