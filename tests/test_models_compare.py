@@ -250,6 +250,14 @@ def test_method_runs_with_trained_weights_and_refuses_foreign_ones(tmp_path):
     assert d.shape == (12, 14) and np.isfinite(d).all()
     with pytest.raises(InputError, match="not 'epinet'"):
         get_method("epinet", weights=str(path))
+    # the paper's network and the default hybrid refuse them too (they ran cnn3dlf labelled cnn3d2d)
+    for name in ("cnn3d2d", "cnn3d2d-cv"):
+        with pytest.raises(InputError, match=r"c\.safetensors: these weights are for model 'cnn3dlf', not 'cnn3d2d'"):
+            get_method(name, weights=str(path))
+    # `iimdepth predict` runs whatever network the weights hold, and names it
+    from iimdepth.models.inference import CNNMethod
+
+    assert CNNMethod(name=None, weights=path).name == "cnn3dlf"
 
 
 # -- the shared training protocol ------------------------------------------------------------------------

@@ -42,12 +42,14 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
             raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
                              f"estimates it in one go ('iimdepth decode' writes its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
-    method = CNNMethod(weights=weights, precision=precision, tile=tile, device=device, progress=True, tta=tta)
+    # any registered network: the weights say which, and the output names it
+    method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
+                       tta=tta)
     t0 = time.perf_counter()
     d = method.estimate(lf, interval=interval)
     dt = time.perf_counter() - t0
     paths = write_disparity_outputs(d, out_dir)
-    click.echo(f"disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
+    click.echo(f"{method.name}: disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
                f"{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
     if lf.disparity is not None:

@@ -107,7 +107,7 @@ def comparison_method(name: str, **options: Any):
     (``precision``, ``tile``, ``device``, ``progress``) is passed through. A weights file recorded for
     another network is refused.
     """
-    from iimdepth.models.inference import CNNMethod, read_weights_info
+    from iimdepth.models.inference import CNNMethod
 
     opts = dict(options)
     if opts.get("model") is None:
@@ -118,10 +118,5 @@ def comparison_method(name: str, **options: Any):
                     f"'iimdepth train --config configs/{name}.toml' and pass weights=PATH, on the command "
                     f"line --option {name}.weights=PATH; see docs/comparison.md)") if w is None else ""
             raise InputError(f"{path}: weights file not found{hint}")
-        recorded = read_weights_info(path).get("model")
-        if recorded != name:
-            raise InputError(f"{path}: these weights are for model {recorded!r}, not {name!r}")
         opts["weights"] = path
-    method = CNNMethod(**opts)
-    method.name = name
-    return method
+    return CNNMethod(name=name, **opts)  # refuses weights recorded for another network

@@ -229,6 +229,9 @@ class CNNMethod:
 
     Parameters
     ----------
+    name : str or None, default "cnn3d2d"
+        The registered network the weights must hold; a weights file recorded for another network is
+        refused (it would run that network under this name). ``None``: any network, named by its weights.
     weights : path, optional
         A ``.safetensors`` file with its ``.json`` (default: the shipped cnn3d2d weights).
     precision : {"auto", "bf16", "fp32"}, default "auto"
@@ -240,12 +243,19 @@ class CNNMethod:
         field (each mapped back), 8x the work (its scores: docs/model_card_cnn3d2d.md).
     """
 
-    name = "cnn3d2d"
-
-    def __init__(self, *, weights: str | os.PathLike | None = None, precision: str = "auto", tile: int = 512,
-                 device: str = "auto", progress: bool = False, tta: bool = False, model: Any = None) -> None:
+    def __init__(self, *, name: str | None = "cnn3d2d", weights: str | os.PathLike | None = None,
+                 precision: str = "auto", tile: int = 512, device: str = "auto", progress: bool = False,
+                 tta: bool = False, model: Any = None) -> None:
         self.device = resolve_device(device)
-        self.model = model if model is not None else load_weights(weights, device=str(self.device))
+        if model is None:
+            path = Path(DEFAULT_WEIGHTS if weights is None else weights)
+            if name is not None and path.is_file():
+                recorded = read_weights_info(path).get("model")
+                if recorded != name:
+                    raise InputError(f"{path}: these weights are for model {recorded!r}, not {name!r}")
+            model = load_weights(path, device=str(self.device))
+        self.model = model
+        self.name = name or getattr(model, "registry_name", "network")
         self.precision = resolve_precision(precision, self.device)
         self.tile = tile
         self.progress = progress
