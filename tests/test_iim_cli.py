@@ -79,3 +79,46 @@ def test_decode_user_errors_write_nothing(capture_dir, tmp_path):
     assert r.exit_code == 2 and "lattice" in r.output
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["noise.png", "small_white.png"]
+
+
+def _frames(tmp_path, eia_value):
+    """A simulated 8-bit capture's white frame beside an EIA of one constant value (all black / saturated)."""
+    rng = np.random.default_rng(0)
+    cap = simulate_capture(LightField(rng.random((9, 9, 20, 20, 1)).astype(np.float32)), bits=8, seed=0)
+    write_image(tmp_path / "eia.png", np.full(cap.eia.shape, eia_value, np.uint8))
+    write_image(tmp_path / "white.png", np.clip(cap.white, 0, 255).astype(np.uint8))
+    return tmp_path / "eia.png", tmp_path / "white.png"
+
+
+def _cli_process(*args):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    src = Path(__file__).resolve().parents[1] / "src"
+    env = dict(os.environ, PYTHONPATH=str(src))
+    return subprocess.run([sys.executable, "-m", "iimdepth", *map(str, args)], capture_output=True, text=True,
+                          env=env, timeout=300)
+
+
+def test_black_capture_is_refused_naming_the_file(tmp_path):
+    """An all-black EIA gave a constant disparity and exit 0; it holds no signal to estimate from."""
+    eia, white = _frames(tmp_path, 0)
+    r = _cli_process("decode", eia, "--white", white, "--out", tmp_path / "out")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    errors = [line for line in r.stderr.splitlines() if "error" in line]
+    assert errors == [f"iimdepth: error: {eia}: the capture holds no signal (every pixel is zero); check the "
+                      "exposure, the illumination and the dark frame"]
+    assert not (tmp_path / "out").exists()
+
+
+def test_saturated_capture_warns_in_one_line_naming_the_file(tmp_path):
+    """Python's warning format (file:line: CaptureWarning, then the source line) became one line."""
+    eia, white = _frames(tmp_path, 255)
+    r = _cli_process("decode", eia, "--white", white, "--out", tmp_path / "out")
+    assert r.returncode == 0, r.stderr
+    warn = [line for line in r.stderr.splitlines() if "warning" in line.lower()]
+    assert warn == [f"iimdepth: warning: {eia}: 400 of 400 lenses have more than 1% of their pixels at full scale "
+                    "(255); their views are clipped (reduce the exposure)"]
+    assert "warnings.warn" not in r.stderr and "CaptureWarning" not in r.stderr

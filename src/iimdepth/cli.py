@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 import sys
+import warnings
 
 import click
 
@@ -48,12 +49,22 @@ def _register_commands() -> None:
 _register_commands()
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None, _default=warnings.showwarning):
+    """iimdepth's own warnings (about the user's data) as one line, ``iimdepth: warning: ...``, without the
+    source file and line that Python's default format prints; other warnings as Python prints them."""
+    if category.__module__.split(".")[0] == "iimdepth":
+        click.echo(f"iimdepth: warning: {message}", err=True)
+    else:
+        _default(message, category, filename, lineno, file, line)
+
+
 def main(argv: list[str] | None = None) -> None:
     # File names need not be valid UTF-8 on Linux (Python keeps their bytes as surrogates): print them
     # escaped instead of failing on the message that names them.
     for stream in (sys.stdout, sys.stderr):
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
+    warnings.showwarning = _show_warning
     cli.main(args=argv, prog_name="iimdepth")
 
 

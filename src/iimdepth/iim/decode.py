@@ -226,11 +226,14 @@ def decode(
     if not isinstance(capture, Capture):
         raise InputError(f"capture must be a Capture (iimdepth.io.capture), got {type(capture).__name__}")
     h, w = capture.shape
+    source = capture.meta.get("source") or {}
+    eia_name = source.get("eia") or "capture"  # messages name the files the frames came from
+    white_name = f"white frame {source['white']}" if source.get("white") else "white frame"
     if lattice is None:
         if capture.white is not None:
-            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name="white frame")
+            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name=white_name)
         else:
-            lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name="capture")
+            lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name=eia_name)
     elif isinstance(lattice, dict):
         lattice = Lattice.from_dict(lattice)
     if not isinstance(lattice, Lattice):
@@ -261,19 +264,24 @@ def decode(
             if n > 0.001 * capture.white.size:
                 import warnings
 
-                warnings.warn(f"white frame: {n} pixels at full scale ({level:g}); the flat field is clipped there",
-                              CaptureWarning, stacklevel=2)
+                warnings.warn(f"{white_name}: {n} pixels at full scale ({level:g}); the flat field is clipped "
+                              "there", CaptureWarning, stacklevel=2)
 
     white = capture.white if flat_field else None
     consts = flat_field_constants(white, capture.dark, white_level=level)
     # normalisation to [0, 1], decided on a row sample, then applied in the correction's single pass
     scale = 1.0
+    e = capture.eia
+    rows = sample_rows(e.shape[0], e[0].size)
+    sample = correct(e[rows], white=None if white is None else white[rows],
+                     dark=None if capture.dark is None else capture.dark[rows], constants=consts, workers=1)
+    p = float(np.percentile(sample, 99.9))
+    if p <= 0 and float(correct(e, white=white, dark=capture.dark, constants=consts).max()) <= 0:
+        # (the whole frame is read only when the row sample is black)
+        below = " at or below the dark frame" if capture.dark is not None else " zero"
+        raise InputError(f"{eia_name}: the capture holds no signal (every pixel is{below}); "
+                         "check the exposure, the illumination and the dark frame")
     if normalize == "auto":
-        e = capture.eia
-        rows = sample_rows(e.shape[0], e[0].size)
-        sample = correct(e[rows], white=None if white is None else white[rows],
-                         dark=None if capture.dark is None else capture.dark[rows], constants=consts, workers=1)
-        p = float(np.percentile(sample, 99.9))
         if p > 0 and not (0.5 <= p <= 1.0):
             scale = 1.0 / p
     elif normalize is not None:
@@ -291,7 +299,7 @@ def decode(
     # saturation: per lens, counted on the raw frame (the correction's pass says whether there is any)
     sat_info = {"saturated_pixels": 0, "saturated_lenses": 0}
     if stats["n_saturated"]:
-        sat_info = check_saturation(capture.eia, level, name="capture", labels=labels(),
+        sat_info = check_saturation(capture.eia, level, name=eia_name, labels=labels(),
                                     n_labels=int(np.prod(lattice.n_lenses)))
     views, exact = _views(corr, lattice, n_v, n_u, labels, progress)
 
