@@ -188,10 +188,3 @@ class NetworkCostVolume:
             d = base + subpixel_argmin(cost, offsets)
         return d.astype(np.float32)
 
-
-def make(**options: Any) -> NetworkCostVolume:
-    """Factory for `iimdepth.methods` (``get_method("cnn3d2d-cv", weights=..., passes=...)``)."""
-    try:
-        return NetworkCostVolume(**options)
-    except TypeError as exc:
-        raise InputError(f"cnn3d2d-cv: bad options {sorted(options)} ({exc})") from None

@@ -191,10 +191,3 @@ class StarCostVolume:
         cost = self.cost_volume(lf, interval=interval)
         return subpixel_argmin(cost, self.labels)
 
-
-def make(**options) -> StarCostVolume:
-    """Factory for the method registry (``get_method("cost-volume", **options)``)."""
-    try:
-        return StarCostVolume(**options)
-    except TypeError as exc:
-        raise InputError(f"cost-volume: bad options {sorted(options)} ({exc})") from None

@@ -174,10 +174,3 @@ class EPIStructureTensor:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
         return self.estimate_with_confidence(lf, interval=interval)[0]
 
-
-def make(**options) -> EPIStructureTensor:
-    """Factory for the method registry (``get_method("epi-st", **options)``)."""
-    try:
-        return EPIStructureTensor(**options)
-    except TypeError as exc:
-        raise InputError(f"epi-st: bad options {sorted(options)} ({exc})") from None
