@@ -12,7 +12,9 @@ import pytest
 
 from iimdepth.errors import InputError
 from iimdepth.optics import PRESETS
-from iimdepth.pipeline import RunSettings, choose_method, default_input, detect_input, is_finished, run, run_batch
+from iimdepth.batch import run_batch
+from iimdepth.io.inputs import default_input, detect_input
+from iimdepth.pipeline import RunSettings, choose_method, is_finished, run
 from iimdepth.reconstruct import read_ply
 
 N_VIEWS = 9  # views per lens of the simulated captures = pixels per lens (integer pitch)
@@ -189,9 +191,9 @@ def test_interrupted_run_leaves_no_complete_looking_files_and_rerun_completes(tm
     out = tmp_path / "out"
     settings = RunSettings(method="epi-st", progress=False)
     run(cap, out, settings)  # a complete earlier run in the same folder
-    import iimdepth.reconstruct as rec
+    from iimdepth import pipeline
 
-    real = rec.write_ply
+    real = pipeline.write_ply
     calls = []
 
     def dying_write_ply(path, cloud, **kw):
@@ -204,14 +206,14 @@ def test_interrupted_run_leaves_no_complete_looking_files_and_rerun_completes(tm
                 raise KeyboardInterrupt
         return real(path, cloud, **kw)
 
-    monkeypatch.setattr(rec, "write_ply", dying_write_ply)
+    monkeypatch.setattr(pipeline, "write_ply", dying_write_ply)
     with pytest.raises(KeyboardInterrupt):
         run(cap, out, settings)
     assert not (out / "metrics.json").exists()  # the completion marker is gone: not a finished run
     assert not is_finished(out)
     assert not list(out.glob(".*part*"))  # no temporary left behind
     read_ply(out / "cloud.ply")  # what is there is whole
-    monkeypatch.setattr(rec, "write_ply", real)
+    monkeypatch.setattr(pipeline, "write_ply", real)
     # a hard kill leaves a temporary file: the next run removes it
     (out / ".cloud_dense.abc123.part.ply").write_bytes(b"partial")
     res = run(cap, out, settings)
@@ -258,8 +260,10 @@ def test_default_method_choice_is_explicit(monkeypatch):
     assert info["choice"] == "requested"
     monkeypatch.undo()
     # raw captures: the range-limited cost volume (the network has seen no real microscope views)
-    _, info = choose_method(None, kind="capture")
-    assert info == {"name": "cost-volume", "choice": "default"}
+    method, info = choose_method(None, kind="capture")
+    assert info == {"name": "cost-volume", "choice": "default",
+                    "defaults_for_captures": {"disparity_range": [-1.0, 1.0]}}
+    assert method.disparity_range == (-1.0, 1.0)
 
 
 def _no_weights(**_):  # a method whose factory fails, like a network without weights
@@ -287,7 +291,7 @@ def test_bundled_sample_is_small_licensed_and_runs(tmp_path):
         (lambda p: (p / "empty").mkdir() or p / "empty", {}, "empty folder"),
         (lambda p: _noise_image(p), {}, "no lens lattice found"),
         (lambda p: _hci(p), {"white": "w.png"}, "apply to raw captures"),
-        (lambda p: _hci(p, views=5), {}, "needs at least 9x9 views"),
+        (lambda p: _hci(p, views=5), {}, "needs a view grid of at least 9x9"),
         (lambda p: _hci(p), {"optics": "no-such-preset"}, "neither a TOML file nor a preset"),
         (lambda p: _hci(p), {"method": "no-such-method"}, "unknown method"),
     ],
@@ -531,7 +535,7 @@ def test_batch_workers_share_the_cores(monkeypatch):
     """Each pool process gets cores // processes threads (OMP_NUM_THREADS before torch is imported)."""
     import cv2
 
-    from iimdepth.pipeline import _init_batch_worker
+    from iimdepth.batch import _init_batch_worker
 
     before = cv2.getNumThreads()
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)

@@ -140,34 +140,40 @@ class LightField:
         reach = min(vc, n_v - 1 - vc, uc, n_u - 1 - uc)
         return reach // half
 
-    def star(self, n_views: int = 9, interval: int | None = 1) -> "StarStack":
-        """Select the paper's star: `n_views` views in each of the four `DIRECTIONS`, `interval` apart.
-
-        ``interval=None`` picks the largest interval that fits (`max_star_interval`).
-        """
+    def star_interval(self, n_views: int = 9, interval: int | None = None) -> int:
+        """The view interval of a star of `n_views` per direction: `interval` checked against the grid, or
+        the largest that fits (`max_star_interval`) when None. An `InputError` says why none fits."""
         _check_n_views(n_views)
-        k_max = self.max_star_interval(n_views)
-        if interval is None:
-            interval = k_max
-        if not isinstance(interval, (int, np.integer)) or interval < 1:
+        if interval is not None and (not isinstance(interval, (int, np.integer)) or interval < 1):
             raise InputError(f"interval must be a positive integer, got {interval!r}")
+        k_max = self.max_star_interval(n_views)
         if k_max < 1:
             raise InputError(
                 f"a star of {n_views} views per direction needs a view grid of at least "
                 f"{n_views}x{n_views}, but this light field has {self.grid[0]}x{self.grid[1]} views"
             )
+        if interval is None:
+            interval = k_max
         if interval > k_max:
             span = (n_views - 1) * interval + 1
             raise InputError(
                 f"a star of {n_views} views at interval {interval} spans {span}x{span} views, but this "
                 f"light field has {self.grid[0]}x{self.grid[1]}; the largest interval that fits is {k_max}"
             )
-        offsets = star_offsets(n_views, int(interval))
+        return int(interval)
+
+    def star(self, n_views: int = 9, interval: int | None = 1) -> "StarStack":
+        """Select the paper's star: `n_views` views in each of the four `DIRECTIONS`, `interval` apart.
+
+        ``interval=None`` picks the largest interval that fits (`star_interval`).
+        """
+        interval = self.star_interval(n_views, interval)
+        offsets = star_offsets(n_views, interval)
         vc, uc = self.centre_index
         vi = offsets[..., 0] + vc
         ui = offsets[..., 1] + uc
         views = self.views[vi, ui]  # (4, N, H, W, C) by fancy indexing
-        return StarStack(views=views, interval=int(interval), indices=np.stack([vi, ui], axis=-1))
+        return StarStack(views=views, interval=interval, indices=np.stack([vi, ui], axis=-1))
 
     def crop_views(self, n_v: int, n_u: int | None = None) -> "LightField":
         """Keep the central `n_v` x `n_u` views (the paper's ROI of usable views); metadata is kept."""

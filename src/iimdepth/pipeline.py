@@ -1,13 +1,14 @@
-"""The jobs users run, each one function composed of the package's stages (no stage logic lives here).
+"""The main job, ``iimdepth run``: one function per stage, and `run`, which calls them in order.
 
-`run` is the main job, ``iimdepth run``: input (a raw elemental-image-array capture, or a folder of
-views) -> light field -> disparity (a registered method) -> weighted median filter -> depth (optics)
--> point cloud and densified cloud -> renders -> metrics -> files and ``report.html``.
-`run_batch` runs `run` over a folder of inputs in a process pool.
+Input (a raw elemental-image-array capture, or a folder of views) -> light field (`load_input`) ->
+disparity (a registered method, `choose_method`, `estimate`) -> weighted median filter (`refine`) ->
+depth (optics, `to_depth`) -> point cloud and densified cloud (`reconstruct`) -> renders (`render`) ->
+metrics (`quality_metrics`, `ground_truth_metrics`) -> files (`write_outputs`), ``metrics.json``
+(`run_record`) and ``report.html``. `iimdepth.batch.run_batch` runs `run` over a folder of inputs.
 
 Output folder of `run` (every file written under a temporary name and renamed when complete; stale
 temporary files of an interrupted run are removed by the next run; ``metrics.json`` is written last
-and is the marker of a finished run that `run_batch` skips):
+and is the marker of a finished run that `iimdepth.batch.run_batch` skips):
 
 ==============================  ===========================================================
 ``centre_view.png``             the centre view (8-bit)
@@ -29,21 +30,40 @@ import contextlib
 import dataclasses
 import json
 import os
+import sys
 import time
-import traceback
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
+from iimdepth import __version__
 from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError
-from iimdepth.io.atomic import to_jsonable
+from iimdepth.evaluate import refine_wmf, run_method
+from iimdepth.iim import grid
+from iimdepth.iim.decode import balance_views, decode, roi
+from iimdepth.io.atomic import to_jsonable, write_text_atomic
+from iimdepth.io.capture import read_capture
+from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
+from iimdepth.io.images import write_image
+from iimdepth.io.inputs import default_input, detect_input
+from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
+from iimdepth.methods import accepts, available, get_method
+from iimdepth.metrics import discrete_entropy, error_metrics, power_spectrum_density
+from iimdepth.optics import (PixelOptics, find_readme_optics, load_optics, optics_from_dict, optics_from_hci_params,
+                             preset_names)
+from iimdepth.reconstruct import PointCloud, point_cloud, render_views, subdivide, write_ply
+from iimdepth.refine import default_radius
+from iimdepth.report import write_report
 
-__all__ = ["RunSettings", "RunResult", "LoadedInput", "run", "run_batch", "load_input", "choose_method",
-           "detect_input", "default_input", "STAGES", "is_finished"]
+__all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
+           "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
+           "quality_metrics", "ground_truth_metrics", "write_outputs", "run_record", "signal_mask", "STAGES",
+           "is_finished"]
 
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
@@ -104,8 +124,8 @@ class RunSettings:
     wmf : bool
         Apply the weighted median filter guided by the centre view (the paper's step 5).
     wmf_radius, wmf_sigma : int or None, float
-        Its window radius (px; None: ``min(H, W) // 16`` clipped to 2..7, i.e. 7 for 512 px benchmark
-        views and 2..4 for microscope views of 30..76 px) and range sigma (8-bit grey levels).
+        Its window radius (px; None: `iimdepth.refine.default_radius` of the view size) and range sigma
+        (8-bit grey levels).
     optics : str, optional
         Preset name or TOML path; None: the capture folder's ``optics.toml``, else the optical
         parameters of a README beside a capture (`iimdepth.optics.optics_from_readme`), else the HCI
@@ -197,77 +217,27 @@ class RunResult:
     depth: np.ndarray
 
 
-# -- input ----------------------------------------------------------------------------------------------
+# -- load -----------------------------------------------------------------------------------------------
 
-def default_input() -> Path:
-    """The small capture shipped in the package (`iimdepth run` with no INPUT)."""
-    from importlib import resources
-
-    return Path(str(resources.files("iimdepth") / "data" / "sample"))
-
-
-def detect_input(path: str | os.PathLike) -> str:
-    """What `path` is: ``"capture"`` (an EIA image or capture folder), ``"hci"``, ``"views"`` or ``"batch"``.
-
-    A folder is a batch when it is none of the single inputs but holds inputs (files or folders).
-    """
-    from iimdepth.io.hci import is_hci_folder
-    from iimdepth.io.images import IMAGE_SUFFIXES
-
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file or folder")
-    if p.is_file():
-        if p.suffix.lower() not in IMAGE_SUFFIXES:
-            raise InputError(f"{p}: not an image (expected one of {', '.join(IMAGE_SUFFIXES)}) nor a folder")
-        return "capture"
-    if is_hci_folder(p):
-        return "hci"
-    if _is_capture_folder(p):
-        return "capture"
-    from iimdepth.io.capture import folder_frames
-    from iimdepth.io.views import DEFAULT_PATTERNS, _match
-
-    if any(_match(p, pat) for pat in DEFAULT_PATTERNS):
-        return "views"
-    frames = folder_frames(p)
-    if frames.has_calibration:  # a raw capture with its white/dark frames, or a series sharing them
-        if len(frames.images) == 1:
-            return "capture"
-        if not frames.images and not any(e.is_dir() for e in p.iterdir() if not e.name.startswith(".")):
-            raise InputError(f"{p}: holds calibration frames only ({', '.join(f.name for f in frames.calibration)}), "
-                             f"no capture")
-    entries = [e for e in p.iterdir() if not e.name.startswith(".")]
-    if not entries:
-        raise InputError(f"{p}: empty folder")
-    if any(e.is_dir() or e.suffix.lower() in IMAGE_SUFFIXES for e in entries):
-        return "batch"
-    raise InputError(f"{p}: holds no capture, light-field views, or folders of them")
-
-
-def _is_capture_folder(p: Path) -> bool:
-    from iimdepth.io.capture import CAPTURE_JSON
-
-    return (p / CAPTURE_JSON).is_file()
+def single_input_kind(path: Path) -> str:
+    """`detect_input` of `path`, refusing a batch folder (`run` takes one input)."""
+    kind = detect_input(path)
+    if kind == "batch":
+        raise InputError(f"{path}: a folder of several inputs; use run_batch (the CLI does this itself)")
+    return kind
 
 
 def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     """Read `path` into a `LightField`: decode a raw capture, or read a folder of views."""
     p = Path(path)
-    kind = detect_input(p)
-    if kind == "batch":
-        raise InputError(f"{p}: a folder of several inputs; use run_batch (the CLI does this itself)")
+    kind = single_input_kind(p)
     if kind == "capture":
         return _load_capture(p, settings)
     if settings.white or settings.dark or settings.pitch:
         raise InputError(f"{p}: --white/--dark/--pitch apply to raw captures, but this is a folder of views")
-    from iimdepth.io.views import read_lightfield
-
     lf = read_lightfield(p)
     optics = None
     if lf.meta.get("params"):
-        from iimdepth.optics import optics_from_hci_params
-
         with contextlib.suppress(InputError):
             optics = optics_from_hci_params(lf.meta["params"])
     return LoadedInput(lightfield=lf, kind=kind, source=str(p), optics=optics,
@@ -277,8 +247,6 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
 def _capture_optics(spec: Any, base: Path):
     """Optics named in a capture's metadata: a preset name, a TOML path (relative to the capture
     folder), or a table of fields."""
-    from iimdepth.optics import load_optics, optics_from_dict, preset_names
-
     if spec is None:
         return None
     if isinstance(spec, dict):
@@ -300,21 +268,17 @@ _LATTICES: dict[tuple, Any] = {}
 def _white_frame_lattice(capture, pitch: float | None):
     """The lattice of `capture`'s white frame, from `_LATTICES` when the same file was fitted before;
     None where the white frame is no file (decode then fits it itself)."""
-    import warnings
-
     src = (capture.meta.get("source") or {}).get("white")
     if capture.white is None or not src or not os.path.isfile(src):
         return None
     st = os.stat(src)
     key = (str(Path(src).resolve()), st.st_mtime_ns, st.st_size, capture.white.shape, pitch)
     if key not in _LATTICES:
-        from iimdepth.iim.grid import estimate_lattice
-
         if len(_LATTICES) >= 8:
             _LATTICES.clear()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name="white frame")
+            lattice = grid.estimate_lattice(capture.white, pitch_hint=pitch, name="white frame")
         _LATTICES[key] = (lattice, [(w.message, w.category) for w in caught])
     lattice, fit_warnings = _LATTICES[key]
     for message, category in fit_warnings:  # every capture reports what its fit said
@@ -326,12 +290,6 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     """Decode a raw capture with the front end: `iimdepth.io.capture.read_capture`, then
     `iimdepth.iim.decode.decode` (lattice, flat field, pixel mapping), its ROI of usable views and the
     brightness balance between views."""
-    import sys
-    import warnings
-
-    from iimdepth.iim.decode import balance_views, decode, roi
-    from iimdepth.io.capture import read_capture
-
     capture = read_capture(path, white=settings.white, dark=settings.dark)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -348,8 +306,6 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     optics = _capture_optics(capture.meta.get("optics"), base)
     optics_file = None
     if optics is None:  # a README beside the capture with the microscope's optical parameters
-        from iimdepth.optics import find_readme_optics
-
         found = find_readme_optics(base)
         if found is not None:
             optics, optics_file = found[0], str(found[1])
@@ -369,7 +325,18 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     return LoadedInput(lightfield=lf, kind="capture", source=str(path), optics=optics, info=info)
 
 
-def _view_step_px(loaded: LoadedInput, optics: Any) -> float:
+def resolve_optics(loaded: LoadedInput, user_optics: Any = None, user_spec: str | None = None) -> tuple[Any, str]:
+    """(optics, where they came from): `user_optics` (``--optics``), else those found with the input,
+    else `PixelOptics` (depth in disparity pixels)."""
+    optics = user_optics or loaded.optics or PixelOptics()
+    optics_file = loaded.info.get("optics_file")
+    source = ("--optics " + str(user_spec) if user_optics else
+              f"found with the input ({optics_file})" if optics_file else
+              "found with the input" if loaded.optics is not None else "none (depth in pixels)")
+    return optics, source
+
+
+def view_step_px(loaded: LoadedInput, optics: Any) -> float:
     """Sensor pixels per view step for the depth conversion (Eq. 3 of `iimdepth.optics`).
 
     The decoder samples ``n`` views evenly over one lens pitch, so a view step is ``pitch / n``; taking the
@@ -395,24 +362,34 @@ def _view_step_px(loaded: LoadedInput, optics: Any) -> float:
 
 def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None) -> tuple[Any, dict]:
     """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
-    captures, `kind == "capture"`; `DEFAULT_METHODS` otherwise); say why in the dict."""
-    from iimdepth.methods import available, get_method
+    captures, `kind == "capture"`; `DEFAULT_METHODS` otherwise); say why in the dict.
 
+    On a raw capture a method that takes a ``disparity_range`` and is given none searches
+    `IIM_DISPARITY_RANGE` (recorded as ``defaults_for_captures``).
+    """
     options = dict(options or {})
+
+    def build(candidate: str) -> tuple[Any, dict]:
+        if kind == "capture" and "disparity_range" not in options and accepts(candidate, "disparity_range"):
+            return (get_method(candidate, **options, disparity_range=IIM_DISPARITY_RANGE),
+                    {"defaults_for_captures": {"disparity_range": list(IIM_DISPARITY_RANGE)}})
+        return get_method(candidate, **options), {}
+
     if name is not None:
-        return get_method(name, **options), {"name": name, "choice": "requested"}
+        method, extra = build(name)
+        return method, {"name": name, "choice": "requested", **extra}
     reasons = []
     for candidate in (DEFAULT_CAPTURE_METHODS if kind == "capture" else DEFAULT_METHODS):
         if candidate not in available():
             reasons.append(f"{candidate}: not installed")
             continue
         try:
-            method = get_method(candidate, **options)
-        except (IimdepthError, OSError, ImportError, TypeError) as exc:
+            method, extra = build(candidate)
+        except (IimdepthError, OSError, ImportError) as exc:
             reasons.append(f"{candidate}: {exc}")
             continue
         why = "default" if not reasons else "default fallback (" + "; ".join(reasons) + ")"
-        return method, {"name": candidate, "choice": why}
+        return method, {"name": candidate, "choice": why, **extra}
     raise InputError("no depth method available: " + "; ".join(reasons))
 
 
@@ -423,9 +400,7 @@ class _Stages:
     per finished stage otherwise (logs, pipes)."""
 
     def __init__(self, label: str, progress: bool) -> None:
-        import sys
-
-        from tqdm.auto import tqdm
+        from tqdm.auto import tqdm  # lazy: its import costs more than the rest of this module's
 
         self.timings: dict[str, float] = {}
         self.label = label
@@ -435,8 +410,6 @@ class _Stages:
 
     @contextlib.contextmanager
     def __call__(self, name: str) -> Iterator[None]:
-        import sys
-
         self.bar.set_postfix_str(name)
         t0 = time.perf_counter()
         try:
@@ -450,6 +423,96 @@ class _Stages:
 
     def close(self) -> None:
         self.bar.close()
+
+
+def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str = "input") -> tuple[np.ndarray, int]:
+    """(disparity (H, W) float32 of the centre view, the star interval used): `method` on `lf` at
+    ``settings.interval``, or the largest interval a star of ``settings.n_views`` fits."""
+    try:
+        interval = lf.star_interval(settings.n_views, settings.interval)
+    except InputError as exc:
+        raise InputError(f"{source}: {exc}") from None
+    raw, _ = run_method(method, lf, interval=interval)
+    return raw, interval
+
+
+def refine(raw: np.ndarray, lf: LightField, settings: RunSettings) -> tuple[np.ndarray, int]:
+    """(filtered disparity, window radius): the weighted median filter guided by the centre view, or a
+    copy of `raw` where ``settings.wmf`` is off."""
+    radius = settings.wmf_radius or default_radius(lf.size)
+    if not settings.wmf:
+        return raw.copy(), radius
+    disp, _ = refine_wmf(raw, lf, radius=radius, sigma=settings.wmf_sigma)
+    return disp, radius
+
+
+def to_depth(disp: np.ndarray, optics: Any, view_step: float) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (H, W) float32 in the optics' unit, coordinates (H, W, 3)) of a disparity map."""
+    depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
+    return depth, optics.backproject(disp, view_step_px=view_step)
+
+
+@dataclass(frozen=True, eq=False)
+class Clouds:
+    """The point clouds of a run and the pixels they leave out (`signal_mask`)."""
+
+    cloud: PointCloud
+    dense: PointCloud
+    mask: np.ndarray | None
+    min_signal: float
+    dark_field: bool
+
+    @property
+    def background(self) -> tuple[int, int, int]:
+        """Render background: black behind dark-field (fluorescence) specimens, else white."""
+        return (0, 0, 0) if self.dark_field else (255, 255, 255)
+
+
+def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, unit: str = "") -> Clouds:
+    """One point per kept pixel, coloured by the centre view (contrast-stretched for dark-field
+    inputs), and the cloud densified by surface subdivision."""
+    mask, min_signal, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
+    colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
+    cloud = point_cloud(xyz, colours, mask=mask, unit=unit)
+    dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=unit)
+    return Clouds(cloud=cloud, dense=dense, mask=mask, min_signal=min_signal, dark_field=dark_field)
+
+
+def render(clouds: Clouds, settings: RunSettings) -> tuple[dict[str, np.ndarray], float]:
+    """(renders of the dense cloud by viewpoint, the depth exaggeration they use)."""
+    return render_views(clouds.dense, size=(settings.render_size, settings.render_size),
+                        background=clouds.background)
+
+
+def quality_metrics(*, centre: np.ndarray, raw_depth: np.ndarray, depth: np.ndarray, renders: dict,
+                    background: tuple[int, int, int]) -> dict[str, Any]:
+    """The no-reference metrics of the paper's Table 2: discrete entropy of the depth image (after and
+    before the filter), PSD of the centre view and of each render."""
+    grey8 = np.clip(np.rint(centre.mean(axis=2) * 255.0), 0, 255)
+    top = _crop_background(renders["top"], background)
+    return {
+        "discrete_entropy_depth": discrete_entropy(depth),
+        "discrete_entropy_depth_raw": discrete_entropy(raw_depth),
+        "psd_centre_view": power_spectrum_density(grey8),
+        "psd_render_top": power_spectrum_density(top.astype(np.float64)),
+        "psd_renders": {k: power_spectrum_density(_crop_background(v, background).astype(np.float64))
+                        for k, v in renders.items()},
+    }
+
+
+def ground_truth_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray,
+                         unit: str) -> dict | None:
+    """Errors against the light field's GT disparity (before and after the filter) and its GT depth
+    where that is in the optics' `unit`; None without ground truth."""
+    gt_metrics = None
+    if lf.disparity is not None:
+        gt_metrics = {"raw": error_metrics(raw, lf.disparity), "filtered": error_metrics(disp, lf.disparity)}
+    if lf.depth is not None and lf.meta.get("depth_unit") == unit:
+        ok = np.isfinite(lf.depth) & np.isfinite(depth)
+        if ok.any():
+            gt_metrics = gt_metrics or {}
+            gt_metrics[f"depth_mae_{unit}"] = float(np.mean(np.abs(depth[ok] - lf.depth[ok])))
+    return gt_metrics
 
 
 def _stats(a: np.ndarray) -> dict:
@@ -472,6 +535,39 @@ def _crop_background(img: np.ndarray, background=(255, 255, 255)) -> np.ndarray:
         return img
     ys, xs = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
     return img[ys[0] : ys[-1] + 1, xs[0] : xs[-1] + 1]
+
+
+def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: float, method: Any,
+               method_info: dict, interval: int, settings: RunSettings, wmf_radius: int, optics: Any, optics_source: str,
+               raw: np.ndarray, disp: np.ndarray, depth: np.ndarray, clouds: Clouds, z_exaggeration: float,
+               metrics: dict, gt_metrics: dict | None, outputs: dict[str, Path], out: Path,
+               stale: int) -> dict[str, Any]:
+    """The content of ``metrics.json`` (its one schema; ``timings_s`` is added by `run`)."""
+    return {
+        "status": "complete",
+        "iimdepth_version": __version__,
+        "input": {"path": str(source), "kind": loaded.kind, "bundled_default": bundled,
+                  "view_step_px": view_step, **loaded.info},
+        "method": {**method_info, "interval": int(interval), "n_views": settings.n_views,
+                   "options": to_jsonable(settings.method_options)},
+        "compute": method_compute(method),
+        "wmf": {"applied": settings.wmf, "radius": wmf_radius, "sigma": settings.wmf_sigma},
+        "optics": {"source": optics_source, "unit": optics.unit, **to_jsonable(optics.to_dict()),
+                   "derived": to_jsonable(optics.derived())},
+        "disparity_px": {"raw": _stats(raw), "filtered": _stats(disp)},
+        "depth": {"unit": optics.unit, **_stats(depth)},
+        "point_cloud": {"points": len(clouds.cloud), "dense_points": len(clouds.dense),
+                        "min_signal": clouds.min_signal, "dark_field": clouds.dark_field,
+                        "pixels_left_out": int(0 if clouds.mask is None else (~clouds.mask).sum()),
+                        "densify_ratio": round(len(clouds.dense) / max(len(clouds.cloud), 1), 3),
+                        "densify_levels": settings.densify_levels,
+                        "render_z_exaggeration": z_exaggeration},
+        "metrics": metrics,
+        "ground_truth": gt_metrics,
+        "settings": to_jsonable(settings.to_dict()),
+        "outputs": {k: str(Path(v).relative_to(out)) for k, v in outputs.items()},
+        "stale_partial_files_removed": stale,
+    }
 
 
 def clean_partial_files(out_dir: Path) -> int:
@@ -513,22 +609,13 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     RunResult
         The output folder, the metrics (as written to ``metrics.json``) and the maps.
     """
-    from iimdepth import __version__
-    from iimdepth.io.images import write_image
-    from iimdepth.metrics import discrete_entropy, error_metrics, power_spectrum_density
-    from iimdepth.optics import PixelOptics, load_optics
-    from iimdepth.reconstruct import point_cloud, render_views, subdivide, write_ply
-    from iimdepth.refine import weighted_median
-
     settings = settings or RunSettings()
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
     # Check what can be checked before any work (the input first: choosing a method may import torch).
-    kind = detect_input(src)
-    if kind == "batch":
-        raise InputError(f"{src}: a folder of several inputs; use run_batch (the CLI does this itself)")
+    kind = single_input_kind(src)
     user_optics = load_optics(settings.optics) if settings.optics else None
     method, method_info = choose_method(settings.method, settings.method_options, kind=kind)
 
@@ -538,107 +625,39 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         with stages("load"):
             loaded = load_input(src, settings)
             lf = loaded.lightfield
-        optics = user_optics or loaded.optics or PixelOptics()
-        optics_file = loaded.info.get("optics_file")
-        optics_source = ("--optics " + str(settings.optics) if user_optics else
-                         f"found with the input ({optics_file})" if optics_file else
-                         "found with the input" if loaded.optics is not None else "none (depth in pixels)")
-        view_step = _view_step_px(loaded, optics)
-        if (loaded.kind == "capture" and "disparity_range" not in settings.method_options
-                and hasattr(method, "disparity_range")):
-            from iimdepth.methods import get_method
-
-            method = get_method(method_info["name"], **settings.method_options, disparity_range=IIM_DISPARITY_RANGE)
-            method_info["defaults_for_captures"] = {"disparity_range": list(IIM_DISPARITY_RANGE)}
+        optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
+        view_step = view_step_px(loaded, optics)
         with stages("estimate"):
-            interval = settings.interval
-            if interval is None:
-                interval = lf.max_star_interval(settings.n_views)
-                if interval < 1:
-                    raise InputError(
-                        f"{src}: a star of {settings.n_views} views per direction needs at least "
-                        f"{settings.n_views}x{settings.n_views} views; this light field has "
-                        f"{lf.grid[0]}x{lf.grid[1]}")
-            raw = np.asarray(method.estimate(lf, interval=interval), np.float32)
-            if raw.shape != lf.size:
-                raise IimdepthError(f"method {method_info['name']} returned shape {raw.shape}, expected {lf.size}")
+            raw, interval = estimate(method, lf, settings, source=str(src))
         centre = lf.centre_view
         with stages("refine"):
-            wmf_radius = settings.wmf_radius or int(np.clip(min(lf.size) // 16, 2, 7))
-            disp = (weighted_median(raw, centre, radius=wmf_radius, sigma=settings.wmf_sigma)
-                    if settings.wmf else raw.copy())
+            disp, wmf_radius = refine(raw, lf, settings)
         with stages("depth"):
-            depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
-            xyz = optics.backproject(disp, view_step_px=view_step)
+            depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
-            mask, min_signal, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
-            colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
-            cloud = point_cloud(xyz, colours, mask=mask, unit=optics.unit)
-            dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=optics.unit)
+            clouds = reconstruct(xyz, centre, settings, unit=optics.unit)
         with stages("render"):
-            background = (0, 0, 0) if dark_field else (255, 255, 255)
-            renders, z_exaggeration = render_views(dense, size=(settings.render_size, settings.render_size),
-                                                   background=background)
+            renders, z_exaggeration = render(clouds, settings)
         with stages("metrics"):
-            grey8 = np.clip(np.rint(centre.mean(axis=2) * 255.0), 0, 255)
-            top = _crop_background(renders["top"], background)
-            metrics: dict[str, Any] = {
-                "discrete_entropy_depth": discrete_entropy(depth),
-                "discrete_entropy_depth_raw": discrete_entropy(
-                    optics.depth_from_disparity(raw, view_step_px=view_step)),
-                "psd_centre_view": power_spectrum_density(grey8),
-                "psd_render_top": power_spectrum_density(top.astype(np.float64)),
-                "psd_renders": {k: power_spectrum_density(_crop_background(v, background).astype(np.float64))
-                                for k, v in renders.items()},
-            }
-            gt_metrics = None
-            if lf.disparity is not None:
-                gt_metrics = {"raw": error_metrics(raw, lf.disparity), "filtered": error_metrics(disp, lf.disparity)}
-            if lf.depth is not None and lf.meta.get("depth_unit") == optics.unit:
-                ok = np.isfinite(lf.depth) & np.isfinite(depth)
-                if ok.any():
-                    gt_metrics = gt_metrics or {}
-                    gt_metrics[f"depth_mae_{optics.unit}"] = float(np.mean(np.abs(depth[ok] - lf.depth[ok])))
+            raw_depth = optics.depth_from_disparity(raw, view_step_px=view_step)
+            metrics = quality_metrics(centre=centre, raw_depth=raw_depth, depth=depth, renders=renders,
+                                      background=clouds.background)
+            gt_metrics = ground_truth_metrics(lf, raw, disp, depth, optics.unit)
         with stages("write"):
             out.mkdir(parents=True, exist_ok=True)
             stale = clean_partial_files(out)
             (out / METRICS_NAME).unlink(missing_ok=True)  # the marker goes first, comes back last
-            outputs = _write_outputs(out, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
-                                     cloud=cloud, dense=dense, renders=renders, write_image=write_image,
-                                     write_ply=write_ply, gt=lf.disparity)
-        timings = dict(stages.timings)
-        result = {
-            "status": "complete",
-            "iimdepth_version": __version__,
-            "input": {"path": str(src), "kind": loaded.kind, "bundled_default": input_path is None,
-                      "view_step_px": view_step, **loaded.info},
-            "method": {**method_info, "interval": int(interval), "n_views": settings.n_views,
-                       "options": to_jsonable(settings.method_options)},
-            "compute": method_compute(method),
-            "wmf": {"applied": settings.wmf, "radius": wmf_radius, "sigma": settings.wmf_sigma},
-            "optics": {"source": optics_source, "unit": optics.unit, **to_jsonable(optics.to_dict()),
-                       "derived": to_jsonable(optics.derived())},
-            "disparity_px": {"raw": _stats(raw), "filtered": _stats(disp)},
-            "depth": {"unit": optics.unit, **_stats(depth)},
-            "point_cloud": {"points": len(cloud), "dense_points": len(dense), "min_signal": min_signal,
-                            "dark_field": dark_field, "pixels_left_out": int(0 if mask is None else (~mask).sum()),
-                            "densify_ratio": round(len(dense) / max(len(cloud), 1), 3),
-                            "densify_levels": settings.densify_levels,
-                            "render_z_exaggeration": z_exaggeration},
-            "metrics": metrics,
-            "ground_truth": gt_metrics,
-            "settings": to_jsonable(settings.to_dict()),
-            "outputs": {k: str(Path(v).relative_to(out)) for k, v in outputs.items()},
-            "stale_partial_files_removed": stale,
-        }
+            outputs = write_outputs(out, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
+                                    clouds=clouds, renders=renders, gt=lf.disparity)
+        result = run_record(source=src, bundled=input_path is None, loaded=loaded, view_step=view_step,
+                            method=method, method_info=method_info, interval=interval, settings=settings,
+                            wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw, disp=disp, depth=depth,
+                            clouds=clouds, z_exaggeration=z_exaggeration, metrics=metrics, gt_metrics=gt_metrics,
+                            outputs=outputs, out=out, stale=stale)
         with stages("report"):
-            from iimdepth.report import write_report
-
-            result["timings_s"] = {**timings, "report": None}
+            result["timings_s"] = {**stages.timings, "report": None}
             write_report(out / "report.html", result, out)
         result["timings_s"] = {**stages.timings, "total": round(time.perf_counter() - t_start, 4)}
-        from iimdepth.io.atomic import write_text_atomic
-
         write_text_atomic(out / METRICS_NAME, json.dumps(result, indent=2, allow_nan=False))
     finally:
         stages.close()
@@ -656,10 +675,10 @@ def _for_display(a: np.ndarray) -> np.ndarray:
     return np.repeat(np.repeat(a, k, axis=0), k, axis=1) if k > 1 else a
 
 
-def _write_outputs(out: Path, *, centre, raw, disp, depth, optics, cloud, dense, renders, write_image, write_ply,
-                   gt) -> dict[str, Path]:
-    from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
-
+def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray,
+                  optics: Any, clouds: Clouds, renders: dict[str, np.ndarray],
+                  gt: np.ndarray | None = None) -> dict[str, Path]:
+    """Write every output file of a run into `out` (each atomically); return them by key."""
     paths: dict[str, Path] = {"centre_view": write_image(out / "centre_view.png", centre)}
     # one colour scale for raw, filtered (and GT), so the maps compare by eye
     both = np.concatenate([raw[np.isfinite(raw)], disp[np.isfinite(disp)]])
@@ -677,129 +696,8 @@ def _write_outputs(out: Path, *, centre, raw, disp, depth, optics, cloud, dense,
                                              value_range=finite_range(depth, percentile=0.5),
                                              label=f"depth [{optics.unit}]")
     comment = f"optics {getattr(optics, 'name', '')}; x right, y down, z depth (away from the viewer)"
-    paths["cloud_ply"] = write_ply(out / "cloud.ply", cloud, comment=comment)
-    paths["cloud_dense_ply"] = write_ply(out / "cloud_dense.ply", dense, comment=comment)
+    paths["cloud_ply"] = write_ply(out / "cloud.ply", clouds.cloud, comment=comment)
+    paths["cloud_dense_ply"] = write_ply(out / "cloud_dense.ply", clouds.dense, comment=comment)
     for name, img in renders.items():
         paths[f"render_{name}"] = write_image(out / f"render_{name}.png", img)
     return paths
-
-
-# -- batch ---------------------------------------------------------------------------------------------------
-
-def batch_items(folder: Path, exclude: tuple[str | None, ...] = ()) -> list[Path]:
-    """Image files and folders of `folder` (hidden ones and the `exclude` paths, e.g. the shared white and
-    dark frames, left out)."""
-    from iimdepth.io.images import IMAGE_SUFFIXES
-
-    skip = {Path(x).resolve() for x in exclude if x}
-    items = []
-    for e in sorted(folder.iterdir()):
-        if e.name.startswith(".") or e.resolve() in skip:
-            continue
-        if e.is_dir() or e.suffix.lower() in IMAGE_SUFFIXES:
-            items.append(e)
-    return items
-
-
-def _batch_worker(args: tuple[str, str, dict]) -> dict:
-    src, out, settings_dict = args
-    t0 = time.perf_counter()
-    try:
-        res = run(src, out, RunSettings(**settings_dict))
-        return {"input": src, "out": out, "status": "complete", "seconds": round(time.perf_counter() - t0, 3),
-                "method": res.metrics["method"]["name"]}
-    except Exception as exc:  # one bad capture must not stop the batch: report it
-        kind = "input error" if isinstance(exc, InputError) else type(exc).__name__
-        return {"input": src, "out": out, "status": "failed", "error": f"{kind}: {exc}",
-                "traceback": None if isinstance(exc, InputError) else traceback.format_exc(limit=5),
-                "seconds": round(time.perf_counter() - t0, 3)}
-
-
-def _init_batch_worker(threads: int) -> None:
-    """Share the cores between the pool's processes: K processes of the default (all cores) threads each
-    oversubscribe the CPU (torch/OpenMP and OpenCV spin and wait on each other's time slices)."""
-    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by torch when it is imported in this process
-    try:
-        import cv2
-
-        cv2.setNumThreads(threads)
-    except ImportError:  # pragma: no cover - OpenCV is a dependency
-        pass
-
-
-def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
-              workers: int = 2, force: bool = False) -> dict:
-    """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
-
-    ``settings.white`` / ``settings.dark`` apply to every capture (one calibration for many captures; a
-    capture folder's own frames are then overridden); those files are not inputs themselves. Without
-    them, a white and/or dark frame of `folder` itself, known by its name (`iimdepth.io.capture.
-    folder_frames`), is the calibration of every image file in it (a series shot with one white frame).
-
-    Finished outputs (`is_finished`) are skipped unless `force`; a failing input is reported and the
-    others go on. Runs in a process pool of `workers` (1 = in this process). Writes
-    ``out_root/batch.json`` and returns it as a dict (``complete``, ``skipped``, ``failed`` lists).
-    """
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    import multiprocessing as mp
-
-    from tqdm.auto import tqdm
-
-    from iimdepth.io.atomic import write_text_atomic
-
-    settings = settings or RunSettings()
-    folder, out_root = Path(folder), Path(out_root)
-    if not folder.is_dir():
-        raise InputError(f"{folder}: not a folder")
-    if not isinstance(workers, int) or workers < 1:
-        raise InputError(f"workers must be a positive integer, got {workers!r}")
-    from iimdepth.io.capture import folder_frames
-
-    own = folder_frames(folder)  # frames known by name are never inputs; used where none are given
-    own_white = None if settings.white else own.frame("white")
-    own_dark = None if settings.dark else own.frame("dark")
-    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration))
-    if not items:
-        raise InputError(f"{folder}: no inputs (image files or folders) to process")
-    names = [i.stem if i.is_file() else i.name for i in items]
-    dupes = sorted({n for n in names if names.count(n) > 1})
-    if dupes:
-        raise InputError(f"{folder}: several inputs would share the output folder {dupes[0]!r}")
-    summary: dict[str, list] = {"complete": [], "skipped": [], "failed": []}
-    todo = []
-    for item, name in zip(items, names):
-        out = out_root / name
-        if not force and is_finished(out):
-            summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
-        else:
-            item_settings = {**settings.to_dict(), "progress": False}
-            if item.is_file():  # the folder's own calibration frames, where none are given
-                item_settings["white"] = settings.white or (str(own_white) if own_white else None)
-                item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
-            todo.append((str(item), str(out), item_settings))
-    bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
-    if workers == 1 or len(todo) <= 1:
-        for job in todo:
-            r = _batch_worker(job)
-            summary[r["status"]].append(r)
-            bar.update(1)
-    else:
-        n_proc = min(workers, len(todo))
-        threads = max(1, (os.cpu_count() or 1) // n_proc)
-        with ProcessPoolExecutor(max_workers=n_proc, mp_context=mp.get_context("spawn"),
-                                 initializer=_init_batch_worker, initargs=(threads,)) as pool:
-            futures = {pool.submit(_batch_worker, job): job for job in todo}
-            for fut in as_completed(futures):
-                try:
-                    r = fut.result()
-                except Exception as exc:  # a worker died (e.g. killed): the others still finish
-                    src, out, _ = futures[fut]
-                    r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}"}
-                summary[r["status"]].append(r)
-                bar.update(1)
-    bar.close()
-    for k in summary:
-        summary[k].sort(key=lambda r: r["input"])
-    out_root.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_root / "batch.json", json.dumps(summary, indent=2))
-    return summary

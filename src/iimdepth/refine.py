@@ -99,6 +99,12 @@ def _window_count(valid: np.ndarray, radius: int) -> np.ndarray:
     return cv2.boxFilter(valid.astype(np.float32), -1, (k, k), normalize=False, borderType=cv2.BORDER_CONSTANT)
 
 
+def default_radius(size: tuple[int, int]) -> int:
+    """The filter's window radius for views of `size` (H, W): ``min(H, W) // 16`` clipped to 2..7, i.e. 7
+    for 512 px benchmark views and 2..4 for microscope views of 30..76 px."""
+    return int(np.clip(min(size) // 16, 2, 7))
+
+
 def weighted_median(
     disparity: np.ndarray,
     guide: np.ndarray,

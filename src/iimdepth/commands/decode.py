@@ -109,7 +109,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     if not 0 < roi_threshold <= 1:
         raise InputError(f"--roi-threshold must be in (0, 1], got {roi_threshold}")
     if Path(capture).is_dir():
-        from iimdepth.pipeline import detect_input
+        from iimdepth.io.inputs import detect_input
 
         if detect_input(capture) in ("hci", "views"):
             raise InputError(f"{capture}: a folder of light-field views, already decoded; decode takes a raw EIA "

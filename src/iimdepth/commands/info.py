@@ -25,13 +25,13 @@ def describe(path: Path) -> list[str]:
     lines: list[str] = [f"path: {path}"]
     if path.is_dir():
         from iimdepth.io.views import read_lightfield
-        from iimdepth.pipeline import detect_input
+        from iimdepth.io.inputs import detect_input
 
         kind = detect_input(path)
         if kind == "capture":
             return lines + _describe_capture(path)
         if kind == "batch":
-            from iimdepth.pipeline import batch_items
+            from iimdepth.io.inputs import batch_items
 
             return lines + [f"kind: a folder of {len(batch_items(path))} inputs (`iimdepth run` runs it as a batch)"]
 

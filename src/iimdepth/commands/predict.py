@@ -36,7 +36,7 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
     if pattern is None and Path(input_path).exists():
-        from iimdepth.pipeline import detect_input
+        from iimdepth.io.inputs import detect_input
 
         if detect_input(input_path) == "capture":
             raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "

@@ -61,7 +61,9 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     finished ones skipped, --white/--dark shared by every capture). Without INPUT it runs on the small
     capture bundled with the package.
     """
-    from iimdepth.pipeline import RunSettings, detect_input, run, run_batch
+    from iimdepth.batch import run_batch
+    from iimdepth.io.inputs import detect_input
+    from iimdepth.pipeline import RunSettings, run
 
     opts = dict(_parse_option(t) for t in method_options)
     settings = RunSettings(

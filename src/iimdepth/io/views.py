@@ -38,7 +38,8 @@ def pattern_to_regex(pattern: str) -> re.Pattern:
     return re.compile(f"^{out}$", re.IGNORECASE)
 
 
-def _match(folder: Path, pattern: str) -> dict[tuple[int, int], Path]:
+def match_views(folder: Path, pattern: str) -> dict[tuple[int, int], Path]:
+    """The image files of `folder` whose names match `pattern`, by view index (v, u) as in the names."""
     rx = pattern_to_regex(pattern)
     found: dict[tuple[int, int], Path] = {}
     for f in sorted(folder.iterdir()):
@@ -63,7 +64,7 @@ def read_view_folder(path: str | os.PathLike, *, pattern: str | None = None) -> 
     patterns = (pattern,) if pattern else DEFAULT_PATTERNS
     found: dict[tuple[int, int], Path] = {}
     for p in patterns:
-        found = _match(folder, p)
+        found = match_views(folder, p)
         if found:
             used = p
             break

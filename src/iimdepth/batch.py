@@ -1,0 +1,121 @@
+"""`run_batch`: `iimdepth.pipeline.run` over every input of a folder, in a process pool.
+
+Finished outputs (`iimdepth.pipeline.is_finished`) are skipped, a failing input is reported while the
+others go on, and ``batch.json`` in the output root lists what was complete, skipped and failed.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+from iimdepth.errors import InputError
+from iimdepth.io.atomic import write_text_atomic
+from iimdepth.io.capture import folder_frames
+from iimdepth.io.inputs import batch_items
+from iimdepth.pipeline import RunSettings, is_finished, run
+
+__all__ = ["run_batch"]
+
+
+def _batch_worker(args: tuple[str, str, dict]) -> dict:
+    src, out, settings_dict = args
+    t0 = time.perf_counter()
+    try:
+        res = run(src, out, RunSettings(**settings_dict))
+        return {"input": src, "out": out, "status": "complete", "seconds": round(time.perf_counter() - t0, 3),
+                "method": res.metrics["method"]["name"]}
+    except Exception as exc:  # one bad capture must not stop the batch: report it
+        kind = "input error" if isinstance(exc, InputError) else type(exc).__name__
+        return {"input": src, "out": out, "status": "failed", "error": f"{kind}: {exc}",
+                "traceback": None if isinstance(exc, InputError) else traceback.format_exc(limit=5),
+                "seconds": round(time.perf_counter() - t0, 3)}
+
+
+def _init_batch_worker(threads: int) -> None:
+    """Share the cores between the pool's processes: K processes of the default (all cores) threads each
+    oversubscribe the CPU (torch/OpenMP and OpenCV spin and wait on each other's time slices)."""
+    os.environ["OMP_NUM_THREADS"] = str(threads)  # read by torch when it is imported in this process
+    try:
+        import cv2
+
+        cv2.setNumThreads(threads)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+
+
+def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
+              workers: int = 2, force: bool = False) -> dict:
+    """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
+
+    ``settings.white`` / ``settings.dark`` apply to every capture (one calibration for many captures; a
+    capture folder's own frames are then overridden); those files are not inputs themselves. Without
+    them, a white and/or dark frame of `folder` itself, known by its name (`iimdepth.io.capture.
+    folder_frames`), is the calibration of every image file in it (a series shot with one white frame).
+
+    Finished outputs (`is_finished`) are skipped unless `force`; a failing input is reported and the
+    others go on. Runs in a process pool of `workers` (1 = in this process). Writes
+    ``out_root/batch.json`` and returns it as a dict (``complete``, ``skipped``, ``failed`` lists).
+    """
+    from tqdm.auto import tqdm  # lazy: its import costs more than the rest of this module's
+
+    settings = settings or RunSettings()
+    folder, out_root = Path(folder), Path(out_root)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: not a folder")
+    if not isinstance(workers, int) or workers < 1:
+        raise InputError(f"workers must be a positive integer, got {workers!r}")
+
+    own = folder_frames(folder)  # frames known by name are never inputs; used where none are given
+    own_white = None if settings.white else own.frame("white")
+    own_dark = None if settings.dark else own.frame("dark")
+    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration))
+    if not items:
+        raise InputError(f"{folder}: no inputs (image files or folders) to process")
+    names = [i.stem if i.is_file() else i.name for i in items]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise InputError(f"{folder}: several inputs would share the output folder {dupes[0]!r}")
+    summary: dict[str, list] = {"complete": [], "skipped": [], "failed": []}
+    todo = []
+    for item, name in zip(items, names):
+        out = out_root / name
+        if not force and is_finished(out):
+            summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
+        else:
+            item_settings = {**settings.to_dict(), "progress": False}
+            if item.is_file():  # the folder's own calibration frames, where none are given
+                item_settings["white"] = settings.white or (str(own_white) if own_white else None)
+                item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
+            todo.append((str(item), str(out), item_settings))
+    bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
+    if workers == 1 or len(todo) <= 1:
+        for job in todo:
+            r = _batch_worker(job)
+            summary[r["status"]].append(r)
+            bar.update(1)
+    else:
+        n_proc = min(workers, len(todo))
+        threads = max(1, (os.cpu_count() or 1) // n_proc)
+        with ProcessPoolExecutor(max_workers=n_proc, mp_context=mp.get_context("spawn"),
+                                 initializer=_init_batch_worker, initargs=(threads,)) as pool:
+            futures = {pool.submit(_batch_worker, job): job for job in todo}
+            for fut in as_completed(futures):
+                try:
+                    r = fut.result()
+                except Exception as exc:  # a worker died (e.g. killed): the others still finish
+                    src, out, _ = futures[fut]
+                    r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}"}
+                summary[r["status"]].append(r)
+                bar.update(1)
+    bar.close()
+    for k in summary:
+        summary[k].sort(key=lambda r: r["input"])
+    out_root.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out_root / "batch.json", json.dumps(summary, indent=2))
+    return summary
