@@ -184,8 +184,16 @@ wavelength 510
 """
 
 
+def optics_from_readme(path):
+    from iimdepth.io.optics_meta import readme_optics
+    from iimdepth.optics import optics_from_dict
+
+    fields = readme_optics(path)
+    return None if fields is None else optics_from_dict(fields, source=str(path))
+
+
 def test_optics_from_a_readme_section(tmp_path):
-    from iimdepth.optics import find_readme_optics, optics_from_readme
+    from iimdepth.io.optics_meta import find_readme_optics
 
     f = tmp_path / "README"
     f.write_text(README_TEXT)
@@ -207,7 +215,6 @@ def test_optics_from_a_readme_section(tmp_path):
 def test_the_antleg_readme_gives_the_antleg_preset_depth(antleg_dir):
     """The shared capture's README describes the same microscope as the hand-made preset: same lens
     pitch in pixels and the same depth for any disparity."""
-    from iimdepth.optics import optics_from_readme
 
     o, preset = optics_from_readme(antleg_dir / "README"), PRESETS["antleg"]
     assert o.lens_pitch_px == pytest.approx(preset.lens_pitch_px, rel=1e-6)

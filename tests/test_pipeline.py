@@ -15,7 +15,7 @@ from iimdepth.optics import PRESETS
 from iimdepth.batch import run_batch
 from iimdepth.io.inputs import default_input, detect_input
 from iimdepth.pipeline import RunSettings, choose_method, is_finished, run
-from iimdepth.reconstruct import read_ply
+from iimdepth.io.ply import read_ply
 
 N_VIEWS = 9  # views per lens of the simulated captures = pixels per lens (integer pitch)
 EXPECTED = [

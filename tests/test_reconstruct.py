@@ -6,17 +6,8 @@ import numpy as np
 import pytest
 
 from iimdepth.errors import InputError
-from iimdepth.reconstruct import (
-    PointCloud,
-    _subdivide_axis,
-    auto_z_exaggeration,
-    point_cloud,
-    read_ply,
-    render,
-    render_views,
-    subdivide,
-    write_ply,
-)
+from iimdepth.io.ply import PointCloud, read_ply, write_ply
+from iimdepth.reconstruct import _subdivide_axis, auto_z_exaggeration, point_cloud, render, render_views, subdivide
 
 
 def _surface(h=24, w=30, step=True):

@@ -50,13 +50,14 @@ from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import default_input, detect_input
+from iimdepth.io.optics_meta import find_readme_optics
+from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
 from iimdepth.methods import accepts, available, get_method
 from iimdepth.metrics import discrete_entropy, error_metrics, power_spectrum_density
-from iimdepth.optics import (PixelOptics, find_readme_optics, load_optics, optics_from_dict, optics_from_hci_params,
-                             preset_names)
-from iimdepth.reconstruct import PointCloud, point_cloud, render_views, subdivide, write_ply
+from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
+from iimdepth.reconstruct import point_cloud, render_views, subdivide
 from iimdepth.refine import default_radius
 from iimdepth.report import write_report
 
@@ -128,7 +129,7 @@ class RunSettings:
         (8-bit grey levels).
     optics : str, optional
         Preset name or TOML path; None: the capture folder's ``optics.toml``, else the optical
-        parameters of a README beside a capture (`iimdepth.optics.optics_from_readme`), else the HCI
+        parameters of a README beside a capture (`iimdepth.io.optics_meta.readme_optics`), else the HCI
         cfg, else uncalibrated (depth in disparity pixels).
     white, dark : str, optional
         White (radiometry) and dark frames of a raw capture.
@@ -308,7 +309,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     if optics is None:  # a README beside the capture with the microscope's optical parameters
         found = find_readme_optics(base)
         if found is not None:
-            optics, optics_file = found[0], str(found[1])
+            optics, optics_file = optics_from_dict(found[0], source=str(found[1])), str(found[1])
     info = {
         "grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
         "decoded_grid": list(full.grid), "views_per_lens": [int(n_v), int(n_u)],

@@ -1,7 +1,8 @@
 """Warping views onto the centre view with a disparity map (the HCI sign convention).
 
-Used to check the disparity sign of data sets, renderers and augmentations: with the right disparity
-and sign, every warped view matches the centre view except at occlusions and noise.
+Public API (the tests use it to check the disparity sign of data sets, renderers and augmentations):
+with the right disparity and sign, every warped view matches the centre view except at occlusions and
+noise, so `photometric_error` of an estimate also scores it where there is no ground truth.
 """
 
 from __future__ import annotations

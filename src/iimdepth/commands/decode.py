@@ -9,67 +9,6 @@ import click
 from iimdepth.errors import InputError
 
 
-def contact_sheet(lf, *, max_tiles: int = 9, gap: int = 2):
-    """A grid image of up to `max_tiles` x `max_tiles` views, taken symmetrically around the centre."""
-    import numpy as np
-
-    n_v, n_u = lf.grid
-    vc, uc = lf.centre_index
-
-    def pick(n, c):
-        if n <= max_tiles:
-            return list(range(n))
-        half = (max_tiles - 1) // 2
-        step = max(1, min(c, n - 1 - c) // half)
-        return [c + step * t for t in range(-half, half + 1)]
-
-    vs, us = pick(n_v, vc), pick(n_u, uc)
-    h, w = lf.size
-    ch = lf.channels
-    sheet = np.ones((len(vs) * (h + gap) - gap, len(us) * (w + gap) - gap, ch), np.float32)
-    for i, v in enumerate(vs):
-        for j, u in enumerate(us):
-            sheet[i * (h + gap):i * (h + gap) + h, j * (w + gap):j * (w + gap) + w] = lf.views[v, u]
-    top = float(np.percentile(sheet, 99.5)) or 1.0
-    return np.clip(sheet / top, 0, 1), (vs, us)
-
-
-def lens_overlay(frame, lattice, *, lenses: int = 8, zoom: int = 3):
-    """RGB uint8: a crop of `frame` around the middle lens, `lenses` lenses wide, enlarged `zoom`
-    times, with the fitted lens centres (red crosses) and cell borders (green)."""
-    import cv2
-    import numpy as np
-
-    grey = frame if frame.ndim == 2 else frame.mean(axis=-1)
-    rows, cols = lattice.n_lenses
-    cen = lattice.centres()
-    mid = cen[rows // 2, cols // 2]
-    half = 0.5 * lenses * lattice.pitch
-    h, w = grey.shape
-    x0, x1 = int(max(0, mid[0] - half)), int(min(w, mid[0] + half))
-    y0, y1 = int(max(0, mid[1] - half)), int(min(h, mid[1] + half))
-    crop = grey[y0:y1, x0:x1].astype(np.float32)
-    lo, hi = np.percentile(crop, [0.5, 99.5])
-    img = np.clip((crop - lo) / max(hi - lo, 1e-12), 0, 1)
-    img = (cv2.resize(img, None, fx=zoom, fy=zoom, interpolation=cv2.INTER_NEAREST) * 255).astype(np.uint8)
-    rgb = np.ascontiguousarray(np.repeat(img[..., None], 3, axis=-1))
-    basis = lattice.basis
-
-    def to_px(p):
-        return (int(round((p[0] - x0 + 0.5) * zoom - 0.5)), int(round((p[1] - y0 + 0.5) * zoom - 0.5)))
-
-    for r in range(rows):
-        for c in range(cols):
-            p = cen[r, c]
-            if not (x0 - lattice.pitch <= p[0] <= x1 + lattice.pitch and y0 - lattice.pitch <= p[1] <= y1 + lattice.pitch):
-                continue
-            corners = [p + basis @ np.array(d) for d in ((-0.5, -0.5), (0.5, -0.5), (0.5, 0.5), (-0.5, 0.5))]
-            pts = np.array([to_px(q) for q in corners], np.int32)
-            cv2.polylines(rgb, [pts], True, (0, 200, 0), 1, cv2.LINE_AA)
-            cv2.drawMarker(rgb, to_px(p), (255, 0, 0), cv2.MARKER_CROSS, max(5, 2 * zoom), 1)
-    return rgb
-
-
 @click.command("decode")
 @click.argument("capture", type=click.Path(path_type=Path))
 @click.option("--white", type=click.Path(path_type=Path), help="White (radiometry / flat-field) frame.")
@@ -97,6 +36,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     import numpy as np
 
     from iimdepth.iim.decode import balance_views, decode, roi
+    from iimdepth.iim.figures import lens_overlay, view_grid_sheet
     from iimdepth.iim.grid import Lattice
     from iimdepth.io.atomic import atomic_dir, write_json_atomic
     from iimdepth.io.capture import read_capture
@@ -148,7 +88,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         write_hci(kept.with_views(np.ascontiguousarray(kept.views)), tmp / "views", params=params, bits=int(bits))
         lat.save(tmp / "lattice.json")
         write_json_atomic(tmp / "decode.json", summary)
-        sheet, _ = contact_sheet(kept)
+        sheet, _ = view_grid_sheet(kept)
         write_image(tmp / "contact_sheet.png", sheet)
         write_image(tmp / "lens_overlay.png", lens_overlay(frame, lat))
     click.echo(f"wrote {out_dir}", err=False)

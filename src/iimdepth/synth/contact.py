@@ -24,6 +24,7 @@ def contact_sheet(lf: LightField, *, max_side: int = 256, gap: int = 4) -> np.nd
     """A row of views (top-left, centre, bottom-right corner views) and the GT disparity map.
 
     Each tile is downscaled to at most `max_side` pixels per side. Returns (h, w, 3) float32 in [0, 1].
+    A light field without GT (a decoded capture) is shown by `iimdepth.iim.figures.view_grid_sheet`.
     """
     import cv2
 
