@@ -10,7 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from iimdepth.errors import InputError
-from iimdepth.evaluate import GT_ROW, csv_text, evaluate, markdown_table, score, write_report
+from iimdepth.evaluate import GT_ROW, csv_text, evaluate, markdown_table, score, write_results
 from iimdepth.lightfield import LightField
 
 
@@ -74,7 +74,7 @@ def test_scene_without_gt_gets_de_and_psd_only(rng, tmp_path):
     assert set(ev.rows[0].metrics) == {"de", "psd"}
     md = markdown_table(ev.rows)
     assert "| nogt | constant | no | – | – |" in md
-    written = write_report(ev, tmp_path / "out")
+    written = write_results(ev, tmp_path / "out")
     assert (tmp_path / "out" / "figure_nogt.png").stat().st_size > 1000
     data = json.loads(written["json"].read_text())
     assert data["rows"][0]["mse_x100"] is None and data["rows"][0]["de"] > 0
@@ -82,7 +82,7 @@ def test_scene_without_gt_gets_de_and_psd_only(rng, tmp_path):
 
 def test_report_files(rng, tmp_path):
     ev = evaluate([("a", _lf(rng)), ("b", _lf(rng, gt=False))], [Offset("off", 0.1)], wmf=False, progress=False)
-    written = write_report(ev, tmp_path)
+    written = write_results(ev, tmp_path)
     for name in ("results.md", "results.csv", "results.json", "figure_a.png", "figure_b.png"):
         assert (tmp_path / name).is_file()
     rows = list(csv.DictReader(open(tmp_path / "results.csv")))

@@ -8,8 +8,3 @@ class IimdepthError(Exception):
 class InputError(IimdepthError, ValueError):
     """Bad user input (file, argument, config). The message names the input and what is wrong."""
 
-
-def check(condition: bool, message: str) -> None:
-    """Raise `InputError(message)` unless `condition` holds."""
-    if not condition:
-        raise InputError(message)

@@ -7,7 +7,7 @@ The building blocks are plain functions so that the pipeline and the comparison 
 * `refine_wmf` applies the paper's weighted median filter guided by the centre view;
 * `score` computes every metric of `iimdepth.metrics` for one map (GT metrics only where GT exists);
 * `evaluate` runs methods x scenes (raw and, with ``wmf=True``, WMF-filtered) and returns `Evaluation`;
-* `write_report` writes ``results.md``, ``results.csv``, ``results.json`` and one figure per scene.
+* `write_results` writes ``results.md``, ``results.csv``, ``results.json`` and one figure per scene.
 
 Rows of an evaluation are `Row` objects; their ``metrics`` dict uses the keys of `METRIC_COLUMNS`.
 Discrete entropy (DE) and PSD are computed on the 8-bit version of each map (`metrics.to_8bit`), as the
@@ -382,7 +382,7 @@ def figure_grid(
     return Path(path)
 
 
-def write_report(
+def write_results(
     ev: Evaluation, out_dir: str | os.PathLike, *, figures: bool = True, dpi: int = 80
 ) -> dict[str, Path]:
     """Write results.md / results.csv / results.json and ``figure_<scene>.png`` into `out_dir`."""

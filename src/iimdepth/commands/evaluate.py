@@ -52,7 +52,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     results.json and figure_<scene>.png into --out.
     """
     from iimdepth.errors import InputError
-    from iimdepth.evaluate import evaluate, markdown_table, write_report
+    from iimdepth.evaluate import evaluate, markdown_table, write_results
     from iimdepth.methods import available
 
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -71,7 +71,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
         scenes, names, wmf=wmf, wmf_options={"radius": wmf_radius, "sigma": wmf_sigma},
         method_options=opts, interval=interval, border=border,
     )
-    written = write_report(ev, out_dir, figures=not no_figures, dpi=dpi)
+    written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
     click.echo(markdown_table(ev.rows), nl=False)
     for key, path in written.items():
         click.echo(f"wrote {path}")

@@ -629,9 +629,7 @@ def estimate_lattice(
     K = np.array([kx, ky])
     basis = np.linalg.inv(K)  # columns a_col, a_row
     # coherence: how consistently the tiles follow one lattice
-    coh = []
-    for c, z, k in ((cx, zx, kx), (cy, zy, ky)):
-        coh.append(abs(z.sum()) / max(np.abs(z).sum(), 1e-30))
+    coh = [abs(z.sum()) / max(np.abs(z).sum(), 1e-30) for z in (zx, zy)]
     contrast = float(min(coh))
     if contrast < 0.5:
         raise InputError(
