@@ -539,9 +539,9 @@ def _crop_background(img: np.ndarray, background=(255, 255, 255)) -> np.ndarray:
 
 
 def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: float, method: Any,
-               method_info: dict, interval: int, settings: RunSettings, wmf_radius: int, optics: Any, optics_source: str,
-               raw: np.ndarray, disp: np.ndarray, depth: np.ndarray, clouds: Clouds, z_exaggeration: float,
-               metrics: dict, gt_metrics: dict | None, outputs: dict[str, Path], out: Path,
+               method_info: dict, interval: int, settings: RunSettings, wmf_radius: int, optics: Any,
+               optics_source: str, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray, clouds: Clouds,
+               z_exaggeration: float, metrics: dict, gt_metrics: dict | None, outputs: dict[str, Path], out: Path,
                stale: int) -> dict[str, Any]:
     """The content of ``metrics.json`` (its one schema; ``timings_s`` is added by `run`)."""
     return {
@@ -652,9 +652,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                     clouds=clouds, renders=renders, gt=lf.disparity)
         result = run_record(source=src, bundled=input_path is None, loaded=loaded, view_step=view_step,
                             method=method, method_info=method_info, interval=interval, settings=settings,
-                            wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw, disp=disp, depth=depth,
-                            clouds=clouds, z_exaggeration=z_exaggeration, metrics=metrics, gt_metrics=gt_metrics,
-                            outputs=outputs, out=out, stale=stale)
+                            wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw, disp=disp,
+                            depth=depth, clouds=clouds, z_exaggeration=z_exaggeration, metrics=metrics,
+                            gt_metrics=gt_metrics, outputs=outputs, out=out, stale=stale)
         with stages("report"):
             result["timings_s"] = {**stages.timings, "report": None}
             write_report(out / "report.html", result, out)
