@@ -9,10 +9,6 @@ from pathlib import Path
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 PACKAGE = "iimdepth"
-#: models/inference.py <-> models/fast_cpu.py import each other and inference.py imports train.augment:
-#: being taken apart on main (issue 17) as this test lands, so these two are left out of the cycle and
-#: models checks, which still cover every other module.
-BEING_FIXED = {"iimdepth.models.inference", "iimdepth.models.fast_cpu"}
 
 
 def _modules() -> dict[str, Path]:
@@ -110,12 +106,11 @@ def test_the_cycle_finder_finds_a_loop():
 
 
 def test_no_import_cycles():
-    g = {m: {t for t in deps if t not in BEING_FIXED} for m, deps in _graph().items() if m not in BEING_FIXED}
-    assert _cycles(g) == []
+    assert _cycles(_graph()) == []
 
 
 def test_models_never_import_train():
     bad = {m: sorted(t for t in deps if t == "iimdepth.train" or t.startswith("iimdepth.train."))
            for m, deps in _graph().items()
-           if (m == "iimdepth.models" or m.startswith("iimdepth.models.")) and m not in BEING_FIXED}
+           if m == "iimdepth.models" or m.startswith("iimdepth.models.")}
     assert {m: d for m, d in bad.items() if d} == {}
