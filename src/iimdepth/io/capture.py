@@ -84,6 +84,20 @@ def folder_frames(folder: str | os.PathLike) -> FolderFrames:
     return FolderFrames(folder=folder, images=images, whites=whites, darks=darks)
 
 
+def frames_beside(image: str | os.PathLike) -> tuple[Path | None, Path | None] | None:
+    """(white, dark) frames of the folder of the EIA image file `image`, known by their names
+    (`folder_frames`; either may be None), or None when `image` is itself a white or dark frame.
+
+    This is how a series shot with one white frame is calibrated (``iimdepth run`` on the folder, the
+    napari reader on one of its images).
+    """
+    image = Path(image)
+    frames = folder_frames(image.parent)
+    if any(image.resolve() == f.resolve() for f in frames.calibration):
+        return None
+    return frames.frame("white"), frames.frame("dark")
+
+
 def _as_frame(a, name: str) -> np.ndarray:
     if not isinstance(a, np.ndarray):
         raise InputError(f"{name} must be a numpy array, got {type(a).__name__}")

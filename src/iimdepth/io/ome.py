@@ -1,0 +1,120 @@
+"""OME-TIFF maps with their physical scale: what Fiji (Bio-Formats) and napari show at the right size.
+
+A depth or disparity map is written as a single-plane float32 OME-TIFF whose ``Pixels`` carry
+``PhysicalSizeX/Y`` in micrometres -- the lateral sampling of the views, i.e. one lens pitch in the
+specimen (`lateral_sampling_um`) -- and whose value unit (``um``, ``m``, ``px``, ``px per view step``)
+is recorded three ways: the channel name (``depth [um]``), the image description, and a
+``MapAnnotation`` in the ``iimdepth`` namespace with ``quantity`` and ``unit`` (what `read_ome_map`
+reads back). The TIFF resolution tags carry the same scale for readers that ignore OME-XML.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from iimdepth.errors import InputError
+from iimdepth.io.atomic import atomic_path
+
+__all__ = ["OME_NAMESPACE", "lateral_sampling_um", "write_ome_map", "read_ome_map"]
+
+#: Namespace of the MapAnnotation that holds the map's quantity and value unit.
+OME_NAMESPACE = "iimdepth.map"
+
+
+def lateral_sampling_um(optics: Any) -> float | None:
+    """The specimen-plane size of one view pixel in micrometres, or None where it has none.
+
+    For an integral-imaging microscope (`iimdepth.optics.IIMOptics`) a view pixel is one lens, so the
+    sampling is the lens pitch in object space, ``pitch_um / M`` (``lateral_um_per_px``). A camera grid
+    (HCI scenes) samples the scene at a depth-dependent size and uncalibrated optics have no scale:
+    None for both.
+    """
+    s = getattr(optics, "lateral_um_per_px", None)
+    return float(s) if s is not None and math.isfinite(s) and s > 0 else None
+
+
+def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit: str,
+                  pixel_size_um: float | None = None, description: str = "") -> Path:
+    """Write the (H, W) map `a` as a float32 OME-TIFF (atomically).
+
+    Parameters
+    ----------
+    path : path
+        Target file, conventionally ``NAME.ome.tif``.
+    a : ndarray (H, W)
+        The map (NaN where there is no value).
+    quantity : str
+        What the values are, e.g. ``"depth"`` or ``"disparity"`` (channel and image name).
+    unit : str
+        The value unit, e.g. ``"um"``, ``"m"``, ``"px"``, ``"px per view step"``.
+    pixel_size_um : float, optional
+        Lateral sampling in micrometres (`lateral_sampling_um`); None writes no physical size.
+    description : str
+        Free text added to the image description (e.g. the optics used).
+
+    Returns
+    -------
+    Path
+    """
+    import tifffile
+
+    a = np.asarray(a)
+    if a.ndim != 2 or a.size == 0:
+        raise InputError(f"{path}: an OME-TIFF map must be a non-empty 2-D (H, W) array, got shape {a.shape}")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise InputError(f"{path}: the map must be numeric, got dtype {a.dtype}")
+    if pixel_size_um is not None and not (math.isfinite(pixel_size_um) and pixel_size_um > 0):
+        raise InputError(f"{path}: pixel_size_um must be a positive number, got {pixel_size_um!r}")
+    text = f"{quantity} [{unit}]" + (f"; {description}" if description else "")
+    metadata: dict[str, Any] = {
+        "axes": "YX",
+        "Name": quantity,
+        "Description": text,
+        "Channel": {"Name": f"{quantity} [{unit}]"},
+        "MapAnnotation": {"Namespace": OME_NAMESPACE, "quantity": quantity, "unit": unit},
+    }
+    options: dict[str, Any] = {}
+    if pixel_size_um is not None:
+        metadata.update(PhysicalSizeX=float(pixel_size_um), PhysicalSizeXUnit="µm",
+                        PhysicalSizeY=float(pixel_size_um), PhysicalSizeYUnit="µm")
+        # TIFF resolution (pixels per centimetre) for readers that do not parse OME-XML
+        options.update(resolution=(1e4 / pixel_size_um, 1e4 / pixel_size_um), resolutionunit="CENTIMETER")
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, a.astype(np.float32, copy=False), ome=True, photometric="minisblack",
+                         metadata=metadata, **options)
+    return Path(path)
+
+
+def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
+    """Read a map written by `write_ome_map`: the (H, W) float32 array and ``{"quantity", "unit",
+    "pixel_size_um"}`` from its OME-XML (None where absent)."""
+    import tifffile
+
+    path = Path(path)
+    try:
+        with tifffile.TiffFile(path) as tif:
+            if not tif.is_ome:
+                raise InputError(f"{path}: not an OME-TIFF")
+            a = tif.asarray()
+            ome = tifffile.xml2dict(tif.ome_metadata)["OME"]
+    except (OSError, ValueError, tifffile.TiffFileError) as exc:
+        raise InputError(f"{path}: cannot be read as an OME-TIFF ({exc})") from None
+    image = ome["Image"][0] if isinstance(ome["Image"], list) else ome["Image"]
+    pixels = image["Pixels"]
+    size = pixels.get("PhysicalSizeX")
+    if size is not None and pixels.get("PhysicalSizeXUnit", "µm") not in ("µm", "um"):
+        raise InputError(f"{path}: PhysicalSizeX in {pixels['PhysicalSizeXUnit']!r}, expected micrometres")
+    info: dict[str, Any] = {"quantity": image.get("Name"), "unit": None,
+                            "pixel_size_um": float(size) if size is not None else None}
+    maps = (ome.get("StructuredAnnotations") or {}).get("MapAnnotation", [])
+    for m in maps if isinstance(maps, list) else [maps]:
+        if m.get("Namespace") == OME_NAMESPACE:
+            values = m["Value"]["M"]
+            for entry in values if isinstance(values, list) else [values]:
+                info[entry["K"]] = entry["value"]
+    return np.asarray(a, np.float32), info

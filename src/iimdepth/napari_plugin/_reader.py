@@ -1,0 +1,101 @@
+"""napari reader: a raw capture or a folder of views -> the centre view and the views as layers.
+
+What opens is what ``iimdepth run`` would read (`iimdepth.pipeline.detect_input`): an EIA image file
+(its white and dark frames found beside it by name, `iimdepth.io.capture.frames_beside`), a capture
+folder, an HCI or generic folder of views. Folders of several inputs (batches) and calibration frames
+are left to other readers. Raw captures are decoded on reading (lattice fit, flat field, views).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Callable
+
+from iimdepth.errors import InputError
+
+#: Key of the layers' ``metadata`` under which the reader stores what the widget and the writer need.
+META_KEY = "iimdepth"
+
+LayerData = tuple[Any, dict, str]
+
+
+def _single_path(path: str | os.PathLike | list) -> Path | None:
+    if isinstance(path, (list, tuple)):
+        if len(path) != 1:
+            return None
+        path = path[0]
+    return Path(path)
+
+
+def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData]] | None:
+    """`read_input` when `path` is one capture or folder of views, else None (napari asks other readers)."""
+    from iimdepth.pipeline import detect_input
+
+    p = _single_path(path)
+    if p is None:
+        return None
+    try:
+        kind = detect_input(p)
+    except InputError:
+        return None
+    if kind == "batch":
+        return None
+    if p.is_file():
+        from iimdepth.io.capture import frames_beside
+
+        try:
+            if frames_beside(p) is None:  # a white or dark frame is no capture
+                return None
+        except InputError:
+            return None
+    return read_input
+
+
+def load(path: str | os.PathLike):
+    """The `iimdepth.pipeline.LoadedInput` of `path`, as ``iimdepth run`` loads it (frames beside an
+    image file used as its calibration)."""
+    from iimdepth.pipeline import RunSettings, load_input
+
+    p = Path(path)
+    white = dark = None
+    if p.is_file():
+        from iimdepth.io.capture import frames_beside
+
+        beside = frames_beside(p)
+        if beside is None:
+            raise InputError(f"{p}: a white or dark frame, not a capture")
+        white, dark = (str(f) if f else None for f in beside)
+    return load_input(p, RunSettings(white=white, dark=dark, progress=False))
+
+
+def layers_from_loaded(loaded) -> list[LayerData]:
+    """Layer data of a loaded input: the centre view and the (V, U, H, W[, C]) views, both scaled in
+    micrometres where the optics found with the input give the lateral sampling (raw IIM captures)."""
+    from iimdepth.io.ome import lateral_sampling_um
+
+    lf = loaded.lightfield
+    s = lateral_sampling_um(loaded.optics)
+    rgb = lf.channels == 3
+    views = lf.views if rgb else lf.views[..., 0]
+    centre = views[lf.centre_index]
+    unit = "um" if s is not None else "pixel"
+    scale = (s or 1.0, s or 1.0)
+    name = Path(loaded.source).name or loaded.source
+    meta = {"source": loaded.source, "kind": loaded.kind, "pixel_size_um": s, "loaded": loaded,
+            "grid": list(lf.grid), "info": loaded.info}
+    centre_layer = (centre, {"name": f"{name} centre view", "rgb": rgb, "scale": scale, "units": (unit, unit),
+                             "metadata": {META_KEY: {**meta, "role": "centre view"}}}, "image")
+    views_layer = (views, {"name": f"{name} views", "rgb": rgb, "scale": (1.0, 1.0, *scale),
+                           "units": ("pixel", "pixel", unit, unit),
+                           "axis_labels": ("view row", "view column", "y", "x"), "visible": False,
+                           "metadata": {META_KEY: {**meta, "role": "views"}}}, "image")
+    return [centre_layer, views_layer]
+
+
+def read_input(path: str | os.PathLike | list) -> list[LayerData]:
+    """napari's ReaderFunction: the layers of `path` (`layers_from_loaded`)."""
+    p = _single_path(path)
+    if p is None:
+        raise InputError("the iimdepth reader opens one capture or folder of views at a time")
+    return layers_from_loaded(load(p))

@@ -1,0 +1,186 @@
+"""The dock widget "Estimate depth": disparity, metric depth and the coloured point cloud of a layer
+opened by the iimdepth reader, computed in a worker thread with a progress bar.
+
+`estimate_depth_steps` is the work itself, a generator that yields each stage's name and returns the
+layer data (what the worker thread runs and what tests drive without a GUI); `estimate_depth` is the
+widget's function; `estimate_depth_widget` builds the magicgui widget napari docks.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Generator
+
+from iimdepth.errors import InputError
+from iimdepth.napari_plugin._reader import META_KEY, LayerData
+
+#: Stages of `estimate_depth_steps`, in order (the progress bar's steps).
+STEPS = ("estimate", "refine", "depth", "point cloud")
+
+#: Method choice of the widget that lets `iimdepth.pipeline.choose_method` pick, as ``iimdepth run`` does.
+DEFAULT_METHOD = "default"
+
+
+def _loaded_of(layer: Any):
+    """The `LoadedInput` the reader stored in `layer` (reloaded from its source when the object is gone,
+    e.g. after a session was saved and reopened)."""
+    meta = (getattr(layer, "metadata", None) or {}).get(META_KEY)
+    if not meta:
+        name = getattr(layer, "name", layer)
+        raise InputError(f"layer {name!r} was not opened by the iimdepth reader: open a capture or a folder of "
+                         f"views with it (File > Open, plugin iimdepth)")
+    loaded = meta.get("loaded")
+    if loaded is None:
+        from iimdepth.napari_plugin._reader import load
+
+        loaded = load(meta["source"])
+    return loaded
+
+
+def estimate_depth_steps(loaded, settings) -> Generator[str, None, list[LayerData]]:
+    """Run the depth stages of ``iimdepth run`` on `loaded` with `settings` (`iimdepth.pipeline.
+    RunSettings`); yield the name of each stage (`STEPS`) as it starts and return the layer data of
+    the disparity map, the metric depth map and the point cloud (`depth_layers`)."""
+    import numpy as np
+
+    from iimdepth.optics import PixelOptics, load_optics
+    from iimdepth.pipeline import IIM_DISPARITY_RANGE, _view_step_px, choose_method, signal_mask, _stretch
+    from iimdepth.reconstruct import point_cloud
+    from iimdepth.refine import weighted_median
+
+    lf = loaded.lightfield
+    optics = (load_optics(settings.optics) if settings.optics else None) or loaded.optics or PixelOptics()
+    options = dict(settings.method_options)
+    if loaded.kind == "capture" and "disparity_range" not in options:
+        options["disparity_range"] = list(IIM_DISPARITY_RANGE)
+    method, method_info = choose_method(settings.method, options, kind=loaded.kind)
+    view_step = _view_step_px(loaded, optics)
+    yield STEPS[0]
+    interval = settings.interval or lf.max_star_interval(settings.n_views)
+    if interval < 1:
+        raise InputError(f"{loaded.source}: a star of {settings.n_views} views per direction needs at least "
+                         f"{settings.n_views}x{settings.n_views} views; this light field has {lf.grid[0]}x{lf.grid[1]}")
+    raw = np.asarray(method.estimate(lf, interval=interval), np.float32)
+    yield STEPS[1]
+    centre = lf.centre_view
+    radius = settings.wmf_radius or int(np.clip(min(lf.size) // 16, 2, 7))
+    disp = weighted_median(raw, centre, radius=radius, sigma=settings.wmf_sigma) if settings.wmf else raw
+    yield STEPS[2]
+    depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
+    xyz = optics.backproject(disp, view_step_px=view_step)
+    yield STEPS[3]
+    mask, _, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
+    cloud = point_cloud(xyz, _stretch(centre) if dark_field else centre, mask=mask, unit=optics.unit)
+    return depth_layers(loaded, disp, depth, cloud, optics,
+                        {**method_info, "interval": int(interval), "wmf": bool(settings.wmf)})
+
+
+def depth_layers(loaded, disparity, depth, cloud, optics, method_info: dict) -> list[LayerData]:
+    """Layer data: the disparity (px per view step, colour map ``turbo``) and the depth map (in the
+    optics' unit, ``viridis``), both scaled by the lateral sampling in micrometres where the optics give
+    one (`iimdepth.io.ome.lateral_sampling_um`), and the point cloud as 3-D points (z, y, x) coloured
+    by the centre view."""
+    import numpy as np
+
+    from iimdepth.io.disparity import finite_range
+    from iimdepth.io.ome import lateral_sampling_um
+
+    s = lateral_sampling_um(optics)
+    unit = "um" if s is not None else "pixel"
+    scale = (s or 1.0, s or 1.0)
+    name = loaded.source.rstrip("/").rsplit("/", 1)[-1]
+    common = {"source": loaded.source, "pixel_size_um": s, "method": method_info, "optics": optics.to_dict()}
+    disp_layer = (disparity, {
+        "name": f"{name} disparity [px]", "colormap": "turbo", "scale": scale, "units": (unit, unit),
+        "contrast_limits": finite_range(disparity, percentile=0.5),
+        "metadata": {META_KEY: {**common, "quantity": "disparity", "unit": "px per view step"}}}, "image")
+    depth_layer = (depth, {
+        "name": f"{name} depth [{optics.unit}]", "colormap": "viridis", "scale": scale, "units": (unit, unit),
+        "contrast_limits": finite_range(depth, percentile=0.5),
+        "metadata": {META_KEY: {**common, "quantity": "depth", "unit": optics.unit}}}, "image")
+    # napari orders coordinates (z, y, x); the cloud's are (x, y, z) in the optics' unit, x and y about the
+    # image centre. Microscope (um) and uncalibrated (px) clouds are shifted onto the maps, whose pixel
+    # (row, col) sits at (row, col) * scale; a camera grid's cloud (metres, perspective) keeps its frame.
+    h, w = depth.shape
+    pts = cloud.points.astype(np.float64)
+    x, y = pts[:, 0], pts[:, 1]
+    if optics.unit in ("um", "px"):
+        y, x = y + (h - 1) / 2 * scale[0], x + (w - 1) / 2 * scale[1]
+    spacing = s if s is not None else (float(np.ptp(x)) / max(w - 1, 1) if len(x) else 1.0) or 1.0
+    cloud_unit = "pixel" if optics.unit == "px" else optics.unit
+    points_layer = (np.stack([pts[:, 2], y, x], axis=1).astype(np.float32), {
+        "name": f"{name} point cloud", "face_color": cloud.colours.astype(np.float32) / 255.0,
+        "border_width": 0, "size": spacing, "units": (cloud_unit,) * 3,
+        "metadata": {META_KEY: {**common, "quantity": "point cloud", "unit": optics.unit}}}, "points")
+    return [disp_layer, depth_layer, points_layer]
+
+
+def _settings(method: str, wmf: bool, interval: int, optics: str):
+    from iimdepth.pipeline import RunSettings
+
+    return RunSettings(method=None if method in ("", DEFAULT_METHOD) else method, wmf=bool(wmf),
+                       interval=int(interval) or None, optics=optics.strip() or None, progress=False)
+
+
+def estimate_depth(layer: "napari.layers.Image", method: str = DEFAULT_METHOD, wmf: bool = True,  # noqa: F821
+                   interval: int = 0, optics: str = "", viewer: "napari.viewer.Viewer" = None):  # noqa: F821
+    """The widget's function: estimate depth for `layer` (opened by the iimdepth reader) and add the
+    disparity, depth and point-cloud layers to `viewer`.
+
+    With Qt (napari's GUI) the work runs in a worker thread (`napari.qt.threading.thread_worker`) with a
+    progress bar, and the returned worker adds the layers when it finishes; without Qt (a headless
+    `napari.components.ViewerModel`, scripts) it runs in this thread and returns the new layers.
+
+    Parameters
+    ----------
+    layer : napari.layers.Image
+        The centre view or views layer of a capture or view folder.
+    method : str
+        A method of `iimdepth.methods.available`, or ``"default"`` (as ``iimdepth run``).
+    wmf : bool
+        Apply the weighted median filter guided by the centre view.
+    interval : int
+        Star view interval; 0 = the largest that fits.
+    optics : str
+        A preset (``antleg``, ``paper-iim``) or TOML file; empty = the optics found with the input.
+    """
+    if layer is None:
+        raise InputError("choose an image layer opened by the iimdepth reader")
+    loaded = _loaded_of(layer)
+    settings = _settings(method, wmf, interval, optics)
+
+    def add(layer_data: list[LayerData]):
+        from napari.layers import Layer
+
+        return [viewer.add_layer(Layer.create(*ld)) for ld in layer_data] if viewer is not None else layer_data
+
+    try:
+        from napari.qt.threading import thread_worker
+    except ImportError:  # no Qt binding: nothing to keep responsive
+        gen = estimate_depth_steps(loaded, settings)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as done:
+                return add(done.value)
+    worker = thread_worker(estimate_depth_steps, progress={"total": len(STEPS), "desc": "Estimate depth"},
+                           start_thread=False)(loaded, settings)
+    worker.returned.connect(add)
+    worker.start()
+    return worker
+
+
+def estimate_depth_widget():
+    """The magicgui widget of `estimate_depth` (the manifest's widget command)."""
+    from magicgui import magicgui
+
+    from iimdepth.methods import available
+
+    return magicgui(
+        estimate_depth, call_button="Estimate depth",
+        layer={"label": "input layer"},
+        method={"choices": [DEFAULT_METHOD, *available()],
+                "tooltip": "depth method; 'default' = cost-volume for captures, cnn3d2d-cv for view folders"},
+        wmf={"label": "weighted median filter"},
+        interval={"min": 0, "max": 16, "tooltip": "star view interval; 0 = the largest that fits"},
+        optics={"tooltip": "preset (antleg, paper-iim) or TOML file; empty = found with the input"},
+    )

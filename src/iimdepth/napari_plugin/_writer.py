@@ -1,0 +1,34 @@
+"""napari writer: a depth or disparity image layer -> OME-TIFF with its pixel size and value unit."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+from iimdepth.errors import InputError
+from iimdepth.napari_plugin._reader import META_KEY
+
+
+def write_map(path: str | os.PathLike, data: Any, meta: dict) -> list[str]:
+    """Write one 2-D image layer (`data`, napari's layer attributes `meta`) with
+    `iimdepth.io.ome.write_ome_map`.
+
+    The quantity, unit and lateral sampling come from the layer's iimdepth metadata (the layers the
+    "Estimate depth" widget adds); another 2-D layer is written under its name with unit ``a.u.`` and
+    no physical size. Returns the written path (napari's writer contract).
+    """
+    import numpy as np
+
+    from iimdepth.io.ome import write_ome_map
+
+    info = (meta.get("metadata") or {}).get(META_KEY) or {}
+    a = np.asarray(data)
+    if a.ndim != 2:
+        raise InputError(f"{path}: the iimdepth writer saves 2-D maps (depth, disparity); this layer has shape {a.shape}")
+    quantity = info.get("quantity") or meta.get("name") or "map"
+    unit = info.get("unit") or "a.u."
+    method = (info.get("method") or {}).get("name")
+    description = "; ".join(x for x in (f"source {info['source']}" if info.get("source") else "",
+                                        f"method {method}" if method else "") if x)
+    return [str(write_ome_map(path, a, quantity=quantity, unit=unit, pixel_size_um=info.get("pixel_size_um"),
+                              description=description))]

@@ -1,0 +1,58 @@
+"""OME-TIFF maps: physical size and value unit, checked with tifffile's own OME parser."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import tifffile
+
+from iimdepth.errors import InputError
+from iimdepth.io.ome import OME_NAMESPACE, lateral_sampling_um, read_ome_map, write_ome_map
+from iimdepth.optics import PRESETS, CameraGridOptics, PixelOptics
+
+
+def test_lateral_sampling_is_the_lens_pitch_in_object_space():
+    antleg = PRESETS["antleg"]
+    assert lateral_sampling_um(antleg) == pytest.approx(antleg.pitch_um / antleg.objective_magnification)
+    assert lateral_sampling_um(PixelOptics()) is None
+    grid = CameraGridOptics(baseline_mm=1, focal_length_mm=50, sensor_size_mm=36, width_px=512, focus_distance_m=1)
+    assert lateral_sampling_um(grid) is None
+
+
+def test_ome_map_scale_and_unit_read_by_tifffile(tmp_path, rng):
+    a = rng.normal(size=(9, 13)).astype(np.float32)
+    a[2, 3] = np.nan
+    path = write_ome_map(tmp_path / "depth.ome.tif", a, quantity="depth", unit="um", pixel_size_um=6.25,
+                         description="optics antleg")
+    with tifffile.TiffFile(path) as tif:
+        assert tif.is_ome
+        ome = tifffile.xml2dict(tif.ome_metadata)["OME"]
+        page = tif.pages[0]
+        x_res = page.tags["XResolution"].value
+        assert page.dtype == np.float32
+    pixels = ome["Image"]["Pixels"]
+    assert (pixels["SizeX"], pixels["SizeY"]) == (13, 9)
+    assert pixels["PhysicalSizeX"] == pytest.approx(6.25) and pixels["PhysicalSizeY"] == pytest.approx(6.25)
+    assert pixels["PhysicalSizeXUnit"] == "µm" and pixels["PhysicalSizeYUnit"] == "µm"
+    assert pixels["Channel"]["Name"] == "depth [um]"
+    ann = ome["StructuredAnnotations"]["MapAnnotation"]
+    assert ann["Namespace"] == OME_NAMESPACE
+    assert {m["K"]: m["value"] for m in ann["Value"]["M"]} == {"quantity": "depth", "unit": "um"}
+    assert x_res[0] / x_res[1] == pytest.approx(1e4 / 6.25)  # pixels per cm for non-OME readers
+    back, info = read_ome_map(path)
+    np.testing.assert_array_equal(back, a)
+    assert info == {"quantity": "depth", "unit": "um", "pixel_size_um": pytest.approx(6.25)}
+
+
+def test_ome_map_without_scale_and_bad_input(tmp_path):
+    path = write_ome_map(tmp_path / "d.ome.tif", np.zeros((4, 5)), quantity="disparity", unit="px per view step")
+    _, info = read_ome_map(path)
+    assert info["pixel_size_um"] is None and info["unit"] == "px per view step"
+    with pytest.raises(InputError, match="2-D"):
+        write_ome_map(tmp_path / "x.ome.tif", np.zeros((2, 3, 4)), quantity="depth", unit="um")
+    with pytest.raises(InputError, match="pixel_size_um"):
+        write_ome_map(tmp_path / "x.ome.tif", np.zeros((2, 3)), quantity="depth", unit="um", pixel_size_um=-1.0)
+    assert not list(tmp_path.glob("x*")) and not list(tmp_path.glob(".x*"))
+    tifffile.imwrite(tmp_path / "plain.tif", np.zeros((3, 3), np.float32))
+    with pytest.raises(InputError, match="not an OME-TIFF"):
+        read_ome_map(tmp_path / "plain.tif")
