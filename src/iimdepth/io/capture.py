@@ -214,8 +214,10 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     ----------
     path : path
         The EIA image file (PNG/TIFF, 8/16-bit or float), or a capture folder: one written by
-        `write_capture` (with its ``capture.json``), or a folder of one EIA image and its white and/or
-        dark frame named as such (`folder_frames`: "radiometry_frame.png", "dark_frame.tif", ...).
+        `write_capture` (with its ``capture.json``), a napari-LF folder whose ``metadata.txt`` names
+        the frames (`iimdepth.io.napari_lf`; its optics go to ``meta['optics']``), or a folder of one
+        EIA image and its white and/or dark frame named as such (`folder_frames`:
+        "radiometry_frame.png", "dark_frame.tif", ...).
     white, dark : path or ndarray, optional
         White and dark frames; they override those of a capture folder.
     white_level : float, optional
@@ -234,6 +236,17 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     if p.is_dir():
         j = p / CAPTURE_JSON
         if not j.is_file():
+            from iimdepth.io.napari_lf import capture_files, find_lf_metadata
+
+            lf_meta = find_lf_metadata(p)
+            files = capture_files(lf_meta) if lf_meta is not None else None
+            if files is not None:  # a napari-LF folder: its metadata.txt names the frames (and the optics)
+                cap = read_capture(files[0], white=files[1] if white is None else white,
+                                   dark=files[2] if dark is None else dark, white_level=white_level)
+                if lf_meta.optics is not None:
+                    cap.meta.setdefault("optics", lf_meta.optics)
+                    cap.meta.setdefault("optics_file", str(lf_meta.path))
+                return cap
             frames = folder_frames(p)
             if not (frames.has_calibration and len(frames.images) == 1):
                 raise InputError(f"{p}: a capture folder needs {CAPTURE_JSON} (written by write_capture), or one "

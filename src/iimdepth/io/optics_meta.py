@@ -15,7 +15,7 @@ from pathlib import Path
 
 from iimdepth.errors import InputError
 
-__all__ = ["README_NAMES", "readme_optics", "find_readme_optics"]
+__all__ = ["README_NAMES", "readme_optics", "find_readme_optics", "effective_pixel_table"]
 
 #: File names of a capture folder's description whose "SUMMARY OF OPTICAL PARAMETERS" is read.
 README_NAMES = ("README", "README.txt", "README.md", "readme.txt")
@@ -65,14 +65,26 @@ def readme_optics(path: str | os.PathLike) -> dict | None:
     pixel, pitch, f_mla = length_um("pixel-size"), length_um("pitch"), length_um("focal-length")
     if "magnification" not in values:
         raise InputError(f"{path}: its optical parameters lack 'magnification' (have: {', '.join(sorted(values))})")
+    return effective_pixel_table(pixel_um=pixel, pitch_um=pitch, f_mla_um=f_mla,
+                                 magnification=values["magnification"][0],
+                                 medium_index=values.get("medium-index", (1.0, ""))[0],
+                                 numerical_aperture=values["na"][0] if "na" in values else None,
+                                 name=f"from {path.name} (optical parameters)")
+
+
+def effective_pixel_table(*, pixel_um: float, pitch_um: float, f_mla_um: float, magnification: float,
+                          medium_index: float = 1.0, numerical_aperture: float | None = None, name: str) -> dict:
+    """The `IIMOptics` table of a microscope described the way light-field microscopy tools record it
+    (this archive's README, napari-LF's ``metadata.txt``): the *effective* sensor pixel (behind any
+    relay) instead of the relay's focal lengths, so the relay is modelled as unit magnification
+    (``f_C / (g - f_MLA) = 1``; depth does not depend on it: Eq. 3 of `iimdepth.optics`)."""
     f_c_mm = 50.0  # any: only f_C / (g - f_MLA) = 1 matters
-    fields = {"kind": "iim", "pitch_um": pitch, "f_mla_um": f_mla, "f_camera_mm": f_c_mm,
-              "gap_mm": f_c_mm + f_mla / 1000.0, "sensor_pixel_um": pixel,
-              "objective_magnification": values["magnification"][0],
-              "medium_index": values.get("medium-index", (1.0, ""))[0]}
-    if "na" in values:
-        fields["numerical_aperture"] = values["na"][0]
-    fields["name"] = f"from {path.name} (optical parameters)"
+    fields = {"kind": "iim", "pitch_um": pitch_um, "f_mla_um": f_mla_um, "f_camera_mm": f_c_mm,
+              "gap_mm": f_c_mm + f_mla_um / 1000.0, "sensor_pixel_um": pixel_um,
+              "objective_magnification": magnification, "medium_index": medium_index}
+    if numerical_aperture is not None:
+        fields["numerical_aperture"] = numerical_aperture
+    fields["name"] = name
     return fields
 
 

@@ -1,0 +1,162 @@
+"""napari-LF's ``metadata.txt``: the calibration frames, the light field and the optics of a capture folder.
+
+napari-LF (the light-field microscopy toolbox for napari) keeps a JSON file ``metadata.txt`` beside a
+capture. What iimdepth reads from it:
+
+==========================================  ======================================================
+``calibrate.radiometry_frame_file``         the white (radiometry) frame, relative to the folder
+``calibrate.dark_frame_file``               the dark frame
+``rectify.input_file`` (else                the light field (EIA) image
+``deconvolve.input_file``)
+``calibrate.ulens_pitch``                   microlens pitch, um
+``calibrate.pixel_size``                    the (effective) sensor pixel, um
+``calibrate.ulens_focal_length``            microlens focal length, um
+``calibrate.objective_magnification``       lateral magnification M
+``calibrate.objective_na``                  numerical aperture (recorded)
+``calibrate.medium_index``                  immersion index n (default 1)
+``calibrate.tubelens_focal_length``         mm, ``calibrate.center_wavelength`` nm: checked and
+                                            recorded; depth depends on neither (Eq. 3 of
+                                            `iimdepth.optics`)
+==========================================  ======================================================
+
+Every other key (napari-LF's reconstruction settings, ``hw``, ``main``, ``ulens_focal_distance``) is
+ignored. A value of the wrong type or out of range is an `InputError` naming the file, the key and
+the value. Empty strings and nulls count as absent (napari-LF writes ``"calibration_file": null``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from iimdepth.errors import InputError
+
+__all__ = ["METADATA_NAME", "LFMetadata", "read_lf_metadata", "find_lf_metadata", "capture_files"]
+
+METADATA_NAME = "metadata.txt"
+
+#: (key in the calibrate section, unit) of the optical parameters, in the order of the table above.
+OPTICS_KEYS = (("ulens_pitch", "um"), ("pixel_size", "um"), ("ulens_focal_length", "um"),
+               ("objective_magnification", "x"), ("objective_na", ""), ("medium_index", ""),
+               ("tubelens_focal_length", "mm"), ("center_wavelength", "nm"))
+_REQUIRED = ("ulens_pitch", "pixel_size", "ulens_focal_length", "objective_magnification")
+
+
+@dataclass(frozen=True)
+class LFMetadata:
+    """What a napari-LF ``metadata.txt`` says about its capture folder.
+
+    ``light_field``, ``white`` and ``dark`` are paths of existing files (None where not named);
+    ``optics`` is the table of `iimdepth.optics.IIMOptics` fields (for `iimdepth.optics.optics_from_dict`;
+    None where the file names no optical parameters);
+    ``recorded`` holds the optical parameters that depth does not use (tube lens, wavelength).
+    """
+
+    path: Path
+    light_field: Path | None = None
+    white: Path | None = None
+    dark: Path | None = None
+    optics: dict | None = None
+    recorded: dict = field(default_factory=dict)
+
+
+def _section(data: dict, name: str, path: Path) -> dict:
+    s = data.get(name)
+    if s is None:
+        return {}
+    if not isinstance(s, dict):
+        raise InputError(f"{path}: the {name!r} section must be an object, got {type(s).__name__}")
+    return s
+
+
+def _file(section: dict, sname: str, key: str, path: Path) -> Path | None:
+    v = section.get(key)
+    if v is None or v == "":
+        return None
+    if not isinstance(v, str):
+        raise InputError(f"{path}: {sname}.{key} must be a file name, got {v!r}")
+    f = Path(v) if Path(v).is_absolute() else path.parent / v
+    if not f.is_file():
+        raise InputError(f"{path}: {sname}.{key} names {v!r}, which is not a file in {f.parent}")
+    return f
+
+
+def _number(section: dict, key: str, unit: str, path: Path) -> float | None:
+    v = section.get(key)
+    if v is None or v == "":
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+        raise InputError(f"{path}: calibrate.{key} must be a positive number{f' ({unit})' if unit else ''}, "
+                         f"got {v!r}")
+    return float(v)
+
+
+def read_lf_metadata(path: str | os.PathLike) -> LFMetadata:
+    """Read a napari-LF ``metadata.txt`` (see the module docstring for the keys used).
+
+    Raises
+    ------
+    InputError
+        Not JSON, a section that is no object, a named file that does not exist, an optical parameter
+        that is not a positive number, or some but not all of the required optical parameters.
+    """
+    from iimdepth.io.optics_meta import effective_pixel_table
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc})") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not napari-LF metadata (invalid JSON: {exc})") from None
+    if not isinstance(data, dict):
+        raise InputError(f"{path}: not napari-LF metadata (expected a JSON object of sections)")
+    cal = _section(data, "calibrate", path)
+    light_field = None
+    for sname in ("rectify", "deconvolve"):
+        light_field = _file(_section(data, sname, path), sname, "input_file", path)
+        if light_field is not None:
+            break
+    values = {key: _number(cal, key, unit, path) for key, unit in OPTICS_KEYS}
+    given = [k for k in _REQUIRED if values[k] is not None]
+    optics = None
+    if given:
+        missing = [k for k in _REQUIRED if values[k] is None]
+        if missing:
+            raise InputError(f"{path}: calibrate names some optical parameters but not {', '.join(missing)}")
+        optics = effective_pixel_table(
+            pixel_um=values["pixel_size"], pitch_um=values["ulens_pitch"], f_mla_um=values["ulens_focal_length"],
+            magnification=values["objective_magnification"], medium_index=values["medium_index"] or 1.0,
+            numerical_aperture=values["objective_na"], name=f"from {path.name} (napari-LF calibrate)")
+    recorded = {k: values[k] for k in ("tubelens_focal_length", "center_wavelength") if values[k] is not None}
+    return LFMetadata(path=path, light_field=light_field, white=_file(cal, "calibrate", "radiometry_frame_file", path),
+                      dark=_file(cal, "calibrate", "dark_frame_file", path), optics=optics, recorded=recorded)
+
+
+def find_lf_metadata(folder: str | os.PathLike) -> LFMetadata | None:
+    """`read_lf_metadata` of ``folder/metadata.txt``, or None where the folder has none."""
+    f = Path(folder) / METADATA_NAME
+    return read_lf_metadata(f) if f.is_file() else None
+
+
+def capture_files(meta: LFMetadata) -> tuple[Path, Path | None, Path | None] | None:
+    """(EIA, white, dark) of the capture `meta` describes: the light field it names, else the one image
+    of its folder that is neither a frame it names nor a calibration frame by name
+    (`iimdepth.io.capture.folder_frames`); None where it names no frame and no light field (the folder
+    is then read as if it had no ``metadata.txt``)."""
+    from iimdepth.io.capture import folder_frames
+
+    if meta.light_field is None and meta.white is None and meta.dark is None:
+        return None
+    eia = meta.light_field
+    if eia is None:
+        frames = folder_frames(meta.path.parent)
+        named = {f.resolve() for f in (meta.white, meta.dark) if f is not None}
+        others = [f for f in frames.images if f.resolve() not in named]
+        if len(others) != 1:
+            raise InputError(f"{meta.path}: names no light field (rectify.input_file) and the folder holds "
+                             f"{len(others)} other images; name the one to use")
+        eia = others[0]
+    return eia, meta.white, meta.dark

@@ -1,0 +1,107 @@
+"""napari-LF's metadata.txt: frames, light field and optics of a capture folder."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from iimdepth.errors import InputError
+from iimdepth.io.napari_lf import capture_files, find_lf_metadata, read_lf_metadata
+from iimdepth.io.optics_meta import readme_optics
+from iimdepth.optics import optics_from_dict
+
+#: The antleg README's numbers in napari-LF's keys (pixel-size 4.55 um, pitch 125 um, focal-length 2433 um,
+#: 20x, NA 0.5, tube lens 180 mm, 510 nm, n = 1.33), plus keys iimdepth ignores.
+ANTLEG_CALIBRATE = {
+    "ulens_pitch": 125.0, "pixel_size": 4.55, "ulens_focal_length": 2433.0, "ulens_focal_distance": 2433.0,
+    "objective_magnification": 20, "objective_na": 0.5, "tubelens_focal_length": 180.0,
+    "center_wavelength": 510.0, "medium_index": 1.33, "num_slices": 10, "ulens_profile": "rect",
+}
+
+
+def write_metadata(folder, *, light_field="leg.png", white="rad.png", dark="bias_off.tif", **calibrate):
+    cal = {"radiometry_frame_file": white, "dark_frame_file": dark, "output_filename": "calibration.lfc",
+           **ANTLEG_CALIBRATE, **calibrate}
+    doc = {"main": {"comments": ""}, "calibrate": cal,
+           "rectify": {"input_file": light_field, "calibration_file": None},
+           "deconvolve": {"input_file": light_field, "solver": "rl"}, "hw": {"gpu_id": "none"}}
+    (folder / "metadata.txt").write_text(json.dumps(doc, indent=4))
+    return folder / "metadata.txt"
+
+
+def _images(folder, *names):
+    from iimdepth.io.images import write_image
+
+    for n in names:
+        write_image(folder / n, np.zeros((8, 8), np.uint16), bits=16)
+
+
+def test_metadata_names_frames_light_field_and_optics(tmp_path):
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    meta = read_lf_metadata(write_metadata(tmp_path))
+    assert (meta.light_field.name, meta.white.name, meta.dark.name) == ("leg.png", "rad.png", "bias_off.tif")
+    assert meta.recorded == {"tubelens_focal_length": 180.0, "center_wavelength": 510.0}
+    o = optics_from_dict(meta.optics)
+    assert (o.pitch_um, o.sensor_pixel_um, o.f_mla_um, o.objective_magnification, o.medium_index,
+            o.numerical_aperture) == (125.0, 4.55, 2433.0, 20.0, 1.33, 0.5)
+    assert o.lens_pitch_px == pytest.approx(125.0 / 4.55)
+    assert capture_files(meta) == (meta.light_field, meta.white, meta.dark)
+    assert find_lf_metadata(tmp_path).path == meta.path
+    (tmp_path / "empty").mkdir()
+    assert find_lf_metadata(tmp_path / "empty") is None
+
+
+def test_metadata_optics_equal_the_readme_reader(tmp_path):
+    """The same numbers through both readers give the same microscope (so the same depth)."""
+    (tmp_path / "README").write_text("SUMMARY OF OPTICAL PARAMETERS\n-----\n\npixel-size 4.55 um\npitch 125 um\n"
+                                     "focal-length 2433 um\nmagnification 20 x\nna 0.5\nmedium-index 1.33\n")
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    a = optics_from_dict(read_lf_metadata(write_metadata(tmp_path)).optics)
+    b = optics_from_dict(readme_optics(tmp_path / "README"))
+    d = np.linspace(-1, 1, 7)
+    np.testing.assert_allclose(a.depth_from_disparity(d, view_step_px=2.5), b.depth_from_disparity(d, view_step_px=2.5))
+    assert (a.lens_pitch_px, a.lateral_um_per_px) == (b.lens_pitch_px, b.lateral_um_per_px)
+
+
+def test_metadata_without_light_field_takes_the_one_other_image(tmp_path):
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    meta = read_lf_metadata(write_metadata(tmp_path, light_field=None))
+    assert meta.light_field is None and capture_files(meta)[0].name == "leg.png"
+    _images(tmp_path, "leg2.png")
+    with pytest.raises(InputError, match="2 other images"):
+        capture_files(read_lf_metadata(tmp_path / "metadata.txt"))
+    # no frames, no light field, no optics: nothing to use (the folder reads as without the file)
+    (tmp_path / "metadata.txt").write_text(json.dumps({"main": {}, "calibrate": {"radiometry_frame_file": ""}}))
+    meta = read_lf_metadata(tmp_path / "metadata.txt")
+    assert capture_files(meta) is None and meta.optics is None
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"ulens_pitch": "125um"}, r"calibrate\.ulens_pitch must be a positive number \(um\), got '125um'"),
+    ({"objective_magnification": -20}, r"calibrate\.objective_magnification must be a positive number"),
+    ({"medium_index": True}, r"calibrate\.medium_index must be a positive number"),
+    ({"pixel_size": None}, r"names some optical parameters but not pixel_size"),
+    ({"white": "missing.tif"}, r"calibrate\.radiometry_frame_file names 'missing.tif', which is not a file"),
+    ({"dark": 7}, r"calibrate\.dark_frame_file must be a file name, got 7"),
+])
+def test_bad_values_are_one_clear_error(tmp_path, change, message):
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    frames = {k: change.pop(k) for k in ("white", "dark") if k in change}
+    f = write_metadata(tmp_path, **frames, **change)
+    with pytest.raises(InputError, match=message) as err:
+        read_lf_metadata(f)
+    assert str(err.value).startswith(str(f)) and "\n" not in str(err.value)
+
+
+def test_not_json_and_not_an_object(tmp_path):
+    (tmp_path / "metadata.txt").write_text("pitch = 125\n")
+    with pytest.raises(InputError, match="invalid JSON"):
+        read_lf_metadata(tmp_path / "metadata.txt")
+    (tmp_path / "metadata.txt").write_text("[1, 2]")
+    with pytest.raises(InputError, match="JSON object"):
+        read_lf_metadata(tmp_path / "metadata.txt")
+    (tmp_path / "metadata.txt").write_text('{"calibrate": [1]}')
+    with pytest.raises(InputError, match="'calibrate' section must be an object"):
+        read_lf_metadata(tmp_path / "metadata.txt")
