@@ -60,11 +60,11 @@ def test_reader_through_npe2_into_a_viewer(plugin, tmp_path):
     for ld in layer_data:
         viewer.add_layer(napari.layers.Layer.create(*ld))
     centre, views = viewer.layers
-    assert centre.data.ndim == 2 and views.data.shape[:2] == (17, 17) and views.data.shape[2:] == centre.data.shape
-    np.testing.assert_array_equal(views.data[8, 8], centre.data)
+    assert centre.data.ndim == 2 and views.data.shape[:3] == (17, 17, 1) and views.data.shape[3:] == centre.data.shape
+    np.testing.assert_array_equal(views.data[8, 8, 0], centre.data)
     lateral = 125.0 / 20.0  # the antleg optics: lens pitch 125 um / 20x, one view pixel per lens
     np.testing.assert_allclose(centre.scale, [lateral, lateral])
-    np.testing.assert_allclose(views.scale, [1, 1, lateral, lateral])
+    np.testing.assert_allclose(views.scale, [1, 1, lateral, lateral, lateral])
     assert [str(u) for u in centre.units] == ["micrometer", "micrometer"]
     # not ours: a batch folder, a calibration frame, a text file
     (tmp_path / "a").mkdir()

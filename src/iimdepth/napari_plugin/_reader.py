@@ -70,8 +70,9 @@ def load(path: str | os.PathLike):
 
 
 def layers_from_loaded(loaded) -> list[LayerData]:
-    """Layer data of a loaded input: the centre view and the (V, U, H, W[, C]) views, both scaled in
-    micrometres where the optics found with the input give the lateral sampling (raw IIM captures)."""
+    """Layer data of a loaded input: the centre view and the views as a (V, U, 1, H, W[, C]) stack (a
+    slider per view axis), both scaled in micrometres where the optics found with the input give the
+    lateral sampling (raw IIM captures)."""
     from iimdepth.io.ome import lateral_sampling_um
 
     lf = loaded.lightfield
@@ -86,10 +87,12 @@ def layers_from_loaded(loaded) -> list[LayerData]:
             "grid": list(lf.grid), "info": loaded.info}
     centre_layer = (centre, {"name": f"{name} centre view", "rgb": rgb, "scale": scale, "units": (unit, unit),
                              "metadata": {META_KEY: {**meta, "role": "centre view"}}}, "image")
-    views_layer = (views, {"name": f"{name} views", "rgb": rgb, "scale": (1.0, 1.0, *scale),
-                           "units": ("pixel", "pixel", unit, unit),
-                           "axis_labels": ("view row", "view column", "y", "x"), "visible": False,
-                           "metadata": {META_KEY: {**meta, "role": "views"}}}, "image")
+    # (V, U, 1, H, W[, C]): a singleton z axis keeps the view axes apart from the z of the 3-D point cloud
+    # the widget adds (napari aligns layers' trailing axes), so every spatial axis has the same unit
+    views_layer = (views[:, :, None], {
+        "name": f"{name} views", "rgb": rgb, "scale": (1.0, 1.0, scale[0], *scale), "units": ("pixel", "pixel", unit, unit, unit),
+        "axis_labels": ("view row", "view column", "z", "y", "x"), "visible": False,
+        "metadata": {META_KEY: {**meta, "role": "views"}}}, "image")
     return [centre_layer, views_layer]
 
 

@@ -121,14 +121,24 @@ def _settings(method: str, wmf: bool, interval: int, optics: str):
                        interval=int(interval) or None, optics=optics.strip() or None, progress=False)
 
 
+def _gui_running() -> bool:
+    """True inside a running Qt application (napari's GUI), whose thread must not do the work."""
+    try:
+        from qtpy.QtWidgets import QApplication
+    except ImportError:  # no Qt binding (qtpy's QtBindingsNotFoundError is an ImportError)
+        return False
+    return QApplication.instance() is not None
+
+
 def estimate_depth(layer: "napari.layers.Image", method: str = DEFAULT_METHOD, wmf: bool = True,  # noqa: F821
                    interval: int = 0, optics: str = "", viewer: "napari.viewer.Viewer" = None):  # noqa: F821
     """The widget's function: estimate depth for `layer` (opened by the iimdepth reader) and add the
     disparity, depth and point-cloud layers to `viewer`.
 
-    With Qt (napari's GUI) the work runs in a worker thread (`napari.qt.threading.thread_worker`) with a
-    progress bar, and the returned worker adds the layers when it finishes; without Qt (a headless
-    `napari.components.ViewerModel`, scripts) it runs in this thread and returns the new layers.
+    In napari's GUI (a running Qt application) the work runs in a worker thread
+    (`napari.qt.threading.thread_worker`) with a progress bar, and the returned worker adds the layers
+    when it finishes; headless (a `napari.components.ViewerModel`, scripts) it runs in this thread and
+    returns the new layers.
 
     Parameters
     ----------
@@ -153,15 +163,15 @@ def estimate_depth(layer: "napari.layers.Image", method: str = DEFAULT_METHOD, w
 
         return [viewer.add_layer(Layer.create(*ld)) for ld in layer_data] if viewer is not None else layer_data
 
-    try:
-        from napari.qt.threading import thread_worker
-    except ImportError:  # no Qt binding: nothing to keep responsive
+    if not _gui_running():  # headless (a ViewerModel, a script): nothing to keep responsive
         gen = estimate_depth_steps(loaded, settings)
         while True:
             try:
                 next(gen)
             except StopIteration as done:
                 return add(done.value)
+    from napari.qt.threading import thread_worker
+
     worker = thread_worker(estimate_depth_steps, progress={"total": len(STEPS), "desc": "Estimate depth"},
                            start_thread=False)(loaded, settings)
     worker.returned.connect(add)
