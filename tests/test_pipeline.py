@@ -21,7 +21,7 @@ N_VIEWS = 9  # views per lens of the simulated captures = pixels per lens (integ
 EXPECTED = [
     "centre_view.png", "disparity_raw.pfm", "disparity_raw.tif", "disparity_raw.png", "disparity_raw.png.json",
     "disparity_raw_colour.png", "disparity.pfm", "disparity.tif", "disparity.png", "disparity.png.json",
-    "disparity_colour.png", "depth.tif", "depth_colour.png", "cloud.ply", "cloud_dense.ply", "render_top.png",
+    "disparity_colour.png", "depth.tif", "depth.ome.tif", "disparity.ome.tif", "depth_colour.png", "cloud.ply", "cloud_dense.ply", "render_top.png",
     "render_oblique.png", "render_side.png", "report.html", "metrics.json",
 ]
 
@@ -183,6 +183,15 @@ def test_outputs_metrics_and_report(tmp_path):
     assert f"{mm['discrete_entropy_depth']:.6g}" in html
     ply = (out / "cloud.ply").read_bytes()
     assert ply.startswith(b"ply\nformat binary_little_endian") and b"comment unit um" in ply
+    from iimdepth.io.ome import read_ome_map
+
+    depth_ome, info = read_ome_map(out / "depth.ome.tif")
+    np.testing.assert_array_equal(depth_ome, res.depth)
+    assert info == {"quantity": "depth", "unit": "um",
+                    "pixel_size_um": pytest.approx(PRESETS["paper-iim"].lateral_um_per_px)}
+    disp_ome, info = read_ome_map(out / "disparity.ome.tif")
+    np.testing.assert_array_equal(disp_ome, res.disparity)
+    assert info["unit"] == "px per view step" and m["outputs"]["depth_ome_tiff"] == "depth.ome.tif"
 
 
 def test_interrupted_run_leaves_no_complete_looking_files_and_rerun_completes(tmp_path, monkeypatch):

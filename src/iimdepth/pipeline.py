@@ -16,6 +16,8 @@ and is the marker of a finished run that `iimdepth.batch.run_batch` skips):
                                 (16-bit, offset/scale in ``.png.json``), ``_colour.png``
 ``disparity.*``                 the same after the weighted median filter (or a copy if off)
 ``depth.tif``                   depth in the optics' unit (float32 TIFF), ``depth_colour.png``
+``depth.ome.tif``,              depth and the filtered disparity as OME-TIFF: pixel size in um (one lens
+``disparity.ome.tif``           in the specimen, for microscope optics) and the value unit (`iimdepth.io.ome`)
 ``cloud.ply``                   coloured point cloud, one point per pixel (binary PLY)
 ``cloud_dense.ply``             densified by surface subdivision (~16x points)
 ``render_{top,oblique,side}.png``  renders of the dense cloud
@@ -693,6 +695,15 @@ def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.nd
         paths["gt_disparity_colour"] = write_colour_png(out / "gt_disparity_colour.png", _for_display(gt),
                                                         value_range=vr)
     paths["depth_tiff"] = write_tiff_float(out / "depth.tif", depth)
+    # the same maps as OME-TIFF with their physical pixel size and value unit (Fiji, napari, OMERO)
+    from iimdepth.io.ome import lateral_sampling_um, write_ome_map
+
+    pixel_um = lateral_sampling_um(optics)
+    about = f"optics {getattr(optics, 'name', '')}"
+    paths["depth_ome_tiff"] = write_ome_map(out / "depth.ome.tif", depth, quantity="depth", unit=optics.unit,
+                                            pixel_size_um=pixel_um, description=about)
+    paths["disparity_ome_tiff"] = write_ome_map(out / "disparity.ome.tif", disp, quantity="disparity",
+                                                unit="px per view step", pixel_size_um=pixel_um, description=about)
     paths["depth_colour"] = write_colour_png(out / "depth_colour.png", _for_display(depth), cmap="viridis_r",
                                              value_range=finite_range(depth, percentile=0.5),
                                              label=f"depth [{optics.unit}]")
