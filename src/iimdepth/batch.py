@@ -1,18 +1,27 @@
-"""`run_batch`: `iimdepth.pipeline.run` over every input of a folder, in a process pool.
+"""`run_batch`: `iimdepth.pipeline.run` over every input of a folder, on this machine's process pool, a
+Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. one started by
+dask-jobqueue on an HPC system).
 
 Finished outputs (`iimdepth.pipeline.is_finished`) are skipped, a failing input is reported while the
-others go on, and ``batch.json`` in the output root lists what was complete, skipped and failed.
+others go on, and ``batch.json`` in the output root lists what was complete, skipped and failed. Each
+scheduler is a `concurrent.futures.Executor` (Dask's through ``Client.get_executor``,
+`batch_executor`), so the batch submits, collects and reports the same way on all of them. Worker
+processes keep their module state between captures, which is what lets a series share one lens-lattice
+fit per worker (``iimdepth.pipeline._LATTICES``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
+import re
 import time
 import traceback
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import Iterator
 
 from iimdepth.errors import InputError
 from iimdepth.io.atomic import write_text_atomic
@@ -20,21 +29,31 @@ from iimdepth.io.capture import folder_frames
 from iimdepth.io.inputs import batch_items
 from iimdepth.pipeline import RunSettings, is_finished, run
 
-__all__ = ["run_batch"]
+__all__ = ["run_batch", "batch_executor", "check_scheduler", "DEFAULT_SCHEDULER"]
+
+#: The local process pool.
+DEFAULT_SCHEDULER = "processes"
+#: How long a client waits for an existing cluster's scheduler (Dask's time string).
+CONNECT_TIMEOUT = "20s"
+_ADDRESS = re.compile(r"^(tcp|tls|ucx|inproc)://\S+$")
 
 
 def _batch_worker(args: tuple[str, str, dict]) -> dict:
+    import socket
+
     src, out, settings_dict = args
     t0 = time.perf_counter()
+    worker = f"{socket.gethostname()}:{os.getpid()}"  # where it ran (a cluster's node and process)
     try:
         res = run(src, out, RunSettings(**settings_dict))
         return {"input": src, "out": out, "status": "complete", "seconds": round(time.perf_counter() - t0, 3),
-                "method": res.metrics["method"]["name"]}
+                "method": res.metrics["method"]["name"], "worker": worker,
+                "lattice_fit": res.metrics["input"].get("lattice_fit")}
     except Exception as exc:  # one bad capture must not stop the batch: report it
         kind = "input error" if isinstance(exc, InputError) else type(exc).__name__
         return {"input": src, "out": out, "status": "failed", "error": f"{kind}: {exc}",
                 "traceback": None if isinstance(exc, InputError) else traceback.format_exc(limit=5),
-                "seconds": round(time.perf_counter() - t0, 3)}
+                "seconds": round(time.perf_counter() - t0, 3), "worker": worker}
 
 
 def _init_batch_worker(threads: int) -> None:
@@ -49,8 +68,64 @@ def _init_batch_worker(threads: int) -> None:
         pass
 
 
+def check_scheduler(scheduler: str) -> str:
+    """`scheduler` if it is ``"processes"``, ``"dask"`` or a Dask scheduler address (``tcp://HOST:PORT``,
+    ``tls://...``); else an `InputError`."""
+    if scheduler in (DEFAULT_SCHEDULER, "dask") or (isinstance(scheduler, str) and _ADDRESS.match(scheduler)):
+        return scheduler
+    raise InputError(f"scheduler must be 'processes', 'dask' or a Dask scheduler address such as "
+                     f"tcp://HOST:8786, got {scheduler!r}")
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        raise InputError("a Dask scheduler needs dask.distributed: pip install 'iimdepth[dask]'") from None
+    return distributed
+
+
+@contextlib.contextmanager
+def batch_executor(scheduler: str, workers: int, *, threads: int,
+                   local_cluster_options: dict | None = None) -> Iterator[Executor]:
+    """An executor for `workers` concurrent captures on `scheduler` (`check_scheduler`).
+
+    ``"processes"``: a spawn-context `ProcessPoolExecutor` whose processes run
+    ``_init_batch_worker(threads)`` first. ``"dask"``: a `distributed.LocalCluster` of `workers`
+    single-threaded worker processes on the loopback interface (no dashboard), each running
+    ``_init_batch_worker(threads)``;
+    `local_cluster_options` override its arguments (tests use ``processes=False``). An address: a
+    `distributed.Client` of that running cluster; its workers' threads are the cluster's own choice.
+    The cluster and client made here are closed on exit.
+    """
+    check_scheduler(scheduler)
+    if scheduler == DEFAULT_SCHEDULER:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_init_batch_worker, initargs=(threads,)) as pool:
+            yield pool
+        return
+    distributed = _distributed()
+    with contextlib.ExitStack() as stack:
+        if scheduler == "dask":
+            options = {"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None,
+                       **(local_cluster_options or {})}
+            if options["processes"]:
+                options.setdefault("host", "127.0.0.1")  # loopback only
+            cluster = stack.enter_context(distributed.LocalCluster(**options))
+            client = stack.enter_context(distributed.Client(cluster))
+            if options["processes"]:  # in-process workers share this process' thread settings
+                client.run(_init_batch_worker, threads)
+        else:
+            try:
+                client = stack.enter_context(distributed.Client(scheduler, timeout=CONNECT_TIMEOUT))
+            except (OSError, TimeoutError) as exc:
+                raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        yield client.get_executor(pure=False)
+
+
 def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
-              workers: int = 2, force: bool = False) -> dict:
+              workers: int = 2, force: bool = False, scheduler: str = DEFAULT_SCHEDULER,
+              local_cluster_options: dict | None = None) -> dict:
     """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
 
     ``settings.white`` / ``settings.dark`` apply to every capture (one calibration for many captures; a
@@ -59,10 +134,16 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     folder_frames`), is the calibration of every image file in it (a series shot with one white frame).
 
     Finished outputs (`is_finished`) are skipped unless `force`; a failing input is reported and the
-    others go on. Runs in a process pool of `workers` (1 = in this process). Writes
-    ``out_root/batch.json`` and returns it as a dict (``complete``, ``skipped``, ``failed`` lists).
+    others go on. Runs on `scheduler` (`batch_executor`): a process pool of `workers` (``"processes"``,
+    the default; 1 = in this process), a Dask ``LocalCluster`` of `workers` processes (``"dask"``;
+    `local_cluster_options` override its arguments), or an existing Dask cluster
+    (``"tcp://HOST:PORT"``). Writes ``out_root/batch.json`` and returns it as a dict (``complete``,
+    ``skipped``, ``failed`` lists; each entry says where it ran, ``worker``, and whether its white
+    frame's lattice was ``fitted`` or ``reused``).
     """
     from tqdm.auto import tqdm  # lazy: its import costs more than the rest of this module's
+
+    check_scheduler(scheduler)
 
     settings = settings or RunSettings()
     folder, out_root = Path(folder), Path(out_root)
@@ -94,21 +175,20 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
                 item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
             todo.append((str(item), str(out), item_settings))
     bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
-    if workers == 1 or len(todo) <= 1:
+    if scheduler == DEFAULT_SCHEDULER and (workers == 1 or len(todo) <= 1):
         for job in todo:
             r = _batch_worker(job)
             summary[r["status"]].append(r)
             bar.update(1)
-    else:
+    elif todo:
         n_proc = min(workers, len(todo))
         threads = max(1, (os.cpu_count() or 1) // n_proc)
-        with ProcessPoolExecutor(max_workers=n_proc, mp_context=mp.get_context("spawn"),
-                                 initializer=_init_batch_worker, initargs=(threads,)) as pool:
+        with batch_executor(scheduler, n_proc, threads=threads, local_cluster_options=local_cluster_options) as pool:
             futures = {pool.submit(_batch_worker, job): job for job in todo}
             for fut in as_completed(futures):
                 try:
                     r = fut.result()
-                except Exception as exc:  # a worker died (e.g. killed): the others still finish
+                except Exception as exc:  # a worker died (killed, out of memory, lost): the others still finish
                     src, out, _ = futures[fut]
                     r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}"}
                 summary[r["status"]].append(r)

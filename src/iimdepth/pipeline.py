@@ -268,14 +268,16 @@ def _capture_optics(spec: Any, base: Path):
 _LATTICES: dict[tuple, Any] = {}
 
 
-def _white_frame_lattice(capture, pitch: float | None):
-    """The lattice of `capture`'s white frame, from `_LATTICES` when the same file was fitted before;
-    None where the white frame is no file (decode then fits it itself)."""
+def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]:
+    """(the lattice of `capture`'s white frame, ``"reused"`` or ``"fitted"``), from `_LATTICES` when the
+    same file was fitted before in this process; (None, None) where the white frame is no file (decode
+    then fits it itself)."""
     src = (capture.meta.get("source") or {}).get("white")
     if capture.white is None or not src or not os.path.isfile(src):
-        return None
+        return None, None
     st = os.stat(src)
     key = (str(Path(src).resolve()), st.st_mtime_ns, st.st_size, capture.white.shape, pitch)
+    how = "reused" if key in _LATTICES else "fitted"
     if key not in _LATTICES:
         if len(_LATTICES) >= 8:
             _LATTICES.clear()
@@ -286,7 +288,7 @@ def _white_frame_lattice(capture, pitch: float | None):
     lattice, fit_warnings = _LATTICES[key]
     for message, category in fit_warnings:  # every capture reports what its fit said
         warnings.warn(message, category, stacklevel=2)
-    return lattice
+    return lattice, how
 
 
 def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
@@ -296,7 +298,8 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     capture = read_capture(path, white=settings.white, dark=settings.dark)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        full = decode(capture, lattice=_white_frame_lattice(capture, settings.pitch), pitch=settings.pitch,
+        white_lattice, lattice_fit = _white_frame_lattice(capture, settings.pitch)
+        full = decode(capture, lattice=white_lattice, pitch=settings.pitch,
                       n_star=settings.n_views, progress=settings.progress and sys.stderr.isatty())
     lf = roi(full)
     balanced = settings.balance == "on" or (settings.balance == "auto" and not full.meta.get("flat_field"))
@@ -318,6 +321,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         "roi_views": int(meta.get("roi_views", min(lf.grid))),
         "lattice": {k: lattice.get(k) for k in ("pitch_x", "pitch_y", "rotation_deg", "offset", "n_lenses",
                                                  "residual_px") if k in lattice},
+        "lattice_fit": lattice_fit or "fitted",  # "reused": the white frame's fit of an earlier capture
         "frames": {k: capture.meta["source"].get(k) for k in ("eia", "white", "dark")},
         "optics_file": optics_file,
         "exact_reshape": bool(meta.get("exact", False)), "flat_field": bool(meta.get("flat_field", False)),

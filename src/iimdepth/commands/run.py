@@ -50,16 +50,20 @@ def _parse_option(text: str):
               help="Surface-subdivision levels of the dense cloud (2: about 16x the points).")
 @click.option("--render-size", type=int, default=480, show_default=True, help="Render size in px.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Processes for a folder of captures.")
+@click.option("--scheduler", default="processes", show_default=True, metavar="processes|dask|tcp://HOST:PORT",
+              help="Where a folder of captures runs: this machine's process pool, a Dask LocalCluster of --workers "
+                   "processes, or the Dask cluster whose scheduler is at that address (needs iimdepth[dask]).")
 @click.option("--force", is_flag=True, help="Batch: redo captures whose output is already complete.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(input_path, out_dir, white, dark, optics, method, method_options, wmf, wmf_radius, pitch, balance,
-            n_views, interval, min_signal, densify_levels, render_size, workers, force, quiet) -> None:
+            n_views, interval, min_signal, densify_levels, render_size, workers, scheduler, force, quiet) -> None:
     """Depth, metric depth, point clouds, renders, metrics.json and report.html for INPUT.
 
     INPUT is a raw elemental-image-array capture (an image file, with --white/--dark, or a capture
-    folder), a folder of views (HCI or generic), or a folder of such inputs (batch: a process pool,
-    finished ones skipped, --white/--dark shared by every capture). Without INPUT it runs on the small
-    capture bundled with the package.
+    folder, also napari-LF's with its metadata.txt), a folder of views (HCI or generic), or a folder of
+    such inputs (batch: a process pool or a Dask cluster, --scheduler; finished ones skipped,
+    --white/--dark shared by every capture). Without INPUT it runs on the small capture bundled with
+    the package.
     """
     from iimdepth.batch import run_batch
     from iimdepth.io.inputs import detect_input
@@ -73,7 +77,7 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         progress=not quiet,
     )
     if input_path is not None and detect_input(input_path) == "batch":
-        summary = run_batch(input_path, out_dir, settings, workers=workers, force=force)
+        summary = run_batch(input_path, out_dir, settings, workers=workers, force=force, scheduler=scheduler)
         for r in summary["failed"]:
             click.echo(f"FAILED {r['input']}: {r['error']}", err=True)
         click.echo(f"batch: {len(summary['complete'])} complete, {len(summary['skipped'])} skipped, "
@@ -81,6 +85,11 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         if summary["failed"]:
             raise SystemExit(1)
         return
+    if scheduler != "processes":
+        from iimdepth.errors import InputError
+
+        raise InputError(f"--scheduler {scheduler}: applies to a folder of inputs; {input_path or 'the sample'} "
+                         f"is one input")
     result = run(input_path, out_dir, settings)
     m = result.metrics
     click.echo(f"{m['input']['path']} -> {result.out_dir}")
