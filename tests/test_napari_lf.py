@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from iimdepth.errors import InputError
-from iimdepth.io.napari_lf import capture_files, find_lf_metadata, read_lf_metadata
+from iimdepth.io.capture import napari_lf_files
+from iimdepth.io.napari_lf import find_lf_metadata, read_lf_metadata
 from iimdepth.io.optics_meta import readme_optics
 from iimdepth.optics import optics_from_dict
 
@@ -47,7 +49,7 @@ def test_metadata_names_frames_light_field_and_optics(tmp_path):
     assert (o.pitch_um, o.sensor_pixel_um, o.f_mla_um, o.objective_magnification, o.medium_index,
             o.numerical_aperture) == (125.0, 4.55, 2433.0, 20.0, 1.33, 0.5)
     assert o.lens_pitch_px == pytest.approx(125.0 / 4.55)
-    assert capture_files(meta) == (meta.light_field, meta.white, meta.dark)
+    assert napari_lf_files(tmp_path)[:3] == (meta.light_field, meta.white, meta.dark)
     assert find_lf_metadata(tmp_path).path == meta.path
     (tmp_path / "empty").mkdir()
     assert find_lf_metadata(tmp_path / "empty") is None
@@ -68,14 +70,14 @@ def test_metadata_optics_equal_the_readme_reader(tmp_path):
 def test_metadata_without_light_field_takes_the_one_other_image(tmp_path):
     _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
     meta = read_lf_metadata(write_metadata(tmp_path, light_field=None))
-    assert meta.light_field is None and capture_files(meta)[0].name == "leg.png"
+    assert meta.light_field is None and napari_lf_files(tmp_path)[0].name == "leg.png"
     _images(tmp_path, "leg2.png")
     with pytest.raises(InputError, match="2 other images"):
-        capture_files(read_lf_metadata(tmp_path / "metadata.txt"))
+        napari_lf_files(tmp_path)
     # no frames, no light field, no optics: nothing to use (the folder reads as without the file)
     (tmp_path / "metadata.txt").write_text(json.dumps({"main": {}, "calibrate": {"radiometry_frame_file": ""}}))
     meta = read_lf_metadata(tmp_path / "metadata.txt")
-    assert capture_files(meta) is None and meta.optics is None
+    assert napari_lf_files(tmp_path) is None and meta.optics is None
 
 
 @pytest.mark.parametrize("change, message", [
@@ -105,3 +107,65 @@ def test_not_json_and_not_an_object(tmp_path):
     (tmp_path / "metadata.txt").write_text('{"calibrate": [1]}')
     with pytest.raises(InputError, match="'calibrate' section must be an object"):
         read_lf_metadata(tmp_path / "metadata.txt")
+
+
+def _antleg_crop(antleg_dir, folder, names: dict, rows=slice(800, 1400), cols=slice(1000, 1800)):
+    """A crop of the shared antleg capture (about 22 x 29 lenses) under the file names `names`."""
+    from iimdepth.io.images import read_raw, write_image
+
+    folder.mkdir(parents=True)
+    for src, dst in names.items():
+        a = read_raw(antleg_dir / src)[rows, cols]
+        if dst.endswith(".tif"):
+            import tifffile
+
+            tifffile.imwrite(folder / dst, a)
+        else:
+            write_image(folder / dst, a, bits=16)
+    return folder
+
+
+@pytest.mark.shared
+@pytest.mark.slow
+def test_napari_lf_folder_runs_like_the_readme_folder(antleg_dir, tmp_path):
+    """run, decode and info on a napari-LF folder find its frames and optics in metadata.txt (names no
+    other rule would recognise); the depth equals that of the same crop with the archive's README."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.pipeline import RunSettings, detect_input, run
+
+    files = ("light_field.png", "radiometry_frame.png", "dark_frame.tif")
+    readme_dir = _antleg_crop(antleg_dir, tmp_path / "readme", dict(zip(files, files)))
+    (readme_dir / "README").write_text((antleg_dir / "README").read_text())
+    lfm_dir = _antleg_crop(antleg_dir, tmp_path / "lfm", dict(zip(files, ("leg.png", "rad.png", "df.tif"))))
+    write_metadata(lfm_dir, dark="df.tif")
+    assert detect_input(lfm_dir) == "capture"
+    settings = RunSettings(method="cost-volume", render_size=64, densify_levels=1, progress=False)
+    by_readme = run(readme_dir, tmp_path / "out_readme", settings)
+    by_metadata = run(lfm_dir, tmp_path / "out_lfm", settings)
+    m = by_metadata.metrics
+    assert {k: Path(v).name for k, v in m["input"]["frames"].items()} == {"eia": "leg.png", "white": "rad.png",
+                                                                          "dark": "df.tif"}
+    assert m["optics"]["source"].endswith("metadata.txt)") and m["optics"]["unit"] == "um"
+    assert by_readme.metrics["optics"]["source"].endswith("README)")
+    np.testing.assert_array_equal(by_metadata.depth, by_readme.depth)
+    assert float(np.ptp(by_metadata.depth)) > 10  # metric depth in um, no flags
+    # metadata.txt outranks a README beside it, --optics outranks both
+    (lfm_dir / "README").write_text((antleg_dir / "README").read_text().replace("pitch 125 um", "pitch 150 um"))
+    from iimdepth.pipeline import load_input
+
+    assert load_input(lfm_dir, settings).optics.pitch_um == 125.0
+    r = CliRunner().invoke(cli, ["info", str(lfm_dir)])
+    assert r.exit_code == 0, r.output
+    assert "white frame: " in r.output and "rad.png" in r.output and "df.tif" in r.output
+    assert "pitch 125 um" in r.output and "metadata.txt" in r.output
+    r = CliRunner().invoke(cli, ["decode", str(lfm_dir), "--out", str(tmp_path / "dec")])
+    assert r.exit_code == 0, r.output
+    dec = json.loads((tmp_path / "dec" / "decode.json").read_text())
+    assert Path(dec["frames"]["white"]).name == "rad.png" and dec["optics"]["file"].endswith("metadata.txt")
+    # a bad value is one line and exit code 2
+    write_metadata(lfm_dir, dark="df.tif", ulens_pitch=-125)
+    r = CliRunner().invoke(cli, ["run", str(lfm_dir), "--out", str(tmp_path / "bad")])
+    assert r.exit_code == 2 and "calibrate.ulens_pitch must be a positive number" in r.output
+    assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()

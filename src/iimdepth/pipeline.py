@@ -66,7 +66,7 @@ from iimdepth.report import write_report
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
            "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
            "quality_metrics", "ground_truth_metrics", "write_outputs", "run_record", "signal_mask", "STAGES",
-           "is_finished"]
+           "is_finished", "capture_optics"]
 
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
@@ -262,6 +262,23 @@ def _capture_optics(spec: Any, base: Path):
     raise InputError(f"{base}: meta.optics must be a preset name, a TOML path or a table, got {spec!r}")
 
 
+def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
+    """(optics, the file they came from) of a raw capture whose folder is `base`, (None, None) if none.
+
+    In order: the capture's own metadata (``capture.json``'s ``meta.optics``; napari-LF's ``metadata.txt``
+    calibrate section, which `iimdepth.io.capture.read_capture` puts there), else the optical parameters
+    of a README beside it (`iimdepth.io.optics_meta.find_readme_optics`). ``--optics`` overrides both
+    (`resolve_optics`).
+    """
+    optics = _capture_optics(capture.meta.get("optics"), base)
+    if optics is not None:
+        return optics, capture.meta.get("optics_file")
+    found = find_readme_optics(base)
+    if found is None:
+        return None, None
+    return optics_from_dict(found[0], source=str(found[1])), str(found[1])
+
+
 #: Lens lattices fitted in this process, by white frame file (resolved path, mtime, size) and pitch
 #: hint: the captures of a series share one white frame, and the fit (1.1-1.5 s on the 2592x2160 antleg
 #: frame, 1.9 s at 4028x4028) is then done once per worker instead of once per capture.
@@ -308,13 +325,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     meta = lf.meta
     n_v, n_u = meta.get("views_per_lens", lf.grid)
     lattice = meta.get("lattice", {})
-    base = path if path.is_dir() else path.parent
-    optics = _capture_optics(capture.meta.get("optics"), base)
-    optics_file = None
-    if optics is None:  # a README beside the capture with the microscope's optical parameters
-        found = find_readme_optics(base)
-        if found is not None:
-            optics, optics_file = optics_from_dict(found[0], source=str(found[1])), str(found[1])
+    optics, optics_file = capture_optics(capture, path if path.is_dir() else path.parent)
     info = {
         "grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
         "decoded_grid": list(full.grid), "views_per_lens": [int(n_v), int(n_u)],

@@ -55,9 +55,13 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
             raise InputError(f"{capture}: a folder of light-field views, already decoded; decode takes a raw EIA "
                              f"capture (use 'iimdepth run' or 'iimdepth predict' on views)")
     cap = read_capture(capture, white=white, dark=dark, white_level=white_level)
+    from iimdepth.pipeline import capture_optics
+
+    optics, optics_file = capture_optics(cap, Path(capture) if Path(capture).is_dir() else Path(capture).parent)
     given = Lattice.load(lattice_file) if lattice_file is not None else None
     click.echo(f"capture {cap.shape[1]}x{cap.shape[0]} px, white frame: {'yes' if cap.white is not None else 'no'}, "
-               f"dark frame: {'yes' if cap.dark is not None else 'no'}", err=True)
+               f"dark frame: {'yes' if cap.dark is not None else 'no'}; optics: "
+               f"{optics.name if optics is not None else 'none found'}", err=True)
     lf = decode(cap, lattice=given, pitch=pitch, views_per_lens=views_per_lens, roi_threshold=roi_threshold,
                 progress=True)
     lat = Lattice.from_dict(lf.meta["lattice"])
@@ -73,6 +77,8 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     kept = lf if all_views else roi(lf)
     summary = {k: v for k, v in lf.meta.items() if k not in ("lattice",)}
     summary["written_views"] = list(kept.grid)
+    summary["frames"] = {k: cap.meta["source"].get(k) for k in ("eia", "white", "dark")}
+    summary["optics"] = ({**optics.to_dict(), "file": optics_file} if optics is not None else None)
     frame = cap.white if cap.white is not None else cap.eia
     params = {
         "intrinsics": {"focal_length_mm": 0.0, "sensor_size_mm": 0.0},

@@ -68,14 +68,27 @@ def describe(path: Path) -> list[str]:
 def _describe_capture(path: Path) -> list[str]:
     """A raw capture folder: the frames it is made of, their size and the sensor's full scale."""
     from iimdepth.io.capture import read_capture
+    from iimdepth.pipeline import capture_optics
 
     cap = read_capture(path)
     h, w = cap.shape
     src = cap.meta.get("source", {})
     c = 1 if cap.eia.ndim == 2 else cap.eia.shape[2]
+    optics, optics_file = capture_optics(cap, path)
     return [f"kind: raw capture (EIA), {w} x {h} px, {c} channel(s), full scale {cap.white_level:g}",
             f"EIA: {src.get('eia')}", f"white frame: {src.get('white') or 'none'}",
-            f"dark frame: {src.get('dark') or 'none'}", f"EIA values: {_range(cap.eia)}"]
+            f"dark frame: {src.get('dark') or 'none'}", f"EIA values: {_range(cap.eia)}",
+            f"optics: {_optics_line(optics)}" + (f" (from {optics_file})" if optics_file else "")]
+
+
+def _optics_line(optics) -> str:
+    if optics is None:
+        return "none found (depth in pixels unless --optics is given)"
+    if getattr(optics, "kind", "") != "iim":
+        return optics.name
+    return (f"{optics.name}: pitch {optics.pitch_um:g} um, f_MLA {optics.f_mla_um:g} um, "
+            f"{optics.objective_magnification:g}x, n {optics.medium_index:g}, {optics.lens_pitch_px:.2f} px per lens, "
+            f"{optics.lateral_um_per_px:.3g} um per view pixel")
 
 
 def _describe_weights(path: Path) -> list[str]:

@@ -84,6 +84,27 @@ def folder_frames(folder: str | os.PathLike) -> FolderFrames:
     return FolderFrames(folder=folder, images=images, whites=whites, darks=darks)
 
 
+def napari_lf_files(folder: str | os.PathLike):
+    """(EIA, white, dark, metadata) of a napari-LF capture folder, from its ``metadata.txt``
+    (`iimdepth.io.napari_lf`): the light field it names, else the folder's one image that is neither a
+    frame it names nor a calibration frame by name; None where the folder has no ``metadata.txt`` or it
+    names no frame and no light field (the folder then reads as if it had none)."""
+    from iimdepth.io.napari_lf import find_lf_metadata
+
+    meta = find_lf_metadata(folder)
+    if meta is None or (meta.light_field is None and meta.white is None and meta.dark is None):
+        return None
+    eia = meta.light_field
+    if eia is None:
+        named = {f.resolve() for f in (meta.white, meta.dark) if f is not None}
+        others = [f for f in folder_frames(folder).images if f.resolve() not in named]
+        if len(others) != 1:
+            raise InputError(f"{meta.path}: names no light field (rectify.input_file) and the folder holds "
+                             f"{len(others)} other images; name the one to use")
+        eia = others[0]
+    return eia, meta.white, meta.dark, meta
+
+
 def frames_beside(image: str | os.PathLike) -> tuple[Path | None, Path | None] | None:
     """(white, dark) frames of the folder of the EIA image file `image`, known by their names
     (`folder_frames`; either may be None), or None when `image` is itself a white or dark frame.
@@ -236,13 +257,11 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     if p.is_dir():
         j = p / CAPTURE_JSON
         if not j.is_file():
-            from iimdepth.io.napari_lf import capture_files, find_lf_metadata
-
-            lf_meta = find_lf_metadata(p)
-            files = capture_files(lf_meta) if lf_meta is not None else None
+            files = napari_lf_files(p)
             if files is not None:  # a napari-LF folder: its metadata.txt names the frames (and the optics)
                 cap = read_capture(files[0], white=files[1] if white is None else white,
                                    dark=files[2] if dark is None else dark, white_level=white_level)
+                lf_meta = files[3]
                 if lf_meta.optics is not None:
                     cap.meta.setdefault("optics", lf_meta.optics)
                     cap.meta.setdefault("optics_file", str(lf_meta.path))

@@ -12,7 +12,7 @@ from importlib import resources
 from pathlib import Path
 
 from iimdepth.errors import InputError
-from iimdepth.io.capture import CAPTURE_JSON, folder_frames
+from iimdepth.io.capture import CAPTURE_JSON, folder_frames, napari_lf_files
 from iimdepth.io.hci import is_hci_folder
 from iimdepth.io.images import IMAGE_SUFFIXES
 from iimdepth.io.views import DEFAULT_PATTERNS, match_views
@@ -39,7 +39,7 @@ def detect_input(path: str | os.PathLike) -> str:
         return "capture"
     if is_hci_folder(p):
         return "hci"
-    if (p / CAPTURE_JSON).is_file():
+    if (p / CAPTURE_JSON).is_file() or napari_lf_files(p) is not None:  # described by capture.json / metadata.txt
         return "capture"
     if any(match_views(p, pat) for pat in DEFAULT_PATTERNS):
         return "views"

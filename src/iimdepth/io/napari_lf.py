@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from iimdepth.errors import InputError
 
-__all__ = ["METADATA_NAME", "LFMetadata", "read_lf_metadata", "find_lf_metadata", "capture_files"]
+__all__ = ["METADATA_NAME", "LFMetadata", "read_lf_metadata", "find_lf_metadata"]
 
 METADATA_NAME = "metadata.txt"
 
@@ -140,23 +140,3 @@ def find_lf_metadata(folder: str | os.PathLike) -> LFMetadata | None:
     f = Path(folder) / METADATA_NAME
     return read_lf_metadata(f) if f.is_file() else None
 
-
-def capture_files(meta: LFMetadata) -> tuple[Path, Path | None, Path | None] | None:
-    """(EIA, white, dark) of the capture `meta` describes: the light field it names, else the one image
-    of its folder that is neither a frame it names nor a calibration frame by name
-    (`iimdepth.io.capture.folder_frames`); None where it names no frame and no light field (the folder
-    is then read as if it had no ``metadata.txt``)."""
-    from iimdepth.io.capture import folder_frames
-
-    if meta.light_field is None and meta.white is None and meta.dark is None:
-        return None
-    eia = meta.light_field
-    if eia is None:
-        frames = folder_frames(meta.path.parent)
-        named = {f.resolve() for f in (meta.white, meta.dark) if f is not None}
-        others = [f for f in frames.images if f.resolve() not in named]
-        if len(others) != 1:
-            raise InputError(f"{meta.path}: names no light field (rectify.input_file) and the folder holds "
-                             f"{len(others)} other images; name the one to use")
-        eia = others[0]
-    return eia, meta.white, meta.dark
