@@ -56,3 +56,15 @@ def test_ome_map_without_scale_and_bad_input(tmp_path):
     tifffile.imwrite(tmp_path / "plain.tif", np.zeros((3, 3), np.float32))
     with pytest.raises(InputError, match="not an OME-TIFF"):
         read_ome_map(tmp_path / "plain.tif")
+
+
+def test_info_describes_an_ome_map(tmp_path):
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    path = write_ome_map(tmp_path / "depth.ome.tif", np.full((3, 4), 12.5), quantity="depth", unit="um",
+                         pixel_size_um=6.25)
+    r = CliRunner().invoke(cli, ["info", str(path)])
+    assert r.exit_code == 0, r.output
+    assert "OME-TIFF map of depth, 4 x 3 px, 6.25 um per pixel" in r.output and "12.5 .. 12.5" in r.output

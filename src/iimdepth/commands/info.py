@@ -57,6 +57,13 @@ def describe(path: Path) -> list[str]:
 
         a = read_pfm(path)
         return lines + [f"kind: PFM map, shape {a.shape}", f"values: {_range(a)}"]
+    if path.name.lower().endswith((".ome.tif", ".ome.tiff")):
+        from iimdepth.io.ome import read_ome_map
+
+        a, ome = read_ome_map(path)
+        size = f"{ome['pixel_size_um']:.4g} um per pixel" if ome["pixel_size_um"] else "no physical pixel size"
+        return lines + [f"kind: OME-TIFF map of {ome['quantity']}, {a.shape[1]} x {a.shape[0]} px, {size}",
+                        f"values: {_range(a)} {ome['unit'] or '(no unit)'}"]
     from iimdepth.io.images import read_raw
 
     a = read_raw(path)
