@@ -66,6 +66,11 @@ def test_reader_through_npe2_into_a_viewer(plugin, tmp_path):
     np.testing.assert_allclose(centre.scale, [lateral, lateral])
     np.testing.assert_allclose(views.scale, [1, 1, lateral, lateral, lateral])
     assert [str(u) for u in centre.units] == ["micrometer", "micrometer"]
+    # an EIA image file: its white and dark frames found beside it by name, as `iimdepth run` on the folder
+    ld = npe2.read([str(sample / "eia.png")], stack=False, plugin_name="iimdepth")[0]
+    frames = ld[1]["metadata"]["iimdepth"]["info"]["frames"]
+    assert [Path(frames[k]).name for k in ("eia", "white", "dark")] == ["eia.png", "white.png", "dark.png"]
+    np.testing.assert_allclose(ld[0], centre.data, atol=1e-6)  # the same decode as the capture folder
     # not ours: a batch folder, a calibration frame, a text file
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()
