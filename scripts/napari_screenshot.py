@@ -20,7 +20,7 @@ def main(out: str, capture: str | None = None, angles=(-20.0, 40.0, 150.0)) -> N
     import npe2
     from qtpy.QtWidgets import QApplication
 
-    from iimdepth.pipeline import default_input
+    from iimdepth.io.inputs import default_input
 
     pm = npe2.PluginManager.instance()
     if "iimdepth" not in pm._manifests:  # an editable install without the entry point: register the manifest

@@ -133,7 +133,8 @@ def test_napari_lf_folder_runs_like_the_readme_folder(antleg_dir, tmp_path):
     from click.testing import CliRunner
 
     from iimdepth.cli import cli
-    from iimdepth.pipeline import RunSettings, detect_input, run
+    from iimdepth.io.inputs import detect_input
+    from iimdepth.pipeline import RunSettings, run
 
     files = ("light_field.png", "radiometry_frame.png", "dark_frame.tif")
     readme_dir = _antleg_crop(antleg_dir, tmp_path / "readme", dict(zip(files, files)))

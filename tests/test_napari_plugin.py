@@ -18,7 +18,7 @@ npe2 = pytest.importorskip("npe2")
 pytestmark = pytest.mark.filterwarnings("ignore:`json_encoders` is deprecated")
 
 from iimdepth.napari_plugin import _reader, _widget  # noqa: E402
-from iimdepth.pipeline import default_input  # noqa: E402
+from iimdepth.io.inputs import default_input  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 MANIFEST = REPO / "src" / "iimdepth" / "napari_plugin" / "napari.yaml"

@@ -1,6 +1,6 @@
 """napari reader: a raw capture or a folder of views -> the centre view and the views as layers.
 
-What opens is what ``iimdepth run`` would read (`iimdepth.pipeline.detect_input`): an EIA image file
+What opens is what ``iimdepth run`` would read (`iimdepth.io.inputs.detect_input`): an EIA image file
 (its white and dark frames found beside it by name, `iimdepth.io.capture.frames_beside`), a capture
 folder, an HCI or generic folder of views. Folders of several inputs (batches) and calibration frames
 are left to other readers. Raw captures are decoded on reading (lattice fit, flat field, views).
@@ -30,7 +30,7 @@ def _single_path(path: str | os.PathLike | list) -> Path | None:
 
 def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData]] | None:
     """`read_input` when `path` is one capture or folder of views, else None (napari asks other readers)."""
-    from iimdepth.pipeline import detect_input
+    from iimdepth.io.inputs import detect_input
 
     p = _single_path(path)
     if p is None:
@@ -69,6 +69,11 @@ def load(path: str | os.PathLike):
     return load_input(p, RunSettings(white=white, dark=dark, progress=False))
 
 
+def layer_label(loaded) -> str:
+    """The input's name, the start of its layers' names."""
+    return Path(loaded.source).name or loaded.source
+
+
 def layers_from_loaded(loaded) -> list[LayerData]:
     """Layer data of a loaded input: the centre view and the views as a (V, U, 1, H, W[, C]) stack (a
     slider per view axis), both scaled in micrometres where the optics found with the input give the
@@ -82,7 +87,7 @@ def layers_from_loaded(loaded) -> list[LayerData]:
     centre = views[lf.centre_index]
     unit = "um" if s is not None else "pixel"
     scale = (s or 1.0, s or 1.0)
-    name = Path(loaded.source).name or loaded.source
+    name = layer_label(loaded)
     meta = {"source": loaded.source, "kind": loaded.kind, "pixel_size_um": s, "loaded": loaded,
             "grid": list(lf.grid), "info": loaded.info}
     centre_layer = (centre, {"name": f"{name} centre view", "rgb": rgb, "scale": scale, "units": (unit, unit),

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any, Generator
 
 from iimdepth.errors import InputError
-from iimdepth.napari_plugin._reader import META_KEY, LayerData
+from iimdepth.napari_plugin._reader import META_KEY, LayerData, layer_label
 
 #: Stages of `estimate_depth_steps`, in order (the progress bar's steps).
 STEPS = ("estimate", "refine", "depth", "point cloud")
@@ -37,41 +37,32 @@ def _loaded_of(layer: Any):
 
 
 def estimate_depth_steps(loaded, settings) -> Generator[str, None, list[LayerData]]:
-    """Run the depth stages of ``iimdepth run`` on `loaded` with `settings` (`iimdepth.pipeline.
-    RunSettings`); yield the name of each stage (`STEPS`) as it starts and return the layer data of
-    the disparity map, the metric depth map and the point cloud (`depth_layers`)."""
-    import numpy as np
+    """The depth stages of ``iimdepth run`` (`iimdepth.pipeline`: `choose_method`, `resolve_optics`,
+    `estimate`, `refine`, `to_depth`, `reconstruct`) on `loaded` with `settings` (a `RunSettings`);
+    yield the name of each stage (`STEPS`) as it starts and return the layer data of the disparity
+    map, the metric depth map and the point cloud (`depth_layers`)."""
+    import dataclasses
 
-    from iimdepth.optics import PixelOptics, load_optics
-    from iimdepth.pipeline import IIM_DISPARITY_RANGE, _view_step_px, choose_method, signal_mask, _stretch
-    from iimdepth.reconstruct import point_cloud
-    from iimdepth.refine import weighted_median
+    from iimdepth.optics import load_optics
+    from iimdepth.pipeline import choose_method, estimate, reconstruct, refine, resolve_optics, to_depth, view_step_px
 
-    lf = loaded.lightfield
-    optics = (load_optics(settings.optics) if settings.optics else None) or loaded.optics or PixelOptics()
-    options = dict(settings.method_options)
-    if loaded.kind == "capture" and "disparity_range" not in options:
-        options["disparity_range"] = list(IIM_DISPARITY_RANGE)
-    method, method_info = choose_method(settings.method, options, kind=loaded.kind)
-    view_step = _view_step_px(loaded, optics)
+    method, method_info = choose_method(settings.method, settings.method_options, kind=loaded.kind)
+    user_optics = load_optics(settings.optics) if settings.optics else None
+    optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
+    view_step = view_step_px(loaded, optics)
     yield STEPS[0]
-    interval = settings.interval or lf.max_star_interval(settings.n_views)
-    if interval < 1:
-        raise InputError(f"{loaded.source}: a star of {settings.n_views} views per direction needs at least "
-                         f"{settings.n_views}x{settings.n_views} views; this light field has {lf.grid[0]}x{lf.grid[1]}")
-    raw = np.asarray(method.estimate(lf, interval=interval), np.float32)
+    raw, interval = estimate(method, loaded.lightfield, settings, source=loaded.source)
     yield STEPS[1]
-    centre = lf.centre_view
-    radius = settings.wmf_radius or int(np.clip(min(lf.size) // 16, 2, 7))
-    disp = weighted_median(raw, centre, radius=radius, sigma=settings.wmf_sigma) if settings.wmf else raw
+    disp, _ = refine(raw, loaded.lightfield, settings)
     yield STEPS[2]
-    depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
-    xyz = optics.backproject(disp, view_step_px=view_step)
+    depth, xyz = to_depth(disp, optics, view_step)
     yield STEPS[3]
-    mask, _, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
-    cloud = point_cloud(xyz, _stretch(centre) if dark_field else centre, mask=mask, unit=optics.unit)
-    return depth_layers(loaded, disp, depth, cloud, optics,
-                        {**method_info, "interval": int(interval), "wmf": bool(settings.wmf)})
+    # the layer shows one point per pixel: no densified cloud beyond the minimum subdivision
+    clouds = reconstruct(xyz, loaded.lightfield.centre_view, dataclasses.replace(settings, densify_levels=1),
+                         unit=optics.unit)
+    return depth_layers(loaded, disp, depth, clouds.cloud, optics,
+                        {**method_info, "interval": int(interval), "wmf": bool(settings.wmf),
+                         "optics_source": optics_source})
 
 
 def depth_layers(loaded, disparity, depth, cloud, optics, method_info: dict) -> list[LayerData]:
@@ -87,7 +78,7 @@ def depth_layers(loaded, disparity, depth, cloud, optics, method_info: dict) -> 
     s = lateral_sampling_um(optics)
     unit = "um" if s is not None else "pixel"
     scale = (s or 1.0, s or 1.0)
-    name = loaded.source.rstrip("/").rsplit("/", 1)[-1]
+    name = layer_label(loaded)
     common = {"source": loaded.source, "pixel_size_um": s, "method": method_info, "optics": optics.to_dict()}
     disp_layer = (disparity, {
         "name": f"{name} disparity [px]", "colormap": "turbo", "scale": scale, "units": (unit, unit),
