@@ -71,26 +71,28 @@ def _section(data: dict, name: str, path: Path) -> dict:
     return s
 
 
-def _file(section: dict, sname: str, key: str, path: Path) -> Path | None:
+def _given(section: dict, key: str):
+    """The value of `key`, None where absent, null or empty (napari-LF writes ``""`` and ``null``)."""
     v = section.get(key)
-    if v is None or v == "":
-        return None
-    if not isinstance(v, str):
+    return None if v is None or v == "" else v
+
+
+def _file(section: dict, sname: str, key: str, path: Path) -> Path | None:
+    v = _given(section, key)
+    if v is not None and not isinstance(v, str):
         raise InputError(f"{path}: {sname}.{key} must be a file name, got {v!r}")
-    f = Path(v) if Path(v).is_absolute() else path.parent / v
-    if not f.is_file():
+    f = None if v is None else Path(v) if Path(v).is_absolute() else path.parent / v
+    if f is not None and not f.is_file():
         raise InputError(f"{path}: {sname}.{key} names {v!r}, which is not a file in {f.parent}")
     return f
 
 
 def _number(section: dict, key: str, unit: str, path: Path) -> float | None:
-    v = section.get(key)
-    if v is None or v == "":
-        return None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+    v = _given(section, key)
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0):
         raise InputError(f"{path}: calibrate.{key} must be a positive number{f' ({unit})' if unit else ''}, "
                          f"got {v!r}")
-    return float(v)
+    return None if v is None else float(v)
 
 
 def read_lf_metadata(path: str | os.PathLike) -> LFMetadata:
