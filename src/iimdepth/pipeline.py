@@ -52,6 +52,7 @@ from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import default_input, detect_input
+from iimdepth.io.ome import lateral_sampling_um, write_ome_map
 from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
@@ -711,8 +712,6 @@ def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.nd
                                                         value_range=vr)
     paths["depth_tiff"] = write_tiff_float(out / "depth.tif", depth)
     # the same maps as OME-TIFF with their physical pixel size and value unit (Fiji, napari, OMERO)
-    from iimdepth.io.ome import lateral_sampling_um, write_ome_map
-
     pixel_um = lateral_sampling_um(optics)
     about = f"optics {getattr(optics, 'name', '')}"
     paths["depth_ome_tiff"] = write_ome_map(out / "depth.ome.tif", depth, quantity="depth", unit=optics.unit,

@@ -18,11 +18,15 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from iimdepth.errors import InputError
 from iimdepth.io.atomic import atomic_dir, to_jsonable, write_json_atomic
+
+if TYPE_CHECKING:
+    from iimdepth.io.napari_lf import LFMetadata
 
 CAPTURE_JSON = "capture.json"
 
@@ -84,7 +88,7 @@ def folder_frames(folder: str | os.PathLike) -> FolderFrames:
     return FolderFrames(folder=folder, images=images, whites=whites, darks=darks)
 
 
-def napari_lf_files(folder: str | os.PathLike):
+def napari_lf_files(folder: str | os.PathLike) -> tuple[Path, Path | None, Path | None, LFMetadata] | None:
     """(EIA, white, dark, metadata) of a napari-LF capture folder, from its ``metadata.txt``
     (`iimdepth.io.napari_lf`): the light field it names, else the folder's one image that is neither a
     frame it names nor a calibration frame by name; None where the folder has no ``metadata.txt`` or it
