@@ -140,6 +140,16 @@ def test_writer_saves_depth_as_ome_tiff(plugin, tmp_path, sample_layers):
     back, info = read_ome_map(out)
     np.testing.assert_array_equal(back, depth)
     assert info == {"quantity": "depth", "unit": "um", "pixel_size_um": pytest.approx(6.25)}
+    # and it opens again through the reader at its physical scale
+    (data, meta, kind), = npe2.read([str(out)], stack=False, plugin_name="iimdepth")
+    reopened = viewer.add_layer(napari.layers.Layer.create(data, meta, kind))
+    np.testing.assert_array_equal(reopened.data, depth)
+    np.testing.assert_allclose(reopened.scale, [6.25, 6.25])
+    assert [str(u) for u in reopened.units] == ["micrometer", "micrometer"] and reopened.colormap.name == "viridis"
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "other.ome.tif", depth, ome=True)  # an OME-TIFF that is no iimdepth map
+    assert _reader.get_reader(str(tmp_path / "other.ome.tif")) is None
     with pytest.raises(Exception, match="2-D maps"):
         npe2.write(str(tmp_path / "v.ome.tif"), [(np.zeros((2, 3, 4, 5)), {"name": "v"}, "image")],
                    plugin_name="iimdepth")

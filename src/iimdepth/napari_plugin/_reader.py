@@ -4,6 +4,7 @@ What opens is what ``iimdepth run`` would read (`iimdepth.io.inputs.detect_input
 (its white and dark frames found beside it by name, `iimdepth.io.capture.frames_beside`), a capture
 folder, an HCI or generic folder of views. Folders of several inputs (batches) and calibration frames
 are left to other readers. Raw captures are decoded on reading (lattice fit, flat field, views).
+The OME-TIFF maps iimdepth writes (``depth.ome.tif``) open as one image layer at their physical scale.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData
     p = _single_path(path)
     if p is None:
         return None
+    if p.name.lower().endswith((".ome.tif", ".ome.tiff")):
+        return read_ome if _is_iimdepth_map(p) else None
     try:
         kind = detect_input(p)
     except InputError:
@@ -107,3 +110,28 @@ def read_input(path: str | os.PathLike | list) -> list[LayerData]:
     if p is None:
         raise InputError("the iimdepth reader opens one capture or folder of views at a time")
     return layers_from_loaded(load(p))
+
+
+def _is_iimdepth_map(path: Path) -> bool:
+    try:
+        from iimdepth.io.ome import read_ome_map
+
+        return read_ome_map(path)[1].get("unit") is not None
+    except InputError:
+        return False
+
+
+def read_ome(path: str | os.PathLike | list) -> list[LayerData]:
+    """An OME-TIFF map written by iimdepth (``depth.ome.tif``, ``disparity.ome.tif``) as one image layer
+    at its physical scale (`iimdepth.io.ome.read_ome_map`), with the colour map of the widget's layers."""
+    from iimdepth.io.disparity import finite_range
+    from iimdepth.io.ome import read_ome_map
+
+    p = _single_path(path)
+    a, info = read_ome_map(p)
+    s = info["pixel_size_um"]
+    unit = "um" if s is not None else "pixel"
+    return [(a, {"name": f"{p.parent.name} {info['quantity']} [{info['unit']}]", "scale": (s or 1.0, s or 1.0),
+                 "units": (unit, unit), "colormap": "viridis" if info["quantity"] == "depth" else "turbo",
+                 "contrast_limits": finite_range(a, percentile=0.5),
+                 "metadata": {META_KEY: {**info, "source": str(p)}}}, "image")]
