@@ -194,12 +194,13 @@ def test_outputs_metrics_and_report(tmp_path):
     assert info["unit"] == "px per view step" and m["outputs"]["depth_ome_tiff"] == "depth.ome.tif"
 
 
-def test_interrupted_run_leaves_no_complete_looking_files_and_rerun_completes(tmp_path, monkeypatch):
+def test_interrupted_rerun_keeps_the_earlier_result_whole_and_the_next_run_cleans_up(tmp_path, monkeypatch):
     lf = _specimen(3, size=32)
     cap = _capture_folder(lf, tmp_path / "cap", seed=3)
     out = tmp_path / "out"
     settings = RunSettings(method="epi-st", progress=False)
     run(cap, out, settings)  # a complete earlier run in the same folder
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
     from iimdepth import pipeline
 
     real = pipeline.write_ply
@@ -218,16 +219,16 @@ def test_interrupted_run_leaves_no_complete_looking_files_and_rerun_completes(tm
     monkeypatch.setattr(pipeline, "write_ply", dying_write_ply)
     with pytest.raises(KeyboardInterrupt):
         run(cap, out, settings)
-    assert not (out / "metrics.json").exists()  # the completion marker is gone: not a finished run
-    assert not is_finished(out)
-    assert not list(out.glob(".*part*"))  # no temporary left behind
-    read_ply(out / "cloud.ply")  # what is there is whole
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # the earlier result, untouched
+    assert is_finished(out)
+    assert not list(tmp_path.glob(".*part*"))  # no temporary left behind
     monkeypatch.setattr(pipeline, "write_ply", real)
-    # a hard kill leaves a temporary file: the next run removes it
-    (out / ".cloud_dense.abc123.part.ply").write_bytes(b"partial")
+    # a hard kill leaves the temporary folder beside the result: the next run removes it
+    (tmp_path / ".out.999999999-abcd1234.part").mkdir()
+    (tmp_path / ".out.999999999-abcd1234.part" / "cloud.ply").write_bytes(b"partial")
     res = run(cap, out, settings)
     assert res.metrics["stale_partial_files_removed"] == 1
-    assert is_finished(out) and not list(out.glob(".*part*"))
+    assert is_finished(out) and not list(tmp_path.glob(".*part*"))
     for name in EXPECTED:
         assert (out / name).is_file(), name
 

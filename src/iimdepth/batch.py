@@ -3,7 +3,10 @@ Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. on
 dask-jobqueue on an HPC system).
 
 Finished outputs (`iimdepth.pipeline.is_finished`) are skipped, a failing input is reported while the
-others go on, and ``batch.json`` in the output root lists what was complete, skipped and failed. Each
+others go on, and ``batch.json`` in the output root lists what was complete, skipped, failed and
+ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a warning). Exit codes
+of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when some failed (the
+others still finish), 2 when the batch itself is refused before any input runs. Each
 scheduler is a `concurrent.futures.Executor` (Dask's through ``Client.get_executor``,
 `batch_executor`), so the batch submits, collects and reports the same way on all of them. Worker
 processes keep their module state between captures, which is what lets a series share one lens-lattice
@@ -24,7 +27,7 @@ from pathlib import Path
 from typing import Iterator
 
 from iimdepth.errors import InputError
-from iimdepth.io.atomic import write_text_atomic
+from iimdepth.io.atomic import check_output_dir, write_text_atomic
 from iimdepth.io.capture import folder_frames
 from iimdepth.io.inputs import batch_items
 from iimdepth.pipeline import RunSettings, is_finished, run
@@ -151,18 +154,20 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         raise InputError(f"{folder}: not a folder")
     if not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers must be a positive integer, got {workers!r}")
+    check_output_dir(out_root, what="batch output folder")
 
     own = folder_frames(folder)  # frames known by name are never inputs; used where none are given
     own_white = None if settings.white else own.frame("white")
     own_dark = None if settings.dark else own.frame("dark")
-    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration))
+    ignored: list[dict] = []  # entries that cannot be followed (symlink loops): left out, with a warning
+    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration), ignored=ignored)
     if not items:
         raise InputError(f"{folder}: no inputs (image files or folders) to process")
     names = [i.stem if i.is_file() else i.name for i in items]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise InputError(f"{folder}: several inputs would share the output folder {dupes[0]!r}")
-    summary: dict[str, list] = {"complete": [], "skipped": [], "failed": []}
+    summary: dict[str, list] = {"complete": [], "skipped": [], "failed": [], "ignored": ignored}
     todo = []
     for item, name in zip(items, names):
         out = out_root / name

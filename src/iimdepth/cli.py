@@ -23,7 +23,9 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except IimdepthError as exc:
-            click.echo(f"iimdepth: error: {exc}", err=True)
+            # one line, whatever the message holds (configparser's and OpenCV's texts span several)
+            text = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
+            click.echo(f"iimdepth: error: {text}", err=True)
             ctx.exit(2)
         except KeyboardInterrupt:
             click.echo("iimdepth: interrupted", err=True)

@@ -8,3 +8,15 @@ class IimdepthError(Exception):
 class InputError(IimdepthError, ValueError):
     """Bad user input (file, argument, config). The message names the input and what is wrong."""
 
+
+def naming(source: object, exc: Exception) -> InputError:
+    """`exc` as an `InputError` whose message starts with `source` (the input it is about), unless it
+    already names it; for re-raising a lower layer's error where the input is known."""
+    text, name = str(exc), str(source)
+    return InputError(text if name in text else f"{name}: {text}")
+
+
+class InputWarning(UserWarning):
+    """Something in the user's input was left out or is doubtful; the work goes on (the CLI prints it as
+    one line, ``iimdepth: warning: ...``)."""
+

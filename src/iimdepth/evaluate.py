@@ -30,7 +30,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from iimdepth import metrics as M
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, naming
 from iimdepth.lightfield import LightField
 
 #: (key in Row.metrics, Markdown header, format)
@@ -239,6 +239,9 @@ def evaluate(
     try:
         for name, src in items:
             lf = src if isinstance(src, LightField) else load_scene(src)
+            if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
+                M.check_ground_truth(lf.disparity, border=border, source=str(src if not isinstance(src, LightField)
+                                                                              else name))
             vc, uc = lf.centre_index  # keep only what figures need: the centre view and the GT
             loaded[name] = LightField(lf.views[vc : vc + 1, uc : uc + 1].copy(), disparity=lf.disparity,
                                       meta=lf.meta)
@@ -250,7 +253,10 @@ def evaluate(
                 mname = getattr(m, "name", type(m).__name__)
                 bar.set_postfix_str(f"{name}: {mname}")
                 c0 = time.process_time()
-                d, dt = run_method(m, lf, interval=interval)
+                try:
+                    d, dt = run_method(m, lf, interval=interval)
+                except InputError as exc:  # name the scene it failed on
+                    raise naming(src if not isinstance(src, LightField) else name, exc) from None
                 c1 = time.process_time()
                 rows.append(Row(name, mname, False, dt, score(d, gt, border=border), d if keep_maps else None,
                                 cpu_s=c1 - c0))
@@ -385,13 +391,12 @@ def figure_grid(
 def write_results(
     ev: Evaluation, out_dir: str | os.PathLike, *, figures: bool = True, dpi: int = 80
 ) -> dict[str, Path]:
-    """Write results.md / results.csv / results.json and ``figure_<scene>.png`` into `out_dir`."""
-    from iimdepth.io.atomic import write_text_atomic
+    """Write results.md / results.csv / results.json and ``figure_<scene>.png`` into `out_dir`, as one
+    result folder (`iimdepth.io.atomic.atomic_dir`: an earlier result there is replaced whole, a folder
+    holding other files is refused)."""
+    from iimdepth.io.atomic import atomic_dir, check_result_dir, write_text_atomic
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_result_dir(out_dir)
     written: dict[str, Path] = {}
     md = "# Evaluation\n\n" + markdown_table(ev.rows)
     md += (
@@ -400,13 +405,14 @@ def write_results(
         "(plus the WMF for WMF rows); CPU: process CPU seconds over all threads (less sensitive to other "
         "load on the machine).\n"
     )
-    written["markdown"] = write_text_atomic(out / "results.md", md)
-    written["csv"] = write_text_atomic(out / "results.csv", csv_text(ev.rows))
-    written["json"] = write_text_atomic(out / "results.json", json_text(ev))
-    if figures:
-        for name, lf in ev.scenes.items():
-            maps = [(r.label, r.disparity) for r in ev.rows
-                    if r.scene == name and r.method != GT_ROW and r.disparity is not None]
-            safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
-            written[f"figure:{name}"] = figure_grid(lf, maps, out / f"figure_{safe}.png", title=name, dpi=dpi)
-    return written
+    with atomic_dir(out, overwrite=True, manifest=True) as tmp:
+        written["markdown"] = write_text_atomic(tmp / "results.md", md)
+        written["csv"] = write_text_atomic(tmp / "results.csv", csv_text(ev.rows))
+        written["json"] = write_text_atomic(tmp / "results.json", json_text(ev))
+        if figures:
+            for name, lf in ev.scenes.items():
+                maps = [(r.label, r.disparity) for r in ev.rows
+                        if r.scene == name and r.method != GT_ROW and r.disparity is not None]
+                safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+                written[f"figure:{name}"] = figure_grid(lf, maps, tmp / f"figure_{safe}.png", title=name, dpi=dpi)
+    return {k: out / Path(v).name for k, v in written.items()}

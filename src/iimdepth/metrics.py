@@ -57,6 +57,22 @@ def evaluation_mask(
     return keep
 
 
+def check_ground_truth(gt: np.ndarray, *, border: int = HCI_BORDER, source: str = "ground truth") -> None:
+    """Refuse, when the input is read (before any estimate), a GT map that leaves no pixel to score:
+    no finite value, or none inside the `border`. `source` names the input in the message."""
+    ref = _as_map(gt, "gt")
+    finite = np.isfinite(ref)
+    if not finite.any():
+        raise InputError(f"{source}: the ground truth has no finite value (all NaN or infinite)")
+    try:
+        inside = evaluation_mask(ref.shape, border=border)
+    except InputError as exc:
+        raise InputError(f"{source}: the ground truth cannot be scored ({exc})") from None
+    if not (inside & finite).any():
+        raise InputError(f"{source}: no ground-truth pixel left to evaluate ({ref.shape[1]}x{ref.shape[0]} px, "
+                         f"{border} px border, {int(finite.sum())} finite values)")
+
+
 def errors(
     estimate: np.ndarray, gt: np.ndarray, *, border: int = HCI_BORDER, mask: np.ndarray | None = None
 ) -> np.ndarray:

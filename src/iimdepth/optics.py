@@ -404,8 +404,10 @@ def load_optics(spec: "str | os.PathLike | Optics") -> Optics:
     return optics_from_dict(data, source=str(path))
 
 
-def optics_from_hci_params(params: dict, *, width_px: int | None = None) -> CameraGridOptics:
-    """`CameraGridOptics` from an HCI ``parameters.cfg`` (as read by `iimdepth.io.hci.read_cfg`)."""
+def optics_from_hci_params(params: dict, *, width_px: int | None = None,
+                           source: str = "parameters.cfg") -> CameraGridOptics:
+    """`CameraGridOptics` from an HCI ``parameters.cfg`` (as read by `iimdepth.io.hci.read_cfg`); a
+    missing or invalid field (e.g. ``sensor_size_mm = 0``) is an `InputError` naming `source`."""
     try:
         intr, extr = params["intrinsics"], params["extrinsics"]
         return CameraGridOptics(
@@ -417,7 +419,9 @@ def optics_from_hci_params(params: dict, *, width_px: int | None = None) -> Came
             name=str(params.get("meta", {}).get("scene", "HCI scene")),
         )
     except KeyError as exc:
-        raise InputError(f"parameters.cfg: missing field {exc} needed for depth") from None
+        raise InputError(f"{source}: missing field {exc} needed for depth") from None
+    except (TypeError, ValueError) as exc:  # InputError is a ValueError: a value that is no valid optics
+        raise InputError(f"{source}: {str(exc).removeprefix('optics: ')}") from None
 
 
 class _Presets(dict):

@@ -6,9 +6,11 @@ depth (optics, `to_depth`) -> point cloud and densified cloud (`reconstruct`) ->
 metrics (`quality_metrics`, `ground_truth_metrics`) -> files (`write_outputs`), ``metrics.json``
 (`run_record`) and ``report.html``. `iimdepth.batch.run_batch` runs `run` over a folder of inputs.
 
-Output folder of `run` (every file written under a temporary name and renamed when complete; stale
-temporary files of an interrupted run are removed by the next run; ``metrics.json`` is written last
-and is the marker of a finished run that `iimdepth.batch.run_batch` skips):
+Output folder of `run`: built whole in a hidden temporary sibling and swapped in at the end
+(`iimdepth.io.atomic.atomic_dir`), so it is always the earlier complete result or the new one, never a
+mix; a rerun refuses a folder holding files that are no part of an earlier result (`check_result_dir`),
+and removes what a killed run left beside it. ``metrics.json`` is the marker of a finished run that
+`iimdepth.batch.run_batch` skips:
 
 ==============================  ===========================================================
 ``centre_view.png``             the centre view (8-bit)
@@ -43,11 +45,12 @@ import numpy as np
 
 from iimdepth import __version__
 from iimdepth.compute import method_compute
-from iimdepth.errors import IimdepthError, InputError
+from iimdepth.errors import IimdepthError, InputError, naming
 from iimdepth.evaluate import refine_wmf, run_method
 from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi
-from iimdepth.io.atomic import to_jsonable, write_text_atomic
+from iimdepth.io.atomic import (atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
+                                write_text_atomic)
 from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.images import write_image
@@ -58,7 +61,7 @@ from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
 from iimdepth.methods import accepts, available, get_method
-from iimdepth.metrics import discrete_entropy, error_metrics, power_spectrum_density
+from iimdepth.metrics import check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density
 from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
 from iimdepth.refine import default_radius
@@ -67,7 +70,7 @@ from iimdepth.report import write_report
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
            "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
            "quality_metrics", "ground_truth_metrics", "write_outputs", "run_record", "signal_mask", "STAGES",
-           "is_finished", "capture_optics"]
+           "is_finished", "capture_optics", "views_read"]
 
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
@@ -143,8 +146,11 @@ class RunSettings:
         balances only captures without a white frame: a flat field already removes the vignetting,
         and balancing histograms of views that differ by parallax then adds gain errors of a few
         percent (measured on simulated specimens: 0.975..1.014 where the truth is 1).
-    n_views, interval : int
-        Star views per direction and their interval (None: the largest that fits).
+    n_views : int, optional
+        Star views per direction, handed to the method as its ``n_views`` (a network, which reads a fixed
+        number, is refused for another); None: ``method_options["n_views"]`` where given, else 9.
+    interval : int, optional
+        The star's view interval (None: the largest that fits).
     min_signal : float, optional
         Pixels whose centre-view grey level lies below this fraction of the way from the background (1st
         percentile) to the 99th percentile are left out of the point clouds and renders (the maps keep
@@ -167,7 +173,7 @@ class RunSettings:
     dark: str | None = None
     pitch: float | None = None
     balance: str = "auto"
-    n_views: int = 9
+    n_views: int | None = None
     interval: int | None = None
     min_signal: float | None = None
     densify_levels: int = 2
@@ -175,6 +181,13 @@ class RunSettings:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.method_options, dict):
+            raise InputError(f"method_options must be a mapping, got {type(self.method_options).__name__}")
+        given = self.method_options.get("n_views")
+        if self.n_views is None:
+            object.__setattr__(self, "n_views", 9 if given is None else given)
+        elif given is not None and given != self.n_views:
+            raise InputError(f"--views {self.n_views} and -o n_views={given} disagree; give one")
         if self.wmf_radius is not None and (not isinstance(self.wmf_radius, int) or self.wmf_radius < 1):
             raise InputError(f"wmf_radius must be a positive integer, got {self.wmf_radius!r}")
         if not self.wmf_sigma > 0:
@@ -193,8 +206,6 @@ class RunSettings:
             raise InputError(f"min_signal must be a fraction in [0, 1), got {self.min_signal!r}")
         if self.balance not in ("auto", "on", "off"):
             raise InputError(f"balance must be 'auto', 'on' or 'off', got {self.balance!r}")
-        if not isinstance(self.method_options, dict):
-            raise InputError(f"method_options must be a mapping, got {type(self.method_options).__name__}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -240,12 +251,16 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     if settings.white or settings.dark or settings.pitch:
         raise InputError(f"{p}: --white/--dark/--pitch apply to raw captures, but this is a folder of views")
     lf = read_lightfield(p)
-    optics = None
-    if lf.meta.get("params"):
-        with contextlib.suppress(InputError):
-            optics = optics_from_hci_params(lf.meta["params"])
+    optics, notes = None, []
+    params = lf.meta.get("params")
+    if params and params.get("meta", {}).get("kind") == "iim-decoded":  # `iimdepth decode`'s views: no camera
+        notes.append(f"{p}: views decoded from an integral-imaging capture carry no optics; depth is in "
+                     f"disparity pixels (give --optics for micrometres)")
+    elif params:  # invalid cfg values are an error naming the cfg, never depth in pixels in silence
+        optics = optics_from_hci_params(params, source=str(p / "parameters.cfg"))
     return LoadedInput(lightfield=lf, kind=kind, source=str(p), optics=optics,
-                       info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels})
+                       info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
+                             **({"warnings": notes} if notes else {})})
 
 
 def _capture_optics(spec: Any, base: Path):
@@ -301,7 +316,7 @@ def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]
             _LATTICES.clear()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            lattice = grid.estimate_lattice(capture.white, pitch_hint=pitch, name="white frame")
+            lattice = grid.estimate_lattice(capture.white, pitch_hint=pitch, name=f"white frame {src}")
         _LATTICES[key] = (lattice, [(w.message, w.category) for w in caught])
     lattice, fit_warnings = _LATTICES[key]
     for message, category in fit_warnings:  # every capture reports what its fit said
@@ -379,20 +394,44 @@ def view_step_px(loaded: LoadedInput, optics: Any) -> float:
 
 # -- method -----------------------------------------------------------------------------------------------
 
-def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None) -> tuple[Any, dict]:
+def views_read(method: Any) -> int | None:
+    """Star views per direction that `method` reads: its network's (also inside `iimdepth.hybrid`), or
+    its ``n_views`` option; None where it says nothing."""
+    for obj in (method, getattr(method, "net", None)):
+        model = getattr(obj, "model", None)
+        if isinstance(getattr(model, "n_views", None), int):
+            return model.n_views
+    n = getattr(method, "n_views", None)
+    return n if isinstance(n, int) else None
+
+
+def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None,
+                  n_views: int | None = None) -> tuple[Any, dict]:
     """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
     captures, `kind == "capture"`; `DEFAULT_METHODS` otherwise); say why in the dict.
 
     On a raw capture a method that takes a ``disparity_range`` and is given none searches
-    `IIM_DISPARITY_RANGE` (recorded as ``defaults_for_captures``).
+    `IIM_DISPARITY_RANGE` (recorded as ``defaults_for_captures``). `n_views` (``--views``) goes to a
+    method that takes ``n_views``; a method that reads another fixed number (a network) is refused
+    (a default one is passed over for the next).
     """
     options = dict(options or {})
 
     def build(candidate: str) -> tuple[Any, dict]:
-        if kind == "capture" and "disparity_range" not in options and accepts(candidate, "disparity_range"):
-            return (get_method(candidate, **options, disparity_range=IIM_DISPARITY_RANGE),
-                    {"defaults_for_captures": {"disparity_range": list(IIM_DISPARITY_RANGE)}})
-        return get_method(candidate, **options), {}
+        opts = dict(options)
+        if n_views is not None and accepts(candidate, "n_views"):
+            opts.setdefault("n_views", n_views)
+        extra = {}
+        if kind == "capture" and "disparity_range" not in opts and accepts(candidate, "disparity_range"):
+            opts["disparity_range"] = IIM_DISPARITY_RANGE
+            extra = {"defaults_for_captures": {"disparity_range": list(IIM_DISPARITY_RANGE)}}
+        method = get_method(candidate, **opts)
+        reads = views_read(method)
+        if n_views is not None and reads is not None and reads != n_views:
+            raise InputError(f"{candidate}: reads a star of {reads} views per direction (fixed by its network), "
+                             f"not --views {n_views}; --views applies to methods with an n_views option "
+                             f"(cost-volume, epi-st)")
+        return method, extra
 
     if name is not None:
         method, extra = build(name)
@@ -436,6 +475,7 @@ class _Stages:
         finally:
             self.timings[name] = round(time.perf_counter() - t0, 4)
         self.bar.update(1)
+        kill_point(f"after-{name}")
         if self.progress and not self.tty:
             print(f"{self.label}: [{len(self.timings)}/{len(STAGES)}] {name} {self.timings[name]:.2f} s",
                   file=sys.stderr, flush=True)
@@ -449,9 +489,11 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
     ``settings.interval``, or the largest interval a star of ``settings.n_views`` fits."""
     try:
         interval = lf.star_interval(settings.n_views, settings.interval)
+        if lf.disparity is not None:  # a GT that scores nothing: refused before the work, not after it
+            check_ground_truth(lf.disparity, source=source)
+        raw, _ = run_method(method, lf, interval=interval)
     except InputError as exc:
-        raise InputError(f"{source}: {exc}") from None
-    raw, _ = run_method(method, lf, interval=interval)
+        raise naming(source, exc) from None
     return raw, interval
 
 
@@ -589,17 +631,6 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
     }
 
 
-def clean_partial_files(out_dir: Path) -> int:
-    """Remove temporary files an interrupted run left (``.NAME.*.part*``); return how many."""
-    n = 0
-    if out_dir.is_dir():
-        for f in out_dir.glob(".*.part*"):
-            with contextlib.suppress(OSError):
-                f.unlink() if f.is_file() else None
-                n += 1
-    return n
-
-
 def is_finished(out_dir: str | os.PathLike) -> bool:
     """True when `out_dir` holds the ``metrics.json`` of a complete run."""
     p = Path(out_dir) / METRICS_NAME
@@ -620,7 +651,8 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         A raw EIA capture (image file or capture folder) or a folder of views (HCI or generic). None
         runs on the bundled sample (`default_input`).
     out_dir : path
-        Output folder (created; files of a previous run are replaced).
+        Output folder: new, empty, or an earlier result (replaced whole when the new one is complete;
+        a folder holding anything else is refused before any work).
     settings : RunSettings
 
     Returns
@@ -631,12 +663,13 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     settings = settings or RunSettings()
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    stale = clean_stale_parts(out)  # what a killed run left beside the folder
+    check_result_dir(out)
     # Check what can be checked before any work (the input first: choosing a method may import torch).
     kind = single_input_kind(src)
     user_optics = load_optics(settings.optics) if settings.optics else None
-    method, method_info = choose_method(settings.method, settings.method_options, kind=kind)
+    method, method_info = choose_method(settings.method, settings.method_options, kind=kind,
+                                        n_views=settings.n_views)
 
     stages = _Stages(src.name or str(src), settings.progress)
     t_start = time.perf_counter()
@@ -662,22 +695,20 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             metrics = quality_metrics(centre=centre, raw_depth=raw_depth, depth=depth, renders=renders,
                                       background=clouds.background)
             gt_metrics = ground_truth_metrics(lf, raw, disp, depth, optics.unit)
-        with stages("write"):
-            out.mkdir(parents=True, exist_ok=True)
-            stale = clean_partial_files(out)
-            (out / METRICS_NAME).unlink(missing_ok=True)  # the marker goes first, comes back last
-            outputs = write_outputs(out, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
-                                    clouds=clouds, renders=renders, gt=lf.disparity)
-        result = run_record(source=src, bundled=input_path is None, loaded=loaded, view_step=view_step,
-                            method=method, method_info=method_info, interval=interval, settings=settings,
-                            wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw, disp=disp,
-                            depth=depth, clouds=clouds, z_exaggeration=z_exaggeration, metrics=metrics,
-                            gt_metrics=gt_metrics, outputs=outputs, out=out, stale=stale)
-        with stages("report"):
-            result["timings_s"] = {**stages.timings, "report": None}
-            write_report(out / "report.html", result, out)
-        result["timings_s"] = {**stages.timings, "total": round(time.perf_counter() - t_start, 4)}
-        write_text_atomic(out / METRICS_NAME, json.dumps(result, indent=2, allow_nan=False))
+        with atomic_dir(out, overwrite=True, manifest=True) as tmp:  # swapped in whole at the end
+            with stages("write"):
+                outputs = write_outputs(tmp, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
+                                        clouds=clouds, renders=renders, gt=lf.disparity)
+            result = run_record(source=src, bundled=input_path is None, loaded=loaded, view_step=view_step,
+                                method=method, method_info=method_info, interval=interval, settings=settings,
+                                wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw,
+                                disp=disp, depth=depth, clouds=clouds, z_exaggeration=z_exaggeration,
+                                metrics=metrics, gt_metrics=gt_metrics, outputs=outputs, out=tmp, stale=stale)
+            with stages("report"):
+                result["timings_s"] = {**stages.timings, "report": None}
+                write_report(tmp / "report.html", result, tmp)
+            result["timings_s"] = {**stages.timings, "total": round(time.perf_counter() - t_start, 4)}
+            write_text_atomic(tmp / METRICS_NAME, json.dumps(result, indent=2, allow_nan=False))
     finally:
         stages.close()
     return RunResult(out_dir=out, metrics=result, disparity_raw=raw, disparity=disp, depth=depth)

@@ -53,6 +53,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     """
     from iimdepth.errors import InputError
     from iimdepth.evaluate import evaluate, markdown_table, write_results
+    from iimdepth.io.atomic import check_result_dir
     from iimdepth.methods import available
 
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -67,6 +68,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
         raise InputError(f"--option given for method(s) not in --methods: {', '.join(stray)}")
     if wmf_radius < 1:
         raise InputError(f"--wmf-radius must be >= 1, got {wmf_radius}")
+    check_result_dir(out_dir, what="--out folder")
     ev = evaluate(
         scenes, names, wmf=wmf, wmf_options={"radius": wmf_radius, "sigma": wmf_sigma},
         method_options=opts, interval=interval, border=border,

@@ -28,13 +28,15 @@ import click
 def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int | None, precision: str, tile: int,
             device: str, pattern: str | None, tta: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""
-    from iimdepth.errors import InputError
+    from iimdepth.errors import InputError, naming
+    from iimdepth.io.atomic import atomic_dir, check_result_dir
     from iimdepth.io.disparity import write_disparity_outputs
     from iimdepth.io.views import read_lightfield
     from iimdepth.models.inference import CNNMethod
 
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
+    check_result_dir(out_dir, what="--out folder")
     if pattern is None and Path(input_path).exists():
         from iimdepth.io.inputs import detect_input
 
@@ -42,13 +44,21 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
             raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
                              f"estimates it in one go ('iimdepth decode' writes its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
+    if lf.disparity is not None:  # a GT that scores nothing is refused before the network runs
+        from iimdepth.metrics import check_ground_truth
+
+        check_ground_truth(lf.disparity, source=str(input_path))
     # any registered network: the weights say which, and the output names it
     method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
                        tta=tta)
     t0 = time.perf_counter()
-    d = method.estimate(lf, interval=interval)
+    try:
+        d = method.estimate(lf, interval=interval)
+    except InputError as exc:  # e.g. a view grid too small for the network's star: name the input
+        raise naming(input_path, exc) from None
     dt = time.perf_counter() - t0
-    paths = write_disparity_outputs(d, out_dir)
+    with atomic_dir(out_dir, overwrite=True, manifest=True) as tmp:  # the folder is the result, whole
+        paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(d, tmp).items()}
     click.echo(f"{method.name}: disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
                f"{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))

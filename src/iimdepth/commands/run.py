@@ -41,7 +41,9 @@ def _parse_option(text: str):
 @click.option("--pitch", type=float, help="Lens pitch hint in px for the lattice fit of a raw capture.")
 @click.option("--balance", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
               help="Brightness balance between views ('auto': only when there is no white frame).")
-@click.option("--views", "n_views", type=int, default=9, show_default=True, help="Star views per direction.")
+@click.option("--views", "n_views", type=int, default=None,
+              help="Star views per direction, read by the method (default 9; a network reads its own fixed "
+                   "number and refuses another).")
 @click.option("--interval", type=int, help="Star view interval (default: the largest that fits).")
 @click.option("--min-signal", type=float,
               help="Leave pixels below this fraction of the way from the background to the 99th percentile "

@@ -56,7 +56,7 @@ def command(out_dir, n_scenes, seed, size, views, family, disparity_range, noise
     from tqdm import tqdm
 
     from iimdepth.errors import InputError
-    from iimdepth.io.atomic import to_jsonable, write_json_atomic
+    from iimdepth.io.atomic import check_output_dir, to_jsonable, write_json_atomic
     from iimdepth.io.hci import write_hci
     from iimdepth.io.images import write_image
     from iimdepth.synth import generate
@@ -72,9 +72,7 @@ def command(out_dir, n_scenes, seed, size, views, family, disparity_range, noise
     if noise_sigma is not None and not 0 <= noise_sigma <= 0.5:
         raise InputError(f"--noise must be in [0, 0.5], got {noise_sigma}")
     sim = _forward_model() if eia else None
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
+    out = check_output_dir(out_dir, what="output folder")
     jobs = []
     for i in range(n_scenes):
         s = seed + i

@@ -29,6 +29,7 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
             export_path: Path | None, export_from: str, quiet: bool) -> None:
     """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png)."""
     from iimdepth.errors import InputError
+    from iimdepth.io.atomic import check_output_dir, check_output_file
     from iimdepth.train.config import load_config
 
     overrides = {}
@@ -42,11 +43,13 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
 
         if export_path.suffix != ".safetensors":
             raise InputError(f"--export {export_path}: the file name must end in .safetensors")
+        check_output_file(export_path, what="--export file")
         p = export_weights(cfg.train.out, export_path, which=export_from)
         click.echo(f"wrote {p} and {p.with_suffix('.json')}")
         return
     if max_steps is not None and max_steps < 1:
         raise InputError(f"--max-steps must be >= 1, got {max_steps}")
+    check_output_dir(cfg.train.out, what="run folder ([train] out / --out)")
     from iimdepth.train.loop import train
 
     summary = train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)

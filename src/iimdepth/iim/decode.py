@@ -240,8 +240,8 @@ def decode(
         raise InputError(f"lattice must be a Lattice, got {type(lattice).__name__}")
     if tuple(lattice.image_shape) not in ((0, 0), (h, w)):
         raise InputError(
-            f"the lattice was fitted on a {lattice.image_shape[1]}x{lattice.image_shape[0]} frame but the "
-            f"capture is {w}x{h}"
+            f"{eia_name}: the lattice was fitted on a {lattice.image_shape[1]}x{lattice.image_shape[0]} frame "
+            f"but the capture is {w}x{h}"
         )
     if min(lattice.n_lenses) < 1:
         raise InputError("the lattice has no complete lens in the capture")
@@ -268,7 +268,11 @@ def decode(
                               "there", CaptureWarning, stacklevel=2)
 
     white = capture.white if flat_field else None
-    consts = flat_field_constants(white, capture.dark, white_level=level)
+    try:
+        consts = flat_field_constants(white, capture.dark, white_level=level)
+    except InputError as exc:  # name the frames it is about
+        frames = ", ".join(str(source[k]) for k in ("white", "dark") if source.get(k)) or eia_name
+        raise InputError(f"{frames}: {exc}") from None
     # normalisation to [0, 1], decided on a row sample, then applied in the correction's single pass
     scale = 1.0
     e = capture.eia

@@ -12,6 +12,8 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
+from iimdepth.errors import InputError
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -53,27 +55,202 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return write_bytes_atomic(path, text.encode("utf-8"))
 
 
-@contextlib.contextmanager
-def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False) -> Iterator[Path]:
-    """Yield a temporary folder beside `path`; on success it replaces `path`, on error it is removed.
+#: The list of a result folder's own entries, written into it by `atomic_dir` (``manifest=True``): a
+#: later run may replace exactly these, and refuses a folder holding anything else (the user's files).
+MANIFEST = ".iimdepth-result.json"
 
-    A folder output (an HCI scene, a capture, a decode result) is therefore either complete or absent.
-    """
+#: Test hook: ``IIMDEPTH_TEST_KILL_AT=POINT`` makes the process SIGKILL itself at `kill_point` POINT
+#: (``after-<stage>`` of `iimdepth.pipeline.STAGES`, ``before-swap``, ``after-swap``, ``mid-swap``), so tests
+#: can check what a hard kill leaves (tests/test_hostile_inputs.py). Unset, it costs one dict look-up.
+KILL_ENV = "IIMDEPTH_TEST_KILL_AT"
+
+
+def kill_point(name: str) -> None:
+    """SIGKILL this process when `KILL_ENV` names `name` (test hook, see `KILL_ENV`)."""
+    if os.environ.get(KILL_ENV) == name:
+        import signal
+
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _nearest_existing(p: Path) -> Path:
+    while not os.path.lexists(p) and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") -> Path:
+    """Refuse, before any work, an output folder that cannot be written: an existing file, a path below
+    a file, or a folder (or the nearest existing parent of a new one) that is not writable."""
+    target = Path(path)
+    if os.path.lexists(target) and not target.is_dir():
+        raise InputError(f"{target}: the {what} exists and is not a folder")
+    base = _nearest_existing(target.parent if not target.exists() else target)
+    if not base.is_dir():
+        raise InputError(f"{target}: the {what} lies below {base}, which is not a folder")
+    for p in ([target] if target.exists() else []) + [base if not target.exists() else _nearest_existing(target.parent)]:
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise InputError(f"{target}: the {what} cannot be written ({p} is read-only)")
+    return target
+
+
+def check_output_file(path: str | os.PathLike, *, what: str = "output file") -> Path:
+    """`check_output_dir` for a file to be written: refuse an existing folder there, a path below a
+    file and a read-only folder."""
+    target = Path(path)
+    if target.is_dir():
+        raise InputError(f"{target}: the {what} is an existing folder")
+    base = _nearest_existing(target.parent)
+    if not base.is_dir():
+        raise InputError(f"{target}: the {what} lies below {base}, which is not a folder")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise InputError(f"{target}: the {what} cannot be written ({base} is read-only)")
+    return target
+
+
+def own_entries(folder: Path) -> set[str] | None:
+    """The entries of an earlier result in `folder` (its `MANIFEST`), or None where there is none."""
+    import json
+
+    try:
+        entries = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))["entries"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return {str(e) for e in entries} | {MANIFEST}
+
+
+def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", overwrite: bool = False) -> Path:
+    """`check_output_dir`, and refuse a folder that holds anything but an earlier result (the entries its
+    `MANIFEST` lists) unless `overwrite`: a rerun replaces its own earlier result whole, never the
+    user's files. Interrupted runs' leftovers beside it (`clean_stale_parts`) are cleared first."""
+    target = check_output_dir(path, what=what)
+    clean_stale_parts(target)
+    if overwrite or not target.is_dir():
+        return target
+    present = sorted(e.name for e in target.iterdir())
+    if not present:
+        return target
+    own = own_entries(target)
+    if own is None:
+        raise InputError(f"{target}: the {what} is not empty and holds no earlier iimdepth result "
+                         f"(e.g. {present[0]}); choose a new or empty folder")
+    foreign = [e for e in present if e not in own]
+    if foreign:
+        raise InputError(f"{target}: the {what} holds {foreign[0]}, which is no part of the earlier result it "
+                         f"replaces; move it or choose another folder")
+    return target
+
+
+def _part_name(target: Path, tag: str = "") -> str:
+    return f".{target.name}.{os.getpid()}{tag}-"
+
+
+def _pid_alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
+def clean_stale_parts(target: str | os.PathLike) -> int:
+    """Remove the temporary siblings (``.NAME.PID-*.part``) that killed writers of `target` left; return
+    how many. A kill in the middle of the fallback swap leaves `target` absent and the earlier result as
+    ``.NAME.PID-old-*.part``: that is renamed back. Temporaries of a live process are left alone."""
+    import re
     import shutil
 
-    from iimdepth.errors import InputError
+    target = Path(target)
+    parent = target.parent
+    if not parent.is_dir():
+        return 0
+    n = 0
+    # mkdtemp names: PREFIX + 8 of [a-z0-9_] + SUFFIX (the older form had no PID)
+    pattern = re.compile(re.escape(f".{target.name}.") + r"(?:(\d+)(-old)?-)?[a-z0-9_]{8}\.part")
+    for e in sorted(parent.iterdir()):
+        m = pattern.fullmatch(e.name)
+        if not m or (m.group(1) and _pid_alive(int(m.group(1)))):
+            continue
+        if m.group(2) and not os.path.lexists(target):
+            os.replace(e, target)  # the earlier complete result, back in place
+        elif e.is_dir() and not e.is_symlink():
+            shutil.rmtree(e, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                e.unlink()
+        n += 1
+    return n
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux renameat2 RENAME_EXCHANGE); False where unsupported."""
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: this file system cannot exchange
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def swap_in(tmp: Path, target: Path) -> None:
+    """Put the complete folder `tmp` at `target`, replacing what is there: one atomic exchange where the
+    file system has it, else two renames (a kill between them is repaired by `clean_stale_parts`)."""
+    import shutil
+
+    if not os.path.lexists(target):
+        os.replace(tmp, target)
+        return
+    kill_point("before-swap")
+    if _exchange(tmp, target):
+        kill_point("after-swap")
+        shutil.rmtree(tmp)  # now the earlier result
+        return
+    old = Path(tempfile.mkdtemp(prefix=_part_name(target, "-old"), suffix=".part", dir=target.parent))
+    os.replace(target, old)
+    kill_point("mid-swap")
+    os.replace(tmp, target)
+    kill_point("after-swap")
+    shutil.rmtree(old)
+
+
+@contextlib.contextmanager
+def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False, manifest: bool = False) -> Iterator[Path]:
+    """Yield a temporary folder beside `path`; on success it replaces `path`, on error it is removed.
+
+    A folder output (an HCI scene, a capture, a decode or run result) is therefore either the earlier
+    one or the new one, whole (`swap_in`); a kill leaves a hidden ``.NAME.PID-*.part`` sibling that the
+    next writer of `path` removes (`clean_stale_parts`). With `manifest`, the folder's entries are listed
+    in its `MANIFEST`, so that `check_result_dir` can tell the result from files a user put there.
+    """
+    import shutil
 
     target = Path(path)
     if target.exists() and not overwrite:
         raise InputError(f"{target}: already exists (use overwrite to replace it)")
     target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".part", dir=target.parent))
+    clean_stale_parts(target)
+    tmp = Path(tempfile.mkdtemp(prefix=_part_name(target), suffix=".part", dir=target.parent))
     os.chmod(tmp, 0o777 & ~_umask())
     try:
         yield tmp
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
+        if manifest:
+            import json
+
+            entries = sorted(e.name for e in tmp.iterdir())
+            write_text_atomic(tmp / MANIFEST, json.dumps({"entries": entries}, indent=1) + "\n")
+        swap_in(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -55,7 +55,8 @@ def read_cfg(path: str | os.PathLike) -> dict[str, dict[str, int | float | str]]
         with open(path, encoding="utf-8") as f:
             parser.read_file(f)
     except (configparser.Error, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: not a valid INI file ({exc.__class__.__name__}: {exc})") from None
+        text = " ".join(str(exc).split())  # configparser's text spans lines: one line
+        raise InputError(f"{path}: not a valid INI file ({exc.__class__.__name__}: {text})") from None
     params = {s: {k: _number(v) for k, v in parser[s].items()} for s in parser.sections()}
     missing = [
         f"[{s}] {k}" for s, keys in REQUIRED_FIELDS.items() for k in keys if k not in params.get(s, {})
@@ -145,6 +146,8 @@ def read_hci(path: str | os.PathLike) -> LightField:
         a = read_pfm(p)
         if a.ndim != 2 or a.shape != first.shape[:2]:
             raise InputError(f"{p}: ground truth has shape {a.shape}, views are {first.shape[:2]}")
+        if not np.isfinite(a).any():  # NaN/Inf pixels are left out of the scores; none finite is no GT
+            raise InputError(f"{p}: ground truth has no finite value (all NaN or infinite)")
         return a
 
     meta = {"source": str(folder), "format": "hci", "params": params}

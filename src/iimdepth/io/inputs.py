@@ -58,13 +58,34 @@ def detect_input(path: str | os.PathLike) -> str:
     raise InputError(f"{p}: holds no capture, light-field views, or folders of them")
 
 
-def batch_items(folder: Path, exclude: tuple[str | None, ...] = ()) -> list[Path]:
+def batch_items(folder: Path, exclude: tuple[str | None, ...] = (), *,
+                ignored: list[dict] | None = None) -> list[Path]:
     """Image files and folders of `folder` (hidden ones and the `exclude` paths, e.g. the shared white and
-    dark frames, left out)."""
+    dark frames, left out).
+
+    An entry that cannot be followed (a symbolic link loop, a link to nothing) is no input: it is left
+    out with an `InputWarning` naming it, and appended to `ignored` (``{"input", "reason"}``) where given,
+    so that one bad link does not stop a batch of good captures.
+    """
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
     skip = {Path(x).resolve() for x in exclude if x}
     items = []
     for e in sorted(folder.iterdir()):
-        if e.name.startswith(".") or e.resolve() in skip:
+        if e.name.startswith("."):
+            continue
+        try:
+            real = e.resolve(strict=True)
+        except (OSError, RuntimeError) as exc:  # RuntimeError: Python < 3.13 on a symlink loop
+            reason = ("a symbolic link loop" if isinstance(exc, RuntimeError) or getattr(exc, "errno", 0) == 40
+                      else "a link to nothing" if e.is_symlink() else f"unreadable ({exc.strerror or exc})")
+            warnings.warn(f"{e}: {reason}, left out", InputWarning, stacklevel=2)
+            if ignored is not None:
+                ignored.append({"input": str(e), "reason": reason})
+            continue
+        if real in skip:
             continue
         if e.is_dir() or e.suffix.lower() in IMAGE_SUFFIXES:
             items.append(e)

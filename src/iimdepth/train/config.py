@@ -223,7 +223,10 @@ def config_from_dict(
         raise InputError(f"{where} [model]: name must be a string, got {name!r}")
     from iimdepth.models import build_model, model_class
 
-    cls = model_class(name)  # InputError for an unknown model
+    try:
+        cls = model_class(name)  # InputError for an unknown model
+    except InputError as exc:
+        raise InputError(f"{where} [model]: {exc}") from None
     try:
         build_model(name, **model_raw)  # unknown or bad options -> InputError now, not after data prep
     except InputError as exc:
