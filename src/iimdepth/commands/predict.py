@@ -44,13 +44,13 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
             raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
                              f"estimates it in one go ('iimdepth decode' writes its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
+    # any registered network: the weights say which, and the output names it
+    method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
+                       tta=tta)
     if lf.disparity is not None:  # a GT that scores nothing is refused before the network runs
         from iimdepth.metrics import check_ground_truth
 
         check_ground_truth(lf.disparity, source=str(input_path))
-    # any registered network: the weights say which, and the output names it
-    method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
-                       tta=tta)
     t0 = time.perf_counter()
     try:
         d = method.estimate(lf, interval=interval)

@@ -30,7 +30,7 @@ def _forward_model():
 
 
 @click.command("synth")
-@click.argument("out_dir", type=click.Path(file_okay=False, path_type=str))
+@click.argument("out_dir", type=click.Path(path_type=str))  # checked by check_output_dir: one line
 @click.option("--scenes", "n_scenes", type=int, default=1, show_default=True, help="Number of scenes.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the first scene (scene i: seed + i).")
 @click.option("--size", type=int, default=512, show_default=True, help="View size in pixels (square).")

@@ -1,0 +1,459 @@
+"""Hostile inputs across the commands (issue 18): each case asserts the exit code, one error line that
+names the input, no traceback, and that nothing was written or left stale. Plus a rerun of `run` over an
+earlier complete result, SIGKILLed at several points (`iimdepth.io.atomic.KILL_ENV`), which must leave
+that folder either the earlier complete result or the new one.
+
+The inputs are tiny (24-40 px views, a 9x9-lens capture) and built once per module; the cases run in
+process through click's CliRunner, the kills in subprocesses.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from iimdepth.cli import cli
+
+# -- tiny inputs, built once ------------------------------------------------------------------------------
+
+
+def _hci(folder: Path, seed: int = 0, size: int = 24, views: int = 9, gt: bool = True) -> Path:
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+
+    lf = generate(seed, size=size, views=views, disparity_range=(-1.0, 1.0), supersample=1)
+    if not gt:
+        lf = type(lf)(views=lf.views, meta=lf.meta)
+    return write_hci(lf, folder)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.capture import write_capture
+    from iimdepth.io.images import write_image
+    from iimdepth.synth import generate
+
+    root = tmp_path_factory.mktemp("inputs")
+    d = {"root": root}
+    d["hci"] = _hci(root / "scene")
+    d["hci5"] = _hci(root / "scene5", views=5)
+    lf = generate(3, size=24, views=9, family="specimen", disparity_range=(-1.0, 1.0), supersample=1)
+    cap = simulate_capture(lf, seed=3)
+    d["capture"] = write_capture(cap, root / "capture")
+    write_image(root / "eia.png", cap.eia / max(float(cap.eia.max()), 1e-6))
+    d["eia"] = root / "eia.png"
+    write_image(root / "tiny.png", np.full((5, 5), 0.5, np.float32))
+    d["tiny"] = root / "tiny.png"
+    write_image(root / "flat_white.png", np.full(cap.eia.shape[:2], 0.7, np.float32))
+    d["flat_white"] = root / "flat_white.png"
+    write_image(root / "small_white.png", np.full((40, 40), 0.7, np.float32))
+    d["small_white"] = root / "small_white.png"
+    (root / "notes.txt").write_text("not an image")
+    d["text"] = root / "notes.txt"
+    (root / "garbage.png").write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    d["garbage_png"] = root / "garbage.png"
+    (root / "bad.pfm").write_bytes(b"Pf\n4 4\n-1.0\n\x00\x00")
+    d["bad_pfm"] = root / "bad.pfm"
+    (root / "bad.safetensors").write_bytes(b"\x00" * 16)
+    d["bad_weights"] = root / "bad.safetensors"
+    (root / "lattice.json").write_text("{not json")
+    d["bad_lattice"] = root / "lattice.json"
+    (root / "a_file").write_text("x")
+    d["file"] = root / "a_file"
+    (root / "empty").mkdir()
+    d["empty"] = root / "empty"
+    (root / "bad.toml").write_text("[model\nname = ")
+    d["bad_toml"] = root / "bad.toml"
+    (root / "unknown_model.toml").write_text('[model]\nname = "x"\n')
+    d["unknown_model"] = root / "unknown_model.toml"
+    (root / "train.toml").write_text('[model]\nname = "cnn3d2d"\n')
+    d["train_cfg"] = root / "train.toml"
+    return d
+
+
+def _variant(src: Path, dst: Path, edit) -> Path:
+    """A copy of the HCI scene `src` with `edit(dst)` applied (a cfg value, a GT file, a view)."""
+    import shutil
+
+    shutil.copytree(src, dst)
+    edit(dst)
+    return dst
+
+
+def _cfg_value(key: str, value: str):
+    def edit(d: Path) -> None:
+        p = d / "parameters.cfg"
+        lines = [f"{key} = {value}" if line.split("=")[0].strip() == key else line
+                 for line in p.read_text().splitlines()]
+        p.write_text("\n".join(lines) + "\n")
+    return edit
+
+
+def _gt(values):
+    def edit(d: Path) -> None:
+        from iimdepth.io.pfm import write_pfm
+
+        write_pfm(d / "gt_disp_lowres.pfm", np.full((24, 24), values, np.float32))
+    return edit
+
+
+def _folder(p: Path, *files: str) -> Path:
+    """A folder holding `files` (a user's own, small text files)."""
+    p.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        (p / f).parent.mkdir(parents=True, exist_ok=True)
+        (p / f).write_text("the user's own")
+    return p
+
+
+def _snapshot(p: Path):
+    """The state of an output location: None (absent), bytes (a file), or {relative path: bytes}."""
+    if not os.path.lexists(p):
+        return None
+    if p.is_file():
+        return p.read_bytes()
+    return {str(f.relative_to(p)): (f.read_bytes() if f.is_file() else None) for f in sorted(p.rglob("*"))}
+
+
+def _readonly_folder(root: Path) -> Path:
+    if os.geteuid() != 0:
+        ro = root / "readonly"
+        ro.mkdir(exist_ok=True)
+        ro.chmod(0o555)
+        return ro
+    for p in (Path("/proc/sys"),):  # root writes anywhere but on a read-only file system
+        if p.is_dir() and not os.access(p, os.W_OK):
+            return p
+    pytest.skip("no read-only folder available to this user")
+
+
+# -- the battery --------------------------------------------------------------------------------------------
+# Each case: (id, build(inputs, tmp) -> (argv, names the message must contain one of, output paths that
+# must stay as they were), exit code).
+
+def _out_file(i, t):
+    return i["file"], [i["file"].name]
+
+
+CASES = [
+    # run
+    ("run-missing-input", lambda i, t: (["run", str(t / "nope"), "--out", str(t / "o")], ["nope"], [t / "o"]), 2),
+    ("run-text-file", lambda i, t: (["run", str(i["text"]), "--out", str(t / "o")], ["notes.txt"], [t / "o"]), 2),
+    ("run-empty-folder", lambda i, t: (["run", str(i["empty"]), "--out", str(t / "o")], ["empty"], [t / "o"]), 2),
+    ("run-out-is-a-file", lambda i, t: (["run", str(i["hci"]), "--out", str(i["file"])], ["a_file"], [i["file"]]), 2),
+    ("run-out-below-a-file", lambda i, t: (["run", str(i["hci"]), "--out", str(i["file"] / "sub")], ["a_file"],
+                                           [i["file"]]), 2),
+    ("run-out-read-only", lambda i, t: (["run", str(i["hci"]), "--out", str(_readonly_folder(t) / "o")],
+                                        ["o"], []), 2),
+    ("run-out-holds-user-files", lambda i, t: (["run", str(i["hci"]), "--out", str(_folder(t / "mine", "thesis.tex")),
+                                                "--quiet"], ["mine"], [t / "mine"]), 2),
+    ("run-cfg-sensor-size-0", lambda i, t: (["run", str(_variant(i["hci"], t / "s0", _cfg_value("sensor_size_mm", "0"))),
+                                             "--out", str(t / "o"), "--method", "epi-st", "--quiet"],
+                                            ["parameters.cfg"], [t / "o"]), 2),
+    ("run-cfg-negative-baseline", lambda i, t: (["run", str(_variant(i["hci"], t / "s1", _cfg_value("baseline_mm", "-1"))),
+                                                 "--out", str(t / "o"), "--method", "epi-st", "--quiet"],
+                                                ["parameters.cfg"], [t / "o"]), 2),
+    ("run-cfg-not-ini", lambda i, t: (["run", str(_variant(i["hci"], t / "s2", lambda d: (d / "parameters.cfg")
+                                                           .write_text("garbage\n[x]\n= ="))),
+                                       "--out", str(t / "o"), "--quiet"], ["parameters.cfg"], [t / "o"]), 2),
+    ("run-cfg-text-value", lambda i, t: (["run", str(_variant(i["hci"], t / "s3", _cfg_value("focal_length_mm", "abc"))),
+                                          "--out", str(t / "o"), "--quiet"], ["parameters.cfg"], [t / "o"]), 2),
+    ("run-gt-all-nan", lambda i, t: (["run", str(_variant(i["hci"], t / "s4", _gt(np.nan))), "--out", str(t / "o"),
+                                      "--method", "epi-st", "--quiet"], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
+    ("run-gt-all-inf", lambda i, t: (["run", str(_variant(i["hci"], t / "s5", _gt(np.inf))), "--out", str(t / "o"),
+                                      "--method", "epi-st", "--quiet"], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
+    ("run-gt-too-small-to-score", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--method", "epi-st",
+                                                 "--quiet"], ["scene"], [t / "o"]), 2),
+    ("run-view-of-other-size", lambda i, t: (["run", str(_variant(i["hci"], t / "s6", lambda d: __import__(
+        "iimdepth.io.images", fromlist=["x"]).write_image(d / "input_Cam007.png", np.zeros((10, 10, 3), np.float32)))),
+        "--out", str(t / "o"), "--quiet"], ["input_Cam007.png"], [t / "o"]), 2),
+    ("run-5x5-views", lambda i, t: (["run", str(i["hci5"]), "--out", str(t / "o"), "--method", "epi-st", "--quiet"],
+                                    ["scene5"], [t / "o"]), 2),
+    ("run-views-5-with-a-network", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--method", "cnn3d2d",
+                                                  "--views", "5", "--quiet"], ["cnn3d2d"], [t / "o"]), 2),
+    ("run-views-disagree", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--views", "5", "-o",
+                                          "n_views=7", "--quiet"], ["--views"], [t / "o"]), 2),
+    ("run-unknown-method", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--method", "nope"], ["nope"],
+                                         [t / "o"]), 2),
+    ("run-bad-method-option", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--method", "epi-st", "-o",
+                                             "bogus=1"], ["epi-st"], [t / "o"]), 2),
+    ("run-missing-optics", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--optics", str(t / "x.toml")],
+                                         ["x.toml"], [t / "o"]), 2),
+    ("run-white-on-views", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--white", str(i["eia"])],
+                                         ["scene"], [t / "o"]), 2),
+    ("run-capture-5x5-px", lambda i, t: (["run", str(i["tiny"]), "--out", str(t / "o"), "--quiet"], ["tiny.png"],
+                                         [t / "o"]), 2),
+    ("run-flat-white-frame", lambda i, t: (["run", str(i["eia"]), "--white", str(i["flat_white"]), "--out",
+                                            str(t / "o"), "--quiet"], ["flat_white.png"], [t / "o"]), 2),
+    ("run-white-of-other-size", lambda i, t: (["run", str(i["eia"]), "--white", str(i["small_white"]), "--out",
+                                               str(t / "o"), "--quiet"], ["eia.png", "small_white.png"], [t / "o"]), 2),
+    ("run-garbage-png", lambda i, t: (["run", str(i["garbage_png"]), "--out", str(t / "o"), "--quiet"],
+                                      ["garbage.png"], [t / "o"]), 2),
+    # decode
+    ("decode-missing", lambda i, t: (["decode", str(t / "nope.png"), "--out", str(t / "o")], ["nope.png"], [t / "o"]), 2),
+    ("decode-out-is-a-file", lambda i, t: (["decode", str(i["capture"]), "--out", str(i["file"])], ["a_file"],
+                                           [i["file"]]), 2),
+    ("decode-out-below-a-file", lambda i, t: (["decode", str(i["capture"]), "--out", str(i["file"] / "x")],
+                                              ["a_file"], [i["file"]]), 2),
+    ("decode-out-read-only", lambda i, t: (["decode", str(i["capture"]), "--out", str(_readonly_folder(t) / "o")],
+                                           ["o"], []), 2),
+    ("decode-out-not-empty", lambda i, t: (["decode", str(i["capture"]), "--out", str(_folder(t / "full", "x"))],
+                                           ["full"], [t / "full"]), 2),
+    ("decode-views-folder", lambda i, t: (["decode", str(i["hci"]), "--out", str(t / "o")], ["scene"], [t / "o"]), 2),
+    ("decode-5x5-px", lambda i, t: (["decode", str(i["tiny"]), "--out", str(t / "o")], ["tiny.png"], [t / "o"]), 2),
+    ("decode-bad-lattice", lambda i, t: (["decode", str(i["capture"]), "--lattice", str(i["bad_lattice"]), "--out",
+                                          str(t / "o")], ["lattice.json"], [t / "o"]), 2),
+    ("decode-flat-white", lambda i, t: (["decode", str(i["eia"]), "--white", str(i["flat_white"]), "--out",
+                                         str(t / "o")], ["flat_white.png"], [t / "o"]), 2),
+    # predict
+    ("predict-out-is-a-file", lambda i, t: (["predict", str(i["hci"]), "--out", str(i["file"])], ["a_file"],
+                                            [i["file"]]), 2),
+    ("predict-out-below-a-file", lambda i, t: (["predict", str(i["hci"]), "--out", str(i["file"] / "x")], ["a_file"],
+                                               [i["file"]]), 2),
+    ("predict-out-read-only", lambda i, t: (["predict", str(i["hci"]), "--out", str(_readonly_folder(t) / "o")],
+                                            ["o"], []), 2),
+    ("predict-on-a-capture", lambda i, t: (["predict", str(i["capture"]), "--out", str(t / "o")], ["capture"],
+                                           [t / "o"]), 2),
+    ("predict-5x5-views", lambda i, t: (["predict", str(i["hci5"]), "--out", str(t / "o")], ["scene5"], [t / "o"]), 2),
+    ("predict-bad-weights", lambda i, t: (["predict", str(i["hci"]), "--weights", str(i["bad_weights"]), "--out",
+                                           str(t / "o")], ["bad.safetensors"], [t / "o"]), 2),
+    ("predict-missing-weights", lambda i, t: (["predict", str(i["hci"]), "--weights", str(t / "w.safetensors"),
+                                               "--out", str(t / "o")], ["w.safetensors"], [t / "o"]), 2),
+    ("predict-gt-all-nan", lambda i, t: (["predict", str(_variant(i["hci"], t / "s7", _gt(np.nan))), "--out",
+                                          str(t / "o")], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
+    # evaluate
+    ("evaluate-out-is-a-file", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "epi-st", "--out",
+                                              str(i["file"])], ["a_file"], [i["file"]]), 2),
+    ("evaluate-out-below-a-file", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "epi-st", "--out",
+                                                 str(i["file"] / "x")], ["a_file"], [i["file"]]), 2),
+    ("evaluate-missing-scene", lambda i, t: (["evaluate", str(t / "nope"), "--out", str(t / "o")], ["nope"],
+                                             [t / "o"]), 2),
+    ("evaluate-unknown-method", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "zzz", "--out",
+                                               str(t / "o")], ["zzz"], [t / "o"]), 2),
+    ("evaluate-gt-too-small", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "epi-st", "--out", str(t / "o"),
+                                             "--no-wmf", "--no-figures"], ["scene"], [t / "o"]), 2),
+    ("evaluate-gt-all-nan", lambda i, t: (["evaluate", str(_variant(i["hci"], t / "s8", _gt(np.nan))), "--methods",
+                                           "epi-st", "--out", str(t / "o")], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
+    ("evaluate-5x5-views", lambda i, t: (["evaluate", str(i["hci5"]), "--methods", "epi-st", "--border", "0",
+                                          "--out", str(t / "o")], ["scene5"], [t / "o"]), 2),
+    # info
+    ("info-missing", lambda i, t: (["info", str(t / "nope")], ["nope"], []), 2),
+    ("info-corrupt-pfm", lambda i, t: (["info", str(i["bad_pfm"])], ["bad.pfm"], []), 2),
+    ("info-corrupt-weights", lambda i, t: (["info", str(i["bad_weights"])], ["bad.safetensors"], []), 2),
+    ("info-garbage-png", lambda i, t: (["info", str(i["garbage_png"])], ["garbage.png"], []), 2),
+    ("info-cfg-not-ini", lambda i, t: (["info", str(_variant(i["hci"], t / "s9", lambda d: (d / "parameters.cfg")
+                                                             .write_text("garbage\n[x]\n= =")))],
+                                       ["parameters.cfg"], []), 2),
+    # synth
+    ("synth-out-is-a-file", lambda i, t: (["synth", str(i["file"]), "--size", "16"], ["a_file"], [i["file"]]), 2),
+    ("synth-out-below-a-file", lambda i, t: (["synth", str(i["file"] / "x"), "--size", "16"], ["a_file"],
+                                             [i["file"]]), 2),
+    ("synth-out-read-only", lambda i, t: (["synth", str(_readonly_folder(t) / "o"), "--size", "16"], ["o"], []), 2),
+    ("synth-scene-exists", lambda i, t: (["synth", str(_folder(t / "syn", "benchmark_000000/x").parent / "syn"),
+                                          "--size", "16"], ["benchmark_000000"], [t / "syn"]), 2),
+    # train
+    ("train-missing-config", lambda i, t: (["train", "--config", str(t / "no.toml")], ["no.toml"], []), 2),
+    ("train-invalid-toml", lambda i, t: (["train", "--config", str(i["bad_toml"])], ["bad.toml"], []), 2),
+    ("train-unknown-model", lambda i, t: (["train", "--config", str(i["unknown_model"])], ["unknown_model.toml"], []), 2),
+    ("train-out-is-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--out", str(i["file"])],
+                                          ["a_file"], [i["file"]]), 2),
+    ("train-out-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--out",
+                                              str(i["file"] / "run")], ["a_file"], [i["file"]]), 2),
+    ("train-export-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--export",
+                                                 str(i["file"] / "w.safetensors")], ["a_file"], [i["file"]]), 2),
+]
+
+
+def test_the_battery_is_large_and_spans_the_commands():
+    assert len(CASES) >= 40
+    assert {c[0].split("-")[0] for c in CASES} == {"run", "decode", "predict", "evaluate", "info", "synth", "train"}
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_hostile_input_is_refused_in_one_line_naming_it(case, inputs, tmp_path):
+    name, build, code = case
+    argv, names, watched = build(inputs, tmp_path)
+    before = {p: _snapshot(p) for p in watched}
+    siblings = sorted(p.name for p in tmp_path.iterdir())
+    r = CliRunner().invoke(cli, argv)
+    assert r.exception is None or isinstance(r.exception, SystemExit), (name, r.exception, r.output)
+    assert r.exit_code == code, (name, r.output)
+    assert "Traceback" not in r.output
+    errors = [line for line in r.stderr.splitlines() if line.startswith("iimdepth: error:")]
+    assert len(errors) == 1, (name, r.stderr)
+    assert any(n in errors[0] for n in names), (name, errors[0])
+    for p, state in before.items():  # nothing written, nothing changed
+        assert _snapshot(p) == state, (name, p)
+    assert sorted(p.name for p in tmp_path.iterdir()) == siblings, name  # no temporary left beside
+
+
+# -- positive counterparts: what the fixes let through ------------------------------------------------------
+
+
+def test_views_reach_the_method_and_o_n_views_still_works(inputs, tmp_path):
+    scene = _hci(tmp_path / "scene40", seed=1, size=40)
+    for argv, key in ((["--views", "5"], "a"), (["-o", "n_views=5"], "b")):
+        out = tmp_path / key
+        r = CliRunner().invoke(cli, ["run", str(scene), "--out", str(out), "--method", "cost-volume", "-o",
+                                     "n_labels=9", "--no-wmf", "--quiet", *argv])
+        assert r.exit_code == 0, r.output
+        m = json.loads((out / "metrics.json").read_text())
+        assert m["method"]["n_views"] == 5 and m["method"]["interval"] == 2  # 5 views at interval 2 in 9x9
+    a = np.asarray(__import__("iimdepth.io.pfm", fromlist=["x"]).read_pfm(tmp_path / "a" / "disparity_raw.pfm"))
+    b = np.asarray(__import__("iimdepth.io.pfm", fromlist=["x"]).read_pfm(tmp_path / "b" / "disparity_raw.pfm"))
+    assert np.array_equal(a, b)  # --views 5 is -o n_views=5
+
+
+def test_a_batch_with_a_symlink_loop_runs_the_good_inputs_and_names_the_loop(inputs, tmp_path):
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    _hci(batch / "good", seed=2, size=40)
+    os.symlink("loop", batch / "loop")
+    out = tmp_path / "out"
+    from iimdepth.errors import InputWarning
+
+    with pytest.warns(InputWarning) as caught:  # the CLI prints it as one line 'iimdepth: warning: ...'
+        r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), "--method", "epi-st", "--no-wmf",
+                                     "--workers", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "Traceback" not in r.output
+    warned = [str(w.message) for w in caught if "loop" in str(w.message)]
+    assert len(warned) == 1 and "symbolic link loop" in warned[0] and "\n" not in warned[0]
+    summary = json.loads((out / "batch.json").read_text())
+    assert [Path(x["input"]).name for x in summary["complete"]] == ["good"]
+    assert [Path(x["input"]).name for x in summary["ignored"]] == ["loop"]
+
+
+def test_a_batch_with_a_failure_exits_1_and_finishes_the_others(inputs, tmp_path):
+    batch = tmp_path / "batch"
+    batch.mkdir()
+    _hci(batch / "good", seed=2, size=40)
+    _hci(batch / "bad", seed=2, size=24)  # its GT cannot be scored in a 15 px border
+    out = tmp_path / "out"
+    r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), "--method", "epi-st", "--no-wmf",
+                                 "--workers", "1", "--quiet"])
+    assert r.exit_code == 1, r.output
+    failed = [line for line in r.stderr.splitlines() if line.startswith("FAILED")]
+    assert len(failed) == 1 and "bad" in failed[0]
+    assert (out / "good" / "metrics.json").is_file() and not (out / "bad").exists()
+
+
+def test_decoded_views_without_optics_say_depth_is_in_pixels(inputs, tmp_path):
+    r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(cli, ["run", str(tmp_path / "d" / "views"), "--out", str(tmp_path / "o"), "--method",
+                                 "epi-st", "--no-wmf", "--quiet"])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["depth"]["unit"] == "px" and any("carry no optics" in w for w in m["input"]["warnings"])
+
+
+# -- result folders: rerun, user files, kills ----------------------------------------------------------------
+
+_RUN = ["--method", "epi-st", "--no-wmf", "--quiet", "--render-size", "64", "--densify-levels", "1"]
+
+
+def test_rerun_replaces_the_earlier_result_whole(inputs, tmp_path):
+    """A scene with GT, then one without, into the same folder: no GT figure of the first is left."""
+    with_gt = _hci(tmp_path / "gt", seed=1, size=40)
+    without = _hci(tmp_path / "nogt", seed=1, size=40, gt=False)
+    out = tmp_path / "out"
+    assert CliRunner().invoke(cli, ["run", str(with_gt), "--out", str(out), *_RUN]).exit_code == 0
+    assert (out / "gt_disparity_colour.png").is_file()
+    r = CliRunner().invoke(cli, ["run", str(without), "--out", str(out), *_RUN])
+    assert r.exit_code == 0, r.output
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["ground_truth"] is None and not (out / "gt_disparity_colour.png").exists()
+    listed = json.loads((out / ".iimdepth-result.json").read_text())["entries"]
+    assert sorted(p.name for p in out.iterdir() if p.name != ".iimdepth-result.json") == listed
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".part")]
+    # a file the user put into the result is no part of it: the next rerun refuses to replace it
+    (out / "my_notes.txt").write_text("mine")
+    r = CliRunner().invoke(cli, ["run", str(with_gt), "--out", str(out), *_RUN])
+    assert r.exit_code == 2 and "my_notes.txt" in r.stderr
+    assert (out / "my_notes.txt").read_text() == "mine" and m == json.loads((out / "metrics.json").read_text())
+
+
+def _result_state(out: Path):
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir())} if out.is_dir() else None
+
+
+# Where the kill lands: after a stage (the new result half-built in the hidden sibling), just before the
+# swap (complete but not in place), right after it (in place, the old one not yet removed).
+KILL_POINTS = ["after-load", "after-estimate", "after-write", "after-report", "before-swap", "after-swap"]
+
+
+@pytest.fixture(scope="module")
+def kill_scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("kill")
+    return _hci(root / "old", seed=1, size=40), _hci(root / "new", seed=5, size=40, gt=False)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("point", KILL_POINTS)
+def test_a_killed_rerun_leaves_one_complete_result_or_the_other(point, kill_scenes, tmp_path):
+    from iimdepth.io.atomic import KILL_ENV
+
+    old_scene, new_scene = kill_scenes
+    out = tmp_path / "out"
+    assert CliRunner().invoke(cli, ["run", str(old_scene), "--out", str(out), *_RUN]).exit_code == 0
+    old = _result_state(out)
+    env = {**os.environ, KILL_ENV: point}
+    p = subprocess.run([sys.executable, "-m", "iimdepth", "run", str(new_scene), "--out", str(out), *_RUN],
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == -9, (point, p.returncode, p.stderr)  # it was killed where asked
+    state = _result_state(out)
+    if point == "after-swap":
+        m = json.loads(state["metrics.json"])
+        assert Path(m["input"]["path"]).name == "new" and "gt_disparity_colour.png" not in state
+        listed = json.loads(state[".iimdepth-result.json"])["entries"]
+        assert sorted(k for k in state if k != ".iimdepth-result.json") == listed  # whole and nothing else
+    else:
+        assert state == old, point  # byte for byte the earlier result
+    # the next run removes what the killed one left beside the folder and completes
+    r = CliRunner().invoke(cli, ["run", str(new_scene), "--out", str(out), *_RUN])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+    assert "gt_disparity_colour.png" not in _result_state(out)
+
+
+def test_a_kill_between_the_fallback_renames_is_repaired(tmp_path, monkeypatch):
+    """Where the file system cannot exchange two folders, the swap is two renames; a kill between them
+    leaves the earlier result under a hidden name, which the next writer puts back."""
+    from iimdepth.io import atomic
+
+    out = tmp_path / "out"
+    with atomic.atomic_dir(out, manifest=True) as tmp:
+        (tmp / "a.txt").write_text("old")
+    monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
+
+    def killed(name):
+        if name == "mid-swap":
+            raise KeyboardInterrupt  # stands for the kill (the except clause removes only the new folder)
+    monkeypatch.setattr(atomic, "kill_point", killed)
+    monkeypatch.setattr(atomic, "_pid_alive", lambda pid: False)  # as after a real kill
+    with pytest.raises(KeyboardInterrupt):
+        with atomic.atomic_dir(out, overwrite=True, manifest=True) as tmp:
+            (tmp / "b.txt").write_text("new")
+    assert not out.exists() and len(list(tmp_path.glob(".out.*-old-*.part"))) == 1
+    atomic.check_result_dir(out)  # the next run's first step
+    assert (out / "a.txt").read_text() == "old" and not list(tmp_path.glob(".*part"))
+
+
+def test_a_killed_decode_leaves_a_part_folder_the_next_decode_removes(inputs, tmp_path):
+    stale = tmp_path / ".d.999999999-abcd1234.part"
+    stale.mkdir()
+    (stale / "eia.png").write_bytes(b"half")
+    older = tmp_path / ".d.zyxw9876.part"  # the form before the writer's PID was in the name
+    older.mkdir()
+    r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
