@@ -123,6 +123,12 @@ def _snapshot(p: Path):
     return {str(f.relative_to(p)): (f.read_bytes() if f.is_file() else None) for f in sorted(p.rglob("*"))}
 
 
+def _readonly(root: Path, *argv: str) -> tuple[list[str], list[str], list]:
+    """(argv with ``{ro}`` replaced by a new folder in a read-only one, names to expect, nothing watched)."""
+    out = str(_readonly_folder(root) / "o")
+    return [a.replace("{ro}", out) for a in argv], [out], []
+
+
 def _readonly_folder(root: Path) -> Path:
     if os.geteuid() != 0:
         ro = root / "readonly"
@@ -151,8 +157,7 @@ CASES = [
     ("run-out-is-a-file", lambda i, t: (["run", str(i["hci"]), "--out", str(i["file"])], ["a_file"], [i["file"]]), 2),
     ("run-out-below-a-file", lambda i, t: (["run", str(i["hci"]), "--out", str(i["file"] / "sub")], ["a_file"],
                                            [i["file"]]), 2),
-    ("run-out-read-only", lambda i, t: (["run", str(i["hci"]), "--out", str(_readonly_folder(t) / "o")],
-                                        ["o"], []), 2),
+    ("run-out-read-only", lambda i, t: _readonly(t, "run", str(i["hci"]), "--out", "{ro}"), 2),
     ("run-out-holds-user-files", lambda i, t: (["run", str(i["hci"]), "--out", str(_folder(t / "mine", "thesis.tex")),
                                                 "--quiet"], ["mine"], [t / "mine"]), 2),
     ("run-cfg-sensor-size-0", lambda i, t: (["run", str(_variant(i["hci"], t / "s0", _cfg_value("sensor_size_mm", "0"))),
@@ -203,8 +208,7 @@ CASES = [
                                            [i["file"]]), 2),
     ("decode-out-below-a-file", lambda i, t: (["decode", str(i["capture"]), "--out", str(i["file"] / "x")],
                                               ["a_file"], [i["file"]]), 2),
-    ("decode-out-read-only", lambda i, t: (["decode", str(i["capture"]), "--out", str(_readonly_folder(t) / "o")],
-                                           ["o"], []), 2),
+    ("decode-out-read-only", lambda i, t: _readonly(t, "decode", str(i["capture"]), "--out", "{ro}"), 2),
     ("decode-out-not-empty", lambda i, t: (["decode", str(i["capture"]), "--out", str(_folder(t / "full", "x"))],
                                            ["full"], [t / "full"]), 2),
     ("decode-views-folder", lambda i, t: (["decode", str(i["hci"]), "--out", str(t / "o")], ["scene"], [t / "o"]), 2),
@@ -218,8 +222,7 @@ CASES = [
                                             [i["file"]]), 2),
     ("predict-out-below-a-file", lambda i, t: (["predict", str(i["hci"]), "--out", str(i["file"] / "x")], ["a_file"],
                                                [i["file"]]), 2),
-    ("predict-out-read-only", lambda i, t: (["predict", str(i["hci"]), "--out", str(_readonly_folder(t) / "o")],
-                                            ["o"], []), 2),
+    ("predict-out-read-only", lambda i, t: _readonly(t, "predict", str(i["hci"]), "--out", "{ro}"), 2),
     ("predict-on-a-capture", lambda i, t: (["predict", str(i["capture"]), "--out", str(t / "o")], ["capture"],
                                            [t / "o"]), 2),
     ("predict-5x5-views", lambda i, t: (["predict", str(i["hci5"]), "--out", str(t / "o")], ["scene5"], [t / "o"]), 2),
@@ -256,7 +259,7 @@ CASES = [
     ("synth-out-is-a-file", lambda i, t: (["synth", str(i["file"]), "--size", "16"], ["a_file"], [i["file"]]), 2),
     ("synth-out-below-a-file", lambda i, t: (["synth", str(i["file"] / "x"), "--size", "16"], ["a_file"],
                                              [i["file"]]), 2),
-    ("synth-out-read-only", lambda i, t: (["synth", str(_readonly_folder(t) / "o"), "--size", "16"], ["o"], []), 2),
+    ("synth-out-read-only", lambda i, t: _readonly(t, "synth", "{ro}", "--size", "16"), 2),
     ("synth-scene-exists", lambda i, t: (["synth", str(_folder(t / "syn", "benchmark_000000/x").parent / "syn"),
                                           "--size", "16"], ["benchmark_000000"], [t / "syn"]), 2),
     # train

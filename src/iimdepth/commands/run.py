@@ -66,6 +66,11 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     such inputs (batch: a process pool or a Dask cluster, --scheduler; finished ones skipped,
     --white/--dark shared by every capture). Without INPUT it runs on the small capture bundled with
     the package.
+
+    OUT is replaced whole when the new result is complete (a failure or kill leaves the earlier one);
+    a non-empty OUT that is no earlier iimdepth result is refused. Exit codes: 0 done, 2 a user error
+    (one line naming the input); a batch: 0 all complete or skipped, 1 some failed (the others
+    finish; see OUT/batch.json), 2 refused before any input ran.
     """
     from iimdepth.batch import run_batch
     from iimdepth.io.inputs import detect_input
