@@ -160,16 +160,19 @@ CASES = [
     ("run-out-read-only", lambda i, t: _readonly(t, "run", str(i["hci"]), "--out", "{ro}"), 2),
     ("run-out-holds-user-files", lambda i, t: (["run", str(i["hci"]), "--out", str(_folder(t / "mine", "thesis.tex")),
                                                 "--quiet"], ["mine"], [t / "mine"]), 2),
-    ("run-cfg-sensor-size-0", lambda i, t: (["run", str(_variant(i["hci"], t / "s0", _cfg_value("sensor_size_mm", "0"))),
+    ("run-cfg-sensor-size-0", lambda i, t: (["run", str(_variant(i["hci"], t / "s0",
+                                                                 _cfg_value("sensor_size_mm", "0"))),
                                              "--out", str(t / "o"), "--method", "epi-st", "--quiet"],
                                             ["parameters.cfg"], [t / "o"]), 2),
-    ("run-cfg-negative-baseline", lambda i, t: (["run", str(_variant(i["hci"], t / "s1", _cfg_value("baseline_mm", "-1"))),
+    ("run-cfg-negative-baseline", lambda i, t: (["run", str(_variant(i["hci"], t / "s1",
+                                                                     _cfg_value("baseline_mm", "-1"))),
                                                  "--out", str(t / "o"), "--method", "epi-st", "--quiet"],
                                                 ["parameters.cfg"], [t / "o"]), 2),
     ("run-cfg-not-ini", lambda i, t: (["run", str(_variant(i["hci"], t / "s2", lambda d: (d / "parameters.cfg")
                                                            .write_text("garbage\n[x]\n= ="))),
                                        "--out", str(t / "o"), "--quiet"], ["parameters.cfg"], [t / "o"]), 2),
-    ("run-cfg-text-value", lambda i, t: (["run", str(_variant(i["hci"], t / "s3", _cfg_value("focal_length_mm", "abc"))),
+    ("run-cfg-text-value", lambda i, t: (["run", str(_variant(i["hci"], t / "s3",
+                                                              _cfg_value("focal_length_mm", "abc"))),
                                           "--out", str(t / "o"), "--quiet"], ["parameters.cfg"], [t / "o"]), 2),
     ("run-gt-all-nan", lambda i, t: (["run", str(_variant(i["hci"], t / "s4", _gt(np.nan))), "--out", str(t / "o"),
                                       "--method", "epi-st", "--quiet"], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
@@ -203,7 +206,8 @@ CASES = [
     ("run-garbage-png", lambda i, t: (["run", str(i["garbage_png"]), "--out", str(t / "o"), "--quiet"],
                                       ["garbage.png"], [t / "o"]), 2),
     # decode
-    ("decode-missing", lambda i, t: (["decode", str(t / "nope.png"), "--out", str(t / "o")], ["nope.png"], [t / "o"]), 2),
+    ("decode-missing", lambda i, t: (["decode", str(t / "nope.png"), "--out", str(t / "o")], ["nope.png"],
+                                     [t / "o"]), 2),
     ("decode-out-is-a-file", lambda i, t: (["decode", str(i["capture"]), "--out", str(i["file"])], ["a_file"],
                                            [i["file"]]), 2),
     ("decode-out-below-a-file", lambda i, t: (["decode", str(i["capture"]), "--out", str(i["file"] / "x")],
@@ -265,7 +269,8 @@ CASES = [
     # train
     ("train-missing-config", lambda i, t: (["train", "--config", str(t / "no.toml")], ["no.toml"], []), 2),
     ("train-invalid-toml", lambda i, t: (["train", "--config", str(i["bad_toml"])], ["bad.toml"], []), 2),
-    ("train-unknown-model", lambda i, t: (["train", "--config", str(i["unknown_model"])], ["unknown_model.toml"], []), 2),
+    ("train-unknown-model", lambda i, t: (["train", "--config", str(i["unknown_model"])], ["unknown_model.toml"],
+                                          []), 2),
     ("train-out-is-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--out", str(i["file"])],
                                           ["a_file"], [i["file"]]), 2),
     ("train-out-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--out",
@@ -428,7 +433,7 @@ def test_a_killed_rerun_leaves_one_complete_result_or_the_other(point, kill_scen
     assert "gt_disparity_colour.png" not in _result_state(out)
 
 
-def test_a_kill_between_the_fallback_renames_is_repaired(tmp_path, monkeypatch):
+def test_a_kill_between_the_fallback_renames_is_repaired(tmp_path):
     """Where the file system cannot exchange two folders, the swap is two renames; a kill between them
     leaves the earlier result under a hidden name, which the next writer puts back."""
     from iimdepth.io import atomic
@@ -436,16 +441,13 @@ def test_a_kill_between_the_fallback_renames_is_repaired(tmp_path, monkeypatch):
     out = tmp_path / "out"
     with atomic.atomic_dir(out, manifest=True) as tmp:
         (tmp / "a.txt").write_text("old")
-    monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
-
-    def killed(name):
-        if name == "mid-swap":
-            raise KeyboardInterrupt  # stands for the kill (the except clause removes only the new folder)
-    monkeypatch.setattr(atomic, "kill_point", killed)
-    monkeypatch.setattr(atomic, "_pid_alive", lambda pid: False)  # as after a real kill
-    with pytest.raises(KeyboardInterrupt):
-        with atomic.atomic_dir(out, overwrite=True, manifest=True) as tmp:
-            (tmp / "b.txt").write_text("new")
+    code = ("import sys; from pathlib import Path; from iimdepth.io import atomic\n"
+            "atomic._exchange = lambda a, b: False  # as on a file system without renameat2\n"
+            "with atomic.atomic_dir(Path(sys.argv[1]), overwrite=True, manifest=True) as tmp:\n"
+            "    (tmp / 'b.txt').write_text('new')\n")
+    p = subprocess.run([sys.executable, "-c", code, str(out)], env={**os.environ, atomic.KILL_ENV: "mid-swap"},
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == -9, p.stderr
     assert not out.exists() and len(list(tmp_path.glob(".out.*-old-*.part"))) == 1
     atomic.check_result_dir(out)  # the next run's first step
     assert (out / "a.txt").read_text() == "old" and not list(tmp_path.glob(".*part"))

@@ -85,10 +85,10 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") ->
     target = Path(path)
     if os.path.lexists(target) and not target.is_dir():
         raise InputError(f"{target}: the {what} exists and is not a folder")
-    base = _nearest_existing(target.parent if not target.exists() else target)
+    base = _nearest_existing(target.parent)
     if not base.is_dir():
         raise InputError(f"{target}: the {what} lies below {base}, which is not a folder")
-    for p in ([target] if target.exists() else []) + [base if not target.exists() else _nearest_existing(target.parent)]:
+    for p in ([target] if target.is_dir() else []) + [base]:  # the folder, and its parent for the swap
         if not os.access(p, os.W_OK | os.X_OK):
             raise InputError(f"{target}: the {what} cannot be written ({p} is read-only)")
     return target
@@ -219,8 +219,12 @@ def swap_in(tmp: Path, target: Path) -> None:
         return
     old = Path(tempfile.mkdtemp(prefix=_part_name(target, "-old"), suffix=".part", dir=target.parent))
     os.replace(target, old)
-    kill_point("mid-swap")
-    os.replace(tmp, target)
+    try:
+        kill_point("mid-swap")
+        os.replace(tmp, target)
+    except BaseException:  # an exception (not a kill) between the renames: the earlier result goes back
+        os.replace(old, target)
+        raise
     kill_point("after-swap")
     shutil.rmtree(old)
 
