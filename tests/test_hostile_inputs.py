@@ -390,6 +390,19 @@ def test_rerun_replaces_the_earlier_result_whole(inputs, tmp_path):
     assert (out / "my_notes.txt").read_text() == "mine" and m == json.loads((out / "metrics.json").read_text())
 
 
+def test_a_result_of_an_earlier_version_without_manifest_is_replaced_but_not_the_users_files(inputs, tmp_path):
+    scene = _hci(tmp_path / "s", seed=1, size=40)
+    out = tmp_path / "out"
+    assert CliRunner().invoke(cli, ["run", str(scene), "--out", str(out), *_RUN]).exit_code == 0
+    (out / ".iimdepth-result.json").unlink()  # as an earlier version wrote it: metrics.json lists the files
+    assert CliRunner().invoke(cli, ["run", str(scene), "--out", str(out), *_RUN]).exit_code == 0
+    assert (out / ".iimdepth-result.json").is_file()
+    (out / ".iimdepth-result.json").unlink()
+    (out / "thesis.tex").write_text("mine")
+    r = CliRunner().invoke(cli, ["run", str(scene), "--out", str(out), *_RUN])
+    assert r.exit_code == 2 and "thesis.tex" in r.stderr and (out / "thesis.tex").read_text() == "mine"
+
+
 def _result_state(out: Path):
     return {p.name: p.read_bytes() for p in sorted(out.iterdir())} if out.is_dir() else None
 

@@ -631,6 +631,18 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
     }
 
 
+def legacy_result_entries(out_dir: Path) -> set[str] | None:
+    """The files of a run folder written before result manifests (`iimdepth.io.atomic.MANIFEST`): those
+    its ``metrics.json`` lists (with their ``.json`` sidecars), itself and ``report.html``; None where it
+    holds no such record."""
+    try:
+        record = json.loads((Path(out_dir) / METRICS_NAME).read_text())
+        outputs = [Path(v).parts[0] for v in record["outputs"].values()]
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, IndexError):
+        return None
+    return {*outputs, *(f"{o}.json" for o in outputs), METRICS_NAME, "report.html"}  # + 16-bit PNGs' scales
+
+
 def is_finished(out_dir: str | os.PathLike) -> bool:
     """True when `out_dir` holds the ``metrics.json`` of a complete run."""
     p = Path(out_dir) / METRICS_NAME
@@ -664,7 +676,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
-    check_result_dir(out)
+    check_result_dir(out, legacy=legacy_result_entries)
     # Check what can be checked before any work (the input first: choosing a method may import torch).
     kind = single_input_kind(src)
     user_optics = load_optics(settings.optics) if settings.optics else None

@@ -87,8 +87,9 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         summary = run_batch(input_path, out_dir, settings, workers=workers, force=force, scheduler=scheduler)
         for r in summary["failed"]:
             click.echo(f"FAILED {r['input']}: {r['error']}", err=True)
+        left_out = f", {len(summary['ignored'])} left out" if summary.get("ignored") else ""
         click.echo(f"batch: {len(summary['complete'])} complete, {len(summary['skipped'])} skipped, "
-                   f"{len(summary['failed'])} failed; summary in {Path(out_dir) / 'batch.json'}")
+                   f"{len(summary['failed'])} failed{left_out}; summary in {Path(out_dir) / 'batch.json'}")
         if summary["failed"]:
             raise SystemExit(1)
         return

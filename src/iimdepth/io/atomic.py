@@ -119,10 +119,12 @@ def own_entries(folder: Path) -> set[str] | None:
     return {str(e) for e in entries} | {MANIFEST}
 
 
-def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", overwrite: bool = False) -> Path:
+def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", overwrite: bool = False,
+                     legacy=None) -> Path:
     """`check_output_dir`, and refuse a folder that holds anything but an earlier result (the entries its
     `MANIFEST` lists) unless `overwrite`: a rerun replaces its own earlier result whole, never the
-    user's files. Interrupted runs' leftovers beside it (`clean_stale_parts`) are cleared first."""
+    user's files. Interrupted runs' leftovers beside it (`clean_stale_parts`) are cleared first.
+    `legacy(folder) -> set of names or None` recognises a result written before the manifest existed."""
     target = check_output_dir(path, what=what)
     clean_stale_parts(target)
     if overwrite or not target.is_dir():
@@ -131,6 +133,8 @@ def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", ov
     if not present:
         return target
     own = own_entries(target)
+    if own is None and legacy is not None:
+        own = legacy(target)
     if own is None:
         raise InputError(f"{target}: the {what} is not empty and holds no earlier iimdepth result "
                          f"(e.g. {present[0]}); choose a new or empty folder")
