@@ -297,21 +297,37 @@ def test_hostile_input_is_refused_in_one_line_naming_it(case, inputs, tmp_path):
     assert "Traceback" not in r.output
     errors = [line for line in r.stderr.splitlines() if line.startswith("iimdepth: error:")]
     assert len(errors) == 1, (name, r.stderr)
+    tail = r.stderr[r.stderr.index("iimdepth: error:"):].rstrip("\n")
+    assert "\n" not in tail, (name, tail)  # one line: nothing of the message spills onto more
     assert any(n in errors[0] for n in names), (name, errors[0])
     for p, state in before.items():  # nothing written, nothing changed
         assert _snapshot(p) == state, (name, p)
     assert sorted(p.name for p in tmp_path.iterdir()) == siblings, name  # no temporary left beside
 
 
+def test_one_line_joins_a_librarys_multi_line_message():
+    from iimdepth.errors import one_line
+
+    opencv = ("OpenCV(4.10.0) /io/opencv/modules/imgcodecs/src/loadsave.cpp:802: error: (-215:Assertion failed)\n"
+              "  !buf.empty() in function 'imdecode_'\n")
+    assert one_line(opencv) == ("OpenCV(4.10.0) /io/opencv/modules/imgcodecs/src/loadsave.cpp:802: error: "
+                                "(-215:Assertion failed); !buf.empty() in function 'imdecode_'")
+
+
 # -- positive counterparts: what the fixes let through ------------------------------------------------------
 
+#: A quick run: the fastest method, no filter, small renders, one subdivision level.
+_FAST = ["--no-wmf", "--quiet", "--render-size", "64", "--densify-levels", "1"]
+_RUN = ["--method", "epi-st", *_FAST]
 
+
+@pytest.mark.slow
 def test_views_reach_the_method_and_o_n_views_still_works(inputs, tmp_path):
     scene = _hci(tmp_path / "scene40", seed=1, size=40)
     for argv, key in ((["--views", "5"], "a"), (["-o", "n_views=5"], "b")):
         out = tmp_path / key
         r = CliRunner().invoke(cli, ["run", str(scene), "--out", str(out), "--method", "cost-volume", "-o",
-                                     "n_labels=9", "--no-wmf", "--quiet", *argv])
+                                     "n_labels=9", *_FAST, *argv])
         assert r.exit_code == 0, r.output
         m = json.loads((out / "metrics.json").read_text())
         assert m["method"]["n_views"] == 5 and m["method"]["interval"] == 2  # 5 views at interval 2 in 9x9
@@ -329,8 +345,7 @@ def test_a_batch_with_a_symlink_loop_runs_the_good_inputs_and_names_the_loop(inp
     from iimdepth.errors import InputWarning
 
     with pytest.warns(InputWarning) as caught:  # the CLI prints it as one line 'iimdepth: warning: ...'
-        r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), "--method", "epi-st", "--no-wmf",
-                                     "--workers", "1", "--quiet"])
+        r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), *_RUN, "--workers", "1"])
     assert r.exit_code == 0, r.output
     assert "Traceback" not in r.output
     warned = [str(w.message) for w in caught if "loop" in str(w.message)]
@@ -346,8 +361,7 @@ def test_a_batch_with_a_failure_exits_1_and_finishes_the_others(inputs, tmp_path
     _hci(batch / "good", seed=2, size=40)
     _hci(batch / "bad", seed=2, size=24)  # its GT cannot be scored in a 15 px border
     out = tmp_path / "out"
-    r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), "--method", "epi-st", "--no-wmf",
-                                 "--workers", "1", "--quiet"])
+    r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), *_RUN, "--workers", "1"])
     assert r.exit_code == 1, r.output
     failed = [line for line in r.stderr.splitlines() if line.startswith("FAILED")]
     assert len(failed) == 1 and "bad" in failed[0]
@@ -357,17 +371,13 @@ def test_a_batch_with_a_failure_exits_1_and_finishes_the_others(inputs, tmp_path
 def test_decoded_views_without_optics_say_depth_is_in_pixels(inputs, tmp_path):
     r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(tmp_path / "d")])
     assert r.exit_code == 0, r.output
-    r = CliRunner().invoke(cli, ["run", str(tmp_path / "d" / "views"), "--out", str(tmp_path / "o"), "--method",
-                                 "epi-st", "--no-wmf", "--quiet"])
+    r = CliRunner().invoke(cli, ["run", str(tmp_path / "d" / "views"), "--out", str(tmp_path / "o"), *_RUN])
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["depth"]["unit"] == "px" and any("carry no optics" in w for w in m["input"]["warnings"])
 
 
 # -- result folders: rerun, user files, kills ----------------------------------------------------------------
-
-_RUN = ["--method", "epi-st", "--no-wmf", "--quiet", "--render-size", "64", "--densify-levels", "1"]
-
 
 def test_rerun_replaces_the_earlier_result_whole(inputs, tmp_path):
     """A scene with GT, then one without, into the same folder: no GT figure of the first is left."""

@@ -15,7 +15,7 @@ import warnings
 import click
 
 from iimdepth import __version__
-from iimdepth.errors import IimdepthError
+from iimdepth.errors import IimdepthError, one_line
 
 
 class _Group(click.Group):
@@ -24,8 +24,7 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except IimdepthError as exc:
             # one line, whatever the message holds (configparser's and OpenCV's texts span several)
-            text = "; ".join(line.strip() for line in str(exc).splitlines() if line.strip())
-            click.echo(f"iimdepth: error: {text}", err=True)
+            click.echo(f"iimdepth: error: {one_line(exc)}", err=True)
             ctx.exit(2)
         except KeyboardInterrupt:
             click.echo("iimdepth: interrupted", err=True)

@@ -9,6 +9,12 @@ class InputError(IimdepthError, ValueError):
     """Bad user input (file, argument, config). The message names the input and what is wrong."""
 
 
+def one_line(text: object) -> str:
+    """`text` on one line: a library's message that spans several (configparser's, OpenCV's), its lines
+    joined by "; " and the whitespace collapsed."""
+    return "; ".join(" ".join(line.split()) for line in str(text).splitlines() if line.strip())
+
+
 def naming(source: object, exc: Exception) -> InputError:
     """`exc` as an `InputError` whose message starts with `source` (the input it is about), unless it
     already names it; for re-raising a lower layer's error where the input is known."""

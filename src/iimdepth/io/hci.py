@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, one_line
 from iimdepth.io.atomic import atomic_dir
 from iimdepth.io.images import read_image, write_image
 from iimdepth.io.pfm import read_pfm, write_pfm
@@ -55,8 +55,7 @@ def read_cfg(path: str | os.PathLike) -> dict[str, dict[str, int | float | str]]
         with open(path, encoding="utf-8") as f:
             parser.read_file(f)
     except (configparser.Error, UnicodeDecodeError) as exc:
-        text = " ".join(str(exc).split())  # configparser's text spans lines: one line
-        raise InputError(f"{path}: not a valid INI file ({exc.__class__.__name__}: {text})") from None
+        raise InputError(f"{path}: not a valid INI file ({exc.__class__.__name__}: {one_line(exc)})") from None
     params = {s: {k: _number(v) for k, v in parser[s].items()} for s in parser.sections()}
     missing = [
         f"[{s}] {k}" for s, keys in REQUIRED_FIELDS.items() for k in keys if k not in params.get(s, {})

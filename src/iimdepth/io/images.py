@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, one_line
 from iimdepth.io.atomic import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp")
@@ -43,7 +43,7 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
     except InputError:
         raise
     except Exception as exc:  # decoders raise many types; the user needs the file and the reason
-        raise InputError(f"{path}: cannot read image ({type(exc).__name__}: {exc})") from None
+        raise InputError(f"{path}: cannot read image ({type(exc).__name__}: {one_line(exc)})") from None
     a = np.asarray(a)
     if a.ndim == 3 and a.shape[0] in (1, 3, 4) and a.shape[-1] not in (1, 3, 4):
         a = np.moveaxis(a, 0, -1)  # planar TIFF
