@@ -413,6 +413,19 @@ def test_a_result_of_an_earlier_version_without_manifest_is_replaced_but_not_the
     assert r.exit_code == 2 and "thesis.tex" in r.stderr and (out / "thesis.tex").read_text() == "mine"
 
 
+def test_an_out_that_is_a_link_to_a_folder_gets_the_result_there(tmp_path):
+    from iimdepth.io.atomic import atomic_dir
+
+    real = tmp_path / "real"
+    real.mkdir()
+    (tmp_path / "link").symlink_to(real)
+    for text in ("old", "new"):
+        with atomic_dir(tmp_path / "link", overwrite=True, manifest=True) as tmp:
+            (tmp / "a.txt").write_text(text)
+    assert (tmp_path / "link").is_symlink() and (real / "a.txt").read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["link", "real"]
+
+
 def _result_state(out: Path):
     return {p.name: p.read_bytes() for p in sorted(out.iterdir())} if out.is_dir() else None
 
@@ -476,12 +489,21 @@ def test_a_kill_between_the_fallback_renames_is_repaired(tmp_path):
     assert (out / "a.txt").read_text() == "old" and not list(tmp_path.glob(".*part"))
 
 
+@pytest.mark.slow
 def test_a_killed_decode_leaves_a_part_folder_the_next_decode_removes(inputs, tmp_path):
-    stale = tmp_path / ".d.999999999-abcd1234.part"
-    stale.mkdir()
-    (stale / "eia.png").write_bytes(b"half")
+    from iimdepth.io.atomic import KILL_ENV
+
+    d = tmp_path / "d"
+    assert CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(d)]).exit_code == 0
+    before = _snapshot(d)
+    p = subprocess.run([sys.executable, "-m", "iimdepth", "decode", str(inputs["capture"]), "--out", str(d),
+                        "--overwrite", "--bits", "8"], env={**os.environ, KILL_ENV: "before-swap"},
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == -9, p.stderr
+    assert _snapshot(d) == before  # the earlier decode, whole
+    assert len([x for x in tmp_path.iterdir() if x.name.endswith(".part")]) == 1  # what the kill left
     older = tmp_path / ".d.zyxw9876.part"  # the form before the writer's PID was in the name
     older.mkdir()
-    r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(tmp_path / "d")])
+    r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(d), "--overwrite"])
     assert r.exit_code == 0, r.output
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["d"]

@@ -125,7 +125,7 @@ def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", ov
     `MANIFEST` lists) unless `overwrite`: a rerun replaces its own earlier result whole, never the
     user's files. Interrupted runs' leftovers beside it (`clean_stale_parts`) are cleared first.
     `legacy(folder) -> set of names or None` recognises a result written before the manifest existed."""
-    target = check_output_dir(path, what=what)
+    target = _followed(check_output_dir(path, what=what))
     clean_stale_parts(target)
     if overwrite or not target.is_dir():
         return target
@@ -143,6 +143,11 @@ def check_result_dir(path: str | os.PathLike, *, what: str = "output folder", ov
         raise InputError(f"{target}: the {what} holds {foreign[0]}, which is no part of the earlier result it "
                          f"replaces; move it or choose another folder")
     return target
+
+
+def _followed(target: Path) -> Path:
+    """A symbolic link to a folder stands for that folder: its result is swapped in there, the link stays."""
+    return target.resolve() if target.is_symlink() and target.is_dir() else target
 
 
 def _part_name(target: Path, tag: str = "") -> str:
@@ -244,7 +249,7 @@ def atomic_dir(path: str | os.PathLike, *, overwrite: bool = False, manifest: bo
     """
     import shutil
 
-    target = Path(path)
+    target = _followed(Path(path))
     if target.exists() and not overwrite:
         raise InputError(f"{target}: already exists (use overwrite to replace it)")
     target.parent.mkdir(parents=True, exist_ok=True)
