@@ -1,7 +1,10 @@
-"""Atomic file output: write under a temporary name in the same folder, then rename.
+"""Atomic output: files written under a temporary name in the same folder, then renamed; result folders
+built in a hidden sibling and swapped in whole (`atomic_dir`); output locations checked before any work
+(`check_output_dir`, `check_output_file`, `check_result_dir`).
 
-An interrupted run therefore never leaves a file that looks complete; `os.replace` is atomic on POSIX
-when source and target are on the same file system, which the same folder guarantees.
+An interrupted run therefore never leaves a file that looks complete, nor a folder that mixes two
+results; `os.replace` is atomic on POSIX when source and target are on the same file system, which the
+same folder guarantees.
 """
 
 from __future__ import annotations
