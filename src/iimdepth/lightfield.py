@@ -130,6 +130,26 @@ class LightField:
         vc, uc = self.centre_index
         return self.views[vc, uc]
 
+    @property
+    def views_present(self) -> np.ndarray:
+        """(V, U) bool: the views this light field holds; all but a star-only folder's (`iimdepth.io.hci`)
+        hold every view. Missing views are NaN."""
+        present = self.meta.get("views_present")
+        if present is None:
+            return np.ones(self.grid, bool)
+        present = np.asarray(present, bool)
+        if present.shape != self.grid:
+            raise InputError(f"views_present has shape {present.shape}, the view grid is {self.grid[0]}x{self.grid[1]}")
+        return present
+
+    def require_full_grid(self, what: str) -> None:
+        """Raise `InputError` (one line) when `what` needs every view and some are missing."""
+        present = self.views_present
+        if not present.all():
+            raise InputError(f"{what} needs the full {self.grid[0]}x{self.grid[1]} view grid, but "
+                             f"{self.meta.get('source', 'this light field')} holds only {int(present.sum())} "
+                             f"views (a star); use a method that reads the star")
+
     # -- selection -----------------------------------------------------------------------------------
     def max_star_interval(self, n_views: int = 9) -> int:
         """The largest view interval k at which a star of `n_views` per direction fits the grid (0 if none)."""

@@ -33,6 +33,7 @@ _REGISTRY: dict[str, str] = {
     # name: "module:factory" -- factory(**options) returns a DepthMethod
     "epi-st": "iimdepth.classical.structure_tensor:EPIStructureTensor",
     "cost-volume": "iimdepth.classical.cost_volume:StarCostVolume",
+    "occlusion-cv": "iimdepth.classical.occlusion:OcclusionCostVolume",  # half-grid occlusion-aware sweep over all views
     "cnn3d2d": "iimdepth.models.inference:cnn3d2d_method",
     "cnn3d2d-cv": "iimdepth.hybrid:NetworkCostVolume",  # the network refined by the star cost volume around it (beyond the paper)
     "epinet": "iimdepth.models.epinet:method",

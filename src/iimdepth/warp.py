@@ -41,6 +41,7 @@ def photometric_error(
     d = lf.disparity if disparity is None else disparity
     if d is None:
         raise InputError("photometric_error needs a disparity map (the light field has no GT)")
+    lf.require_full_grid("photometric_error")
     vc, uc = lf.centre_index
     centre = lf.centre_view
     h, w = lf.size

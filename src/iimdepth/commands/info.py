@@ -43,6 +43,10 @@ def describe(path: Path) -> list[str]:
             f"view size: {w} x {h} px, {lf.channels} channel(s)",
             f"largest star interval for 9 views: {lf.max_star_interval(9)}",
         ]
+        present = lf.views_present
+        if not present.all():
+            lines.append(f"views present: {int(present.sum())} of {present.size}, the star only (methods that read "
+                         f"the star, or the views present, run on it; photometric checks over every view do not)")
         if lf.disparity is not None:
             lines.append(f"GT disparity: {_range(lf.disparity)} px")
         if lf.depth is not None:

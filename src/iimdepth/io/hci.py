@@ -2,7 +2,10 @@
 
 A scene folder holds ``input_Cam000.png`` .. ``input_Cam{N-1}.png`` (Cam = num_cams_x * v + u, row-major
 from the top-left camera), ``parameters.cfg`` (INI: intrinsics, extrinsics, meta) and optionally
-``gt_disp_lowres.pfm`` / ``gt_depth_lowres.pfm`` for the centre view.
+``gt_disp_lowres.pfm`` / ``gt_depth_lowres.pfm`` for the centre view. A folder may hold only the star
+of a square grid (the centre row and column and both diagonals, as EPINET distributes the HCI scenes);
+its missing views are NaN and ``meta["views_present"]`` marks the views read
+(`iimdepth.lightfield.LightField.views_present`).
 """
 
 from __future__ import annotations
@@ -30,6 +33,15 @@ REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
     "intrinsics": ("focal_length_mm", "image_resolution_x_px", "image_resolution_y_px", "sensor_size_mm"),
     "extrinsics": ("num_cams_x", "num_cams_y", "baseline_mm", "focus_distance_m"),
 }
+
+
+def star_cams(n_v: int, n_u: int) -> set[int]:
+    """Camera numbers of the star of a square odd grid: the centre row and column and both diagonals
+    (the 33 views of a 9x9 grid that EPINET's distribution of the HCI scenes keeps)."""
+    if n_v != n_u or n_v % 2 == 0:
+        return set()
+    c = n_v // 2
+    return {v * n_u + u for v in range(n_v) for u in range(n_u) if v == c or u == c or v == u or v + u == 2 * c}
 
 
 def is_hci_folder(path: str | os.PathLike) -> bool:
@@ -119,23 +131,27 @@ def read_hci(path: str | os.PathLike) -> LightField:
     n = n_v * n_u
     missing = sorted(set(range(n)) - set(cams))
     extra = sorted(set(cams) - set(range(n)))
-    if missing:
+    star = star_cams(n_v, n_u)
+    if missing and not (n_v == n_u and n_v % 2 == 1 and star <= set(cams)):
         names = ", ".join(f"input_Cam{i:03d}.png" for i in missing[:5]) + (" ..." if len(missing) > 5 else "")
         raise InputError(f"{folder}: {len(missing)} of {n} views missing for a {n_v}x{n_u} grid: {names}")
     if extra:
         names = ", ".join(f"input_Cam{i:03d}.png" for i in extra[:5])
         raise InputError(f"{folder}: views beyond the {n_v}x{n_u} grid of {CFG_NAME}: {names}")
 
-    first = read_image(cams[0])
-    views = np.empty((n_v, n_u) + first.shape, np.float32)
+    first_cam = min(cams)
+    first = read_image(cams[first_cam])
+    # a star-only folder (EPINET's distribution): the missing views are NaN and `views_present` says so
+    views = np.full((n_v, n_u) + first.shape, np.nan, np.float32) if missing else np.empty((n_v, n_u) + first.shape, np.float32)
     # OpenCV releases the GIL while decoding a PNG, so a small thread pool decodes views on every core
     # (a loop used one). map() yields in order, so the first bad view is the one reported.
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as ex:
-        views[0, 0] = first
-        for i, img in enumerate(ex.map(read_image, [cams[i] for i in range(1, n)]), start=1):
-            _check_same_shape(img, first, cams[i], cams[0])
+        views[first_cam // n_u, first_cam % n_u] = first
+        rest = sorted(set(cams) - {first_cam})
+        for i, img in zip(rest, ex.map(read_image, [cams[i] for i in rest])):
+            _check_same_shape(img, first, cams[i], cams[first_cam])
             views[i // n_u, i % n_u] = img
 
     def gt(name: str) -> np.ndarray | None:
@@ -150,6 +166,10 @@ def read_hci(path: str | os.PathLike) -> LightField:
         return a
 
     meta = {"source": str(folder), "format": "hci", "params": params}
+    if missing:
+        present = np.zeros((n_v, n_u), bool)
+        present.flat[sorted(cams)] = True
+        meta["views_present"] = present
     return LightField(views=views, disparity=gt(GT_DISP), depth=gt(GT_DEPTH), meta=meta)
 
 
@@ -167,8 +187,11 @@ def write_hci(
     params.setdefault("intrinsics", {}).update(image_resolution_x_px=w, image_resolution_y_px=h)
     params.setdefault("extrinsics", {}).update(num_cams_x=n_u, num_cams_y=n_v)
     with atomic_dir(target, overwrite=overwrite) as tmp:
+        present = lf.views_present
         for v in range(n_v):
             for u in range(n_u):
+                if not present[v, u]:
+                    continue
                 write_image(tmp / f"input_Cam{v * n_u + u:03d}.png", lf.views[v, u], bits=bits)
         write_cfg(tmp / CFG_NAME, params)
         if lf.disparity is not None:

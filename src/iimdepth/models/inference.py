@@ -274,9 +274,6 @@ class CNNMethod:
 
         if not isinstance(lf, LightField):
             raise InputError(f"estimate needs a LightField, got {type(lf).__name__}")
-        if not np.isfinite(lf.views).all():
-            n = int((~np.isfinite(lf.views)).sum())
-            raise InputError(f"the light field's views contain {n} NaN or infinite value(s)")
         n = self.model.n_views
         if lf.max_star_interval(n) < 1:
             raise InputError(
@@ -284,6 +281,9 @@ class CNNMethod:
                 f"{n}x{n}; this light field has {lf.grid[0]}x{lf.grid[1]} views"
             )
         star = lf.star(n_views=n, interval=interval)
+        if not np.isfinite(star.views).all():  # only the star is read (a star-only folder's other views are NaN)
+            bad = int((~np.isfinite(star.views)).sum())
+            raise InputError(f"the light field's star views contain {bad} NaN or infinite value(s)")
         if not self.tta:
             t = star_tensor(_match_channels(star.views, self.model.channels))
             d = predict_star(self.model, t, tile=self.tile, precision=self.precision, progress=self.progress)

@@ -1,0 +1,242 @@
+"""An occlusion-aware plane sweep over every view of the grid, with Gauss-Newton sub-pixel refinement.
+
+The star cost volume (`iimdepth.classical.cost_volume`) compares the 32 star views with the centre
+view; near a depth edge the views in which the centre pixel is hidden by an occluder spoil the cost.
+This estimator uses all views of the (interval-sampled, ``n_views`` x ``n_views``) grid that the folder
+holds -- 80 around the centre of a 9x9 grid, the 32 star views of a star-only folder -- and, per pixel
+and candidate disparity, keeps the cost of the best of eight *half-grids*: the views on one side of a
+line through the centre, at 0, 45, 90 and 135 degrees (views on the line belong to both sides). An
+occluding edge near a pixel hides it only from the views on the occluder's side, so for a straight edge
+one half-grid is free of occlusion (Kang, Szeliski and Chai, CVPR 2001, "shiftable windows and temporal
+selection"; Wang, Efros and Ramamoorthi, ICCV 2015, for light fields). Steps:
+
+1. Cost: per view the truncated absolute difference of the shifted grey view and the grey centre view,
+   summed per half-grid, divided by the half-grid's view count; each half-grid's slice is aggregated
+   by a guided filter (He et al., TPAMI 2013) guided by the centre view; the per-pixel minimum over
+   half-grids is the cost of the label.
+2. Winner-takes-all with parabolic sub-pixel refinement (`subpixel_argmin`).
+3. `iimdepth.classical.subpixel.gauss_newton`: per pixel a few Gauss-Newton steps on the robust
+   photometric error over the views of the half-grid chosen in step 1, with bicubic view
+   interpolation and an edge-aware window; it moves each pixel to the continuous disparity where its
+   warped views agree, which fronto-parallel labels and bilinear shifts only approximate.
+
+`estimate_with_confidence` also returns a confidence in 0..1 from the cost curve: ``1 -
+c_min / c_alt``, ``c_alt`` the lowest cost more than ``confidence_gap`` px away from the minimum (an
+unambiguous minimum gives values near 1; a flat or multi-modal curve, as in weak texture or at a
+repeated pattern, near 0).
+
+Measurements, the alternatives tried and which validation scenes chose each setting: docs/evaluation.md
+("The occlusion-aware default").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from iimdepth.classical import check_range, grey, shift_image
+from iimdepth.errors import InputError
+from iimdepth.lightfield import LightField
+
+#: normals (dv, du) of the four lines through the centre that split the grid into half-grids
+HALF_GRID_NORMALS = ((0, 1), (1, 0), (1, 1), (1, -1))
+
+
+def grid_interval(lf: LightField, n_views: int, interval: int | None) -> int:
+    """The view interval k of the ``n_views`` x ``n_views`` grid used (default: the largest that fits)."""
+    from iimdepth.classical import check_lightfield
+
+    return check_lightfield(lf, n_views, interval)
+
+
+def grid_views(lf: LightField, n_views: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The present non-centre views of the ``n_views`` x ``n_views`` grid at interval ``k``.
+
+    Returns ``(offsets, index)``: (M, 2) offsets (dv, du) in original view steps and (M, 2) grid indices.
+    """
+    if k * ((n_views - 1) // 2) > min(lf.centre_index[0], lf.grid[0] - 1 - lf.centre_index[0],
+                                      lf.centre_index[1], lf.grid[1] - 1 - lf.centre_index[1]):
+        raise InputError(f"a {n_views}x{n_views} grid at interval {k} does not fit the {lf.grid[0]}x{lf.grid[1]} views")
+    present = lf.views_present
+    vc, uc = lf.centre_index
+    half = (n_views - 1) // 2
+    off, idx = [], []
+    for i in range(-half, half + 1):
+        for j in range(-half, half + 1):
+            if (i, j) == (0, 0):
+                continue
+            v, u = vc + i * k, uc + j * k
+            if present[v, u]:
+                off.append((i * k, j * k))
+                idx.append((v, u))
+    if not present[vc, uc]:
+        raise InputError("the light field lacks its centre view")
+    if len(off) < 2:
+        raise InputError(f"only {len(off)} view(s) besides the centre in the {n_views}x{n_views} grid")
+    return np.array(off, np.int64), np.array(idx, np.int64)
+
+
+def half_grid_masks(offsets: np.ndarray) -> np.ndarray:
+    """(S, M) bool: the views of each half-grid (both sides of the 4 lines); empty and repeated
+    half-grids are dropped. (The whole grid never competes: its mean cost is about the mean of two
+    complementary half-grids', so never below the lower of them.)"""
+    masks = []
+    for n in HALF_GRID_NORMALS:
+        s = offsets @ np.array(n)
+        masks += [s >= 0, s <= 0]
+    masks = np.array(masks)
+    keep = masks.any(axis=1)  # half-grids with no view are dropped
+    masks = masks[keep]
+    _, first = np.unique(masks, axis=0, return_index=True)  # and duplicates (a one-line star)
+    return masks[np.sort(first)]
+
+
+def subpixel_argmin(cost: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    from iimdepth.classical.cost_volume import subpixel_argmin as _sa
+
+    return _sa(cost, labels)
+
+
+def cost_confidence(cost: np.ndarray, labels: np.ndarray, disparity: np.ndarray, gap: float) -> np.ndarray:
+    """``1 - c_min / c_alt`` in 0..1: ``c_min`` the cost at the minimum, ``c_alt`` the lowest cost of labels
+    more than ``gap`` px from ``disparity`` (module doc)."""
+    c_min = cost.min(axis=0)
+    far = np.abs(labels[:, None, None] - disparity[None]) > gap
+    c_alt = np.where(far, cost, np.inf).min(axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        conf = np.where(np.isfinite(c_alt) & (c_alt > 0), 1.0 - c_min / c_alt, 0.0)
+    return np.clip(conf, 0.0, 1.0).astype(np.float32)
+
+
+@dataclass
+class OcclusionCostVolume:
+    """Occlusion-aware plane sweep over all views, then Gauss-Newton refinement (a `DepthMethod`; module doc).
+
+    Parameters
+    ----------
+    n_views : int
+        Views per side of the grid used (odd; the grid is sampled at the largest interval that fits).
+    disparity_range : (float, float)
+        Candidate disparities, px per original view step.
+    label_step : float
+        Spacing of the candidate disparities (px).
+    truncation : float
+        Truncation of the per-view absolute grey difference ([0, 1] units).
+    radius, eps : int, float
+        Guided-filter aggregation of the cost (px, intensity^2).
+    half_grids : bool
+        Per pixel the best half-grid (True) or every view averaged (False: no occlusion handling).
+    refine_iterations : int
+        Gauss-Newton steps (0: the parabola-refined labels).
+    refine_radius, refine_eps : int, float
+        The guided-filter window of the Gauss-Newton normal equations.
+    refine_interp : str
+        ``"cubic"`` or ``"linear"`` view interpolation in the refinement.
+    confidence_gap : float
+        Distance (px) beyond which a label counts as an alternative minimum in the confidence.
+    """
+
+    n_views: int = 9
+    disparity_range: tuple[float, float] = (-3.5, 3.5)
+    label_step: float = 0.1
+    truncation: float = 0.1
+    radius: int = 4
+    eps: float = 1e-4
+    half_grids: bool = True
+    refine_iterations: int = 4
+    refine_radius: int = 2
+    refine_eps: float = 1e-4
+    refine_interp: str = "cubic"
+    refine_window: str = "guided"
+    confidence_gap: float = 0.3
+    progress: bool = True
+    name: str = "occlusion-cv"
+
+    def __post_init__(self) -> None:
+        self.disparity_range = check_range(self.disparity_range)
+        if not isinstance(self.n_views, int) or self.n_views < 3 or self.n_views % 2 == 0:
+            raise InputError(f"n_views must be an odd integer >= 3, got {self.n_views!r}")
+        if not (isinstance(self.label_step, (int, float)) and 0 < self.label_step <= 1):
+            raise InputError(f"label_step must be in (0, 1] px, got {self.label_step!r}")
+        if not (isinstance(self.truncation, (int, float)) and self.truncation > 0):
+            raise InputError(f"truncation must be a positive number, got {self.truncation!r}")
+        for name in ("radius", "refine_radius", "refine_iterations"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+        if self.refine_interp not in ("cubic", "linear"):
+            raise InputError(f"refine_interp must be 'cubic' or 'linear', got {self.refine_interp!r}")
+        lo, hi = self.disparity_range
+        if (hi - lo) / self.label_step > 2048:
+            raise InputError(f"{(hi - lo) / self.label_step:.0f} labels: widen label_step or narrow the range")
+
+    @property
+    def labels(self) -> np.ndarray:
+        lo, hi = self.disparity_range
+        n = int(round((hi - lo) / self.label_step)) + 1
+        return np.linspace(lo, hi, max(n, 3))
+
+    def cost_volume(self, lf: LightField, *, interval: int | None = None):
+        """``(cost, subset, labels)``: the aggregated (L, H, W) cost per label of the original view grid's
+        disparity, the (L, H, W) uint8 index of the winning half-grid, and the labels."""
+        import cv2
+
+        k = grid_interval(lf, self.n_views, interval)
+        offsets, index = grid_views(lf, self.n_views, k)
+        masks = half_grid_masks(offsets) if self.half_grids else np.ones((1, len(offsets)), bool)
+        centre = grey(lf.centre_view)
+        views = [grey(lf.views[v, u]) for v, u in index]
+        gf = cv2.ximgproc.createGuidedFilter(centre, self.radius, float(self.eps)) if self.radius > 0 else None
+        # views with the same half-grid membership are summed once (a "sector"), then sectors per half-grid
+        sectors, sector_of = np.unique(masks.T, axis=0, return_inverse=True)
+        sector_of = sector_of.reshape(-1)
+        count = masks.sum(axis=1).astype(np.float32)
+        labels = self.labels
+        h, w = lf.size
+        cost = np.empty((labels.size, h, w), np.float32)
+        subset = np.empty((labels.size, h, w), np.uint8)
+        tau = float(self.truncation)
+        for li, d in enumerate(tqdm(labels, desc="occlusion cost", unit="label", leave=False,
+                                    disable=None if self.progress else True)):
+            acc = np.zeros((len(sectors), h, w), np.float32)
+            for m, (ov, ou) in enumerate(offsets):
+                diff = cv2.absdiff(shift_image(views[m], -d * ov, -d * ou), centre)
+                a = acc[sector_of[m]]
+                cv2.add(a, cv2.min(diff, tau), dst=a)
+            best = np.full((h, w), np.inf, np.float32)
+            best_s = np.zeros((h, w), np.uint8)
+            for s in range(len(masks)):
+                c = acc[sectors[:, s]].sum(axis=0) * (1.0 / count[s])
+                if gf is not None:
+                    c = gf.filter(c)
+                better = c < best
+                best[better] = c[better]
+                best_s[better] = s
+            cost[li], subset[li] = best, best_s
+        return cost, subset, labels, (offsets, masks, k)
+
+    def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
+        """(disparity, confidence), (H, W) float32 each; disparity per original view step (module doc)."""
+        from iimdepth.classical.subpixel import gauss_newton
+
+        cost, subset, labels, (offsets, masks, k) = self.cost_volume(lf, interval=interval)
+        d = subpixel_argmin(cost, labels)
+        conf = cost_confidence(cost, labels, d, self.confidence_gap)
+        if self.refine_iterations > 0:
+            idx = np.clip(np.rint((d - labels[0]) / (labels[1] - labels[0])).astype(np.int64), 0, labels.size - 1)
+            chosen = np.take_along_axis(subset, idx[None], 0)[0]
+            del cost, subset
+            _, index = grid_views(lf, self.n_views, k)
+            views = np.stack([grey(lf.views[v, u]) for v, u in index])
+            d = gauss_newton(views, offsets, grey(lf.centre_view), d, view_masks=masks, subset=chosen,
+                             iterations=self.refine_iterations, radius=self.refine_radius,
+                             eps=self.refine_eps, truncation=self.truncation, interp=self.refine_interp, window=self.refine_window,
+                             bounds=self.disparity_range)
+        return d.astype(np.float32), conf
+
+    def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
+        """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
+        return self.estimate_with_confidence(lf, interval=interval)[0]
+
