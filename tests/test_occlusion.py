@@ -80,12 +80,15 @@ def test_occlusion_aware_cost_on_an_edge(rng):
     far = np.zeros(gt.shape, bool)
     far[8:-8, 8:16] = far[8:-8, 32:40] = True
     bad = {}
-    for half in (True, False):
-        d = OcclusionCostVolume(half_grids=half, refine_iterations=0, progress=False).estimate(lf)
+    cost_only = dict(sgm_p2=0, fill_confidence=0, residual_labels=0, refine_iterations=0, progress=False)
+    for half in (True, False):  # the plain winner of the cost volume: what the cost alone gets right
+        d = OcclusionCostVolume(half_grids=half, **cost_only).estimate(lf)
         bad[half] = float(np.mean(np.abs(d - gt)[near] > 0.07))
         assert np.mean(np.abs(d - gt)[far] > 0.07) < 0.02
     # every view averaged, the occluder's texture pulls the faint background near the edge to its depth
-    assert bad[True] < 0.15 and bad[False] > 0.3 and bad[False] > 4 * bad[True], bad
+    assert bad[True] < 0.08 and bad[False] > bad[True] + 0.12, bad
+    d = OcclusionCostVolume(progress=False).estimate(lf)  # the whole method keeps it
+    assert np.mean(np.abs(d - gt)[near] > 0.07) < 0.05
 
 
 def test_gauss_newton_converges_on_a_slanted_plane():

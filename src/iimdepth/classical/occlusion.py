@@ -128,6 +128,17 @@ class OcclusionCostVolume:
         Guided-filter aggregation of the cost (px, intensity^2).
     half_grids : bool
         Per pixel the best half-grid (True) or every view averaged (False: no occlusion handling).
+    colour, colour_guide : bool
+        The absolute difference as the mean over the colour channels, and the RGB centre view as the
+        aggregation's guide (False: the grey image for both).
+    sgm_p1, sgm_p2, sgm_grad : float
+        Semi-global aggregation of the cost volume (`iimdepth.classical.sgm`; ``sgm_p2=0``: none):
+        penalties of a one-label change and of a jump (cost units), and the guide gradient that halves
+        the jump penalty.
+    fill_confidence, fill_radius : float, int
+        Pixels whose confidence is below ``fill_confidence`` take the weighted median (guided by the
+        centre view, `iimdepth.refine.weighted_median`) of the confident pixels within ``fill_radius``
+        (``fill_confidence=0``: none).
     refine_iterations : int
         Gauss-Newton steps (0: the parabola-refined labels).
     refine_radius, refine_eps : int, float
@@ -140,12 +151,22 @@ class OcclusionCostVolume:
 
     n_views: int = 9
     disparity_range: tuple[float, float] = (-3.5, 3.5)
-    label_step: float = 0.1
-    truncation: float = 0.1
+    label_step: float = 0.2
+    truncation: float = 0.05
     radius: int = 4
     eps: float = 1e-4
     half_grids: bool = True
-    refine_iterations: int = 4
+    colour: bool = False
+    colour_guide: bool = False
+    sgm_p1: float = 0.001
+    sgm_p2: float = 0.02
+    sgm_grad: float = 0.05
+    fill_confidence: float = 0.1
+    residual_half: float = 0.3
+    residual_labels: int = 13
+    residual_sgm: bool = True
+    fill_radius: int = 7
+    refine_iterations: int = 0
     refine_radius: int = 2
     refine_eps: float = 1e-4
     refine_interp: str = "cubic"
@@ -178,31 +199,52 @@ class OcclusionCostVolume:
         n = int(round((hi - lo) / self.label_step)) + 1
         return np.linspace(lo, hi, max(n, 3))
 
-    def cost_volume(self, lf: LightField, *, interval: int | None = None):
-        """``(cost, subset, labels)``: the aggregated (L, H, W) cost per label of the original view grid's
-        disparity, the (L, H, W) uint8 index of the winning half-grid, and the labels."""
+    def cost_volume(self, lf: LightField, *, interval: int | None = None, base: np.ndarray | None = None,
+                    labels: np.ndarray | None = None):
+        """``(cost, subset, labels, (offsets, masks, k))``: the aggregated (L, H, W) cost per label of the
+        original view grid's disparity, the (L, H, W) uint8 index of the winning half-grid, the labels,
+        and the views' offsets, half-grids and interval.
+
+        With ``base`` (H, W) the candidates are ``base + label`` per pixel (a residual volume around an
+        estimate; `labels` are then the offsets), the views resampled with `cv2.remap`.
+        """
         import cv2
 
         k = grid_interval(lf, self.n_views, interval)
         offsets, index = grid_views(lf, self.n_views, k)
         masks = half_grid_masks(offsets) if self.half_grids else np.ones((1, len(offsets)), bool)
-        centre = grey(lf.centre_view)
-        views = [grey(lf.views[v, u]) for v, u in index]
-        gf = cv2.ximgproc.createGuidedFilter(centre, self.radius, float(self.eps)) if self.radius > 0 else None
+        colour = self.colour and lf.channels == 3
+        pick = (lambda a: np.ascontiguousarray(a)) if colour else grey  # noqa: E731
+        centre = pick(lf.centre_view)
+        views = [pick(lf.views[v, u]) for v, u in index]
+        to_mean = np.full((1, 3), 1.0 / 3.0, np.float32)
+        guide = np.ascontiguousarray(lf.centre_view) if self.colour_guide and lf.channels == 3 else grey(lf.centre_view)
+        gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps)) if self.radius > 0 else None
         # views with the same half-grid membership are summed once (a "sector"), then sectors per half-grid
         sectors, sector_of = np.unique(masks.T, axis=0, return_inverse=True)
         sector_of = sector_of.reshape(-1)
         count = masks.sum(axis=1).astype(np.float32)
-        labels = self.labels
+        labels = self.labels if labels is None else np.asarray(labels, np.float64)
         h, w = lf.size
+        if base is not None:
+            base = np.asarray(base, np.float32)
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         cost = np.empty((labels.size, h, w), np.float32)
         subset = np.empty((labels.size, h, w), np.uint8)
         tau = float(self.truncation)
         for li, d in enumerate(tqdm(labels, desc="occlusion cost", unit="label", leave=False,
                                     disable=None if self.progress else True)):
             acc = np.zeros((len(sectors), h, w), np.float32)
+            dd = None if base is None else base + np.float32(d)
             for m, (ov, ou) in enumerate(offsets):
-                diff = cv2.absdiff(shift_image(views[m], -d * ov, -d * ou), centre)
+                if dd is None:
+                    shifted = shift_image(views[m], -d * ov, -d * ou)
+                else:
+                    shifted = cv2.remap(views[m], xx - dd * np.float32(ou), yy - dd * np.float32(ov), cv2.INTER_LINEAR,
+                                        borderMode=cv2.BORDER_REPLICATE)
+                diff = cv2.absdiff(shifted.reshape(centre.shape), centre)
+                if colour:
+                    diff = cv2.transform(diff, to_mean).reshape(h, w)
                 a = acc[sector_of[m]]
                 cv2.add(a, cv2.min(diff, tau), dst=a)
             best = np.full((h, w), np.inf, np.float32)
@@ -224,6 +266,26 @@ class OcclusionCostVolume:
         cost, subset, labels, (offsets, masks, k) = self.cost_volume(lf, interval=interval)
         d = subpixel_argmin(cost, labels)
         conf = cost_confidence(cost, labels, d, self.confidence_gap)
+        from iimdepth.classical.sgm import semi_global
+
+        if self.sgm_p2 > 0:
+            d = subpixel_argmin(semi_global(cost, grey(lf.centre_view), p1=self.sgm_p1, p2=self.sgm_p2,
+                                            grad_scale=self.sgm_grad), labels)
+        if self.residual_labels > 0:
+            from iimdepth.refine import weighted_median
+
+            base = weighted_median(d, lf.centre_view, radius=self.fill_radius)
+            base = np.where(np.abs(base - d) <= self.residual_half, base, d).astype(np.float32)
+            offs = np.linspace(-self.residual_half, self.residual_half, self.residual_labels)
+            rcost, _, _, _ = self.cost_volume(lf, interval=interval, base=base, labels=offs)
+            if self.sgm_p2 > 0 and self.residual_sgm:
+                rcost = semi_global(rcost, grey(lf.centre_view), p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
+            d = (base + subpixel_argmin(rcost, offs)).astype(np.float32)
+        if self.fill_confidence > 0:
+            from iimdepth.refine import weighted_median
+
+            filled = weighted_median(d, lf.centre_view, radius=self.fill_radius, mask=conf >= self.fill_confidence)
+            d = np.where(np.isfinite(filled) & (conf < self.fill_confidence), filled, d).astype(np.float32)
         if self.refine_iterations > 0:
             idx = np.clip(np.rint((d - labels[0]) / (labels[1] - labels[0])).astype(np.int64), 0, labels.size - 1)
             chosen = np.take_along_axis(subset, idx[None], 0)[0]
