@@ -1,4 +1,4 @@
-"""An occlusion-aware plane sweep over every view of the grid, with Gauss-Newton sub-pixel refinement.
+"""``occlusion-cv``: an occlusion-aware plane sweep over every view, semi-global aggregation, a finer sweep.
 
 The star cost volume (`iimdepth.classical.cost_volume`) compares the 32 star views with the centre
 view; near a depth edge the views in which the centre pixel is hidden by an occluder spoil the cost.
@@ -10,23 +10,29 @@ occluding edge near a pixel hides it only from the views on the occluder's side,
 one half-grid is free of occlusion (Kang, Szeliski and Chai, CVPR 2001, "shiftable windows and temporal
 selection"; Wang, Efros and Ramamoorthi, ICCV 2015, for light fields). Steps:
 
-1. Cost: per view the truncated absolute difference of the shifted grey view and the grey centre view,
-   summed per half-grid, divided by the half-grid's view count; each half-grid's slice is aggregated
-   by a guided filter (He et al., TPAMI 2013) guided by the centre view; the per-pixel minimum over
-   half-grids is the cost of the label.
-2. Winner-takes-all with parabolic sub-pixel refinement (`subpixel_argmin`).
-3. `iimdepth.classical.subpixel.gauss_newton`: per pixel a few Gauss-Newton steps on the robust
-   photometric error over the views of the half-grid chosen in step 1, with bicubic view
-   interpolation and an edge-aware window; it moves each pixel to the continuous disparity where its
-   warped views agree, which fronto-parallel labels and bilinear shifts only approximate.
+1. Cost: per view the truncated absolute difference of the shifted grey view and the grey centre view
+   (bilinear shifts), summed per half-grid and divided by its view count; each half-grid's slice is
+   aggregated by a guided filter (He et al., TPAMI 2013) guided by the centre view; the per-pixel
+   minimum over half-grids is the cost of the label. Labels every ``label_step`` px.
+2. Semi-global aggregation of that volume (`iimdepth.classical.sgm`, Hirschmueller 2008), winner takes
+   all, parabolic sub-pixel refinement.
+3. A finer sweep: candidates ``base + offset`` per pixel (``residual_labels`` offsets within
+   +-``residual_half`` px, so slanted surfaces are followed), ``base`` the weighted median of step 2
+   (`iimdepth.refine`) where it stays within that window; the same cost and aggregation, parabola.
+4. Pixels whose confidence (below) is under ``fill_confidence`` take the weighted median of their
+   confident neighbours.
+5. Optional (``refine_iterations``, off by default: it lost BadPix on the validation scenes):
+   `iimdepth.classical.subpixel.gauss_newton`, continuous Gauss-Newton steps on the photometric error
+   over the pixel's half-grid with bicubic interpolation.
 
-`estimate_with_confidence` also returns a confidence in 0..1 from the cost curve: ``1 -
-c_min / c_alt``, ``c_alt`` the lowest cost more than ``confidence_gap`` px away from the minimum (an
+`estimate_with_confidence` also returns a confidence in 0..1 from the local cost curve of step 1:
+``1 - c_min / c_alt``, ``c_alt`` the lowest cost more than ``confidence_gap`` px from the minimum (an
 unambiguous minimum gives values near 1; a flat or multi-modal curve, as in weak texture or at a
-repeated pattern, near 0).
+repeated pattern, near 0), and 0 where the final estimate lies more than ``confidence_gap`` px from
+that minimum (the cost does not vouch for it there).
 
 Measurements, the alternatives tried and which validation scenes chose each setting: docs/evaluation.md
-("The occlusion-aware default").
+("The occlusion-aware estimator").
 """
 
 from __future__ import annotations
@@ -139,8 +145,10 @@ class OcclusionCostVolume:
         Pixels whose confidence is below ``fill_confidence`` take the weighted median (guided by the
         centre view, `iimdepth.refine.weighted_median`) of the confident pixels within ``fill_radius``
         (``fill_confidence=0``: none).
+    residual_half, residual_labels, residual_sgm : float, int, bool
+        The finer sweep of step 3 (``residual_labels=0``: none) and whether it is aggregated semi-globally.
     refine_iterations : int
-        Gauss-Newton steps (0: the parabola-refined labels).
+        Gauss-Newton steps (0: none).
     refine_radius, refine_eps : int, float
         The guided-filter window of the Gauss-Newton normal equations.
     refine_interp : str
@@ -261,41 +269,43 @@ class OcclusionCostVolume:
 
     def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
         """(disparity, confidence), (H, W) float32 each; disparity per original view step (module doc)."""
-        from iimdepth.classical.subpixel import gauss_newton
-
-        cost, subset, labels, (offsets, masks, k) = self.cost_volume(lf, interval=interval)
-        d = subpixel_argmin(cost, labels)
-        conf = cost_confidence(cost, labels, d, self.confidence_gap)
         from iimdepth.classical.sgm import semi_global
+        from iimdepth.classical.subpixel import gauss_newton
+        from iimdepth.refine import weighted_median
 
-        if self.sgm_p2 > 0:
-            d = subpixel_argmin(semi_global(cost, grey(lf.centre_view), p1=self.sgm_p1, p2=self.sgm_p2,
-                                            grad_scale=self.sgm_grad), labels)
-        if self.residual_labels > 0:
-            from iimdepth.refine import weighted_median
+        guide = grey(lf.centre_view)
+        cost, subset, labels, (offsets, masks, k) = self.cost_volume(lf, interval=interval)
+        d_local = subpixel_argmin(cost, labels)
+        conf = cost_confidence(cost, labels, d_local, self.confidence_gap)
 
+        def aggregated(c):
+            if self.sgm_p2 <= 0:
+                return c
+            return semi_global(c, guide, p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
+
+        d = subpixel_argmin(aggregated(cost), labels) if self.sgm_p2 > 0 else d_local
+        if self.residual_labels > 0:  # a finer sweep around the smoothed estimate, per-pixel candidates
             base = weighted_median(d, lf.centre_view, radius=self.fill_radius)
             base = np.where(np.abs(base - d) <= self.residual_half, base, d).astype(np.float32)
             offs = np.linspace(-self.residual_half, self.residual_half, self.residual_labels)
-            rcost, _, _, _ = self.cost_volume(lf, interval=interval, base=base, labels=offs)
-            if self.sgm_p2 > 0 and self.residual_sgm:
-                rcost = semi_global(rcost, grey(lf.centre_view), p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
-            d = (base + subpixel_argmin(rcost, offs)).astype(np.float32)
-        if self.fill_confidence > 0:
-            from iimdepth.refine import weighted_median
-
-            filled = weighted_median(d, lf.centre_view, radius=self.fill_radius, mask=conf >= self.fill_confidence)
-            d = np.where(np.isfinite(filled) & (conf < self.fill_confidence), filled, d).astype(np.float32)
+            rcost = self.cost_volume(lf, interval=interval, base=base, labels=offs)[0]
+            d = (base + subpixel_argmin(aggregated(rcost) if self.residual_sgm else rcost, offs)).astype(np.float32)
+        if self.fill_confidence > 0:  # ambiguous pixels from their confident neighbours
+            low = conf < self.fill_confidence
+            filled = weighted_median(d, lf.centre_view, radius=self.fill_radius, mask=~low)
+            d = np.where(np.isfinite(filled) & low, filled, d).astype(np.float32)
         if self.refine_iterations > 0:
             idx = np.clip(np.rint((d - labels[0]) / (labels[1] - labels[0])).astype(np.int64), 0, labels.size - 1)
             chosen = np.take_along_axis(subset, idx[None], 0)[0]
             del cost, subset
-            _, index = grid_views(lf, self.n_views, k)
+            index = grid_views(lf, self.n_views, k)[1]
             views = np.stack([grey(lf.views[v, u]) for v, u in index])
-            d = gauss_newton(views, offsets, grey(lf.centre_view), d, view_masks=masks, subset=chosen,
-                             iterations=self.refine_iterations, radius=self.refine_radius,
-                             eps=self.refine_eps, truncation=self.truncation, interp=self.refine_interp, window=self.refine_window,
+            d = gauss_newton(views, offsets, guide, d, view_masks=masks, subset=chosen,
+                             iterations=self.refine_iterations, radius=self.refine_radius, eps=self.refine_eps,
+                             truncation=self.truncation, interp=self.refine_interp, window=self.refine_window,
                              bounds=self.disparity_range)
+        # where the result left the local cost's minimum, the cost does not vouch for it
+        conf = np.where(np.abs(d - d_local) > self.confidence_gap, np.float32(0), conf).astype(np.float32)
         return d.astype(np.float32), conf
 
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
