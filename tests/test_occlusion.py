@@ -158,3 +158,6 @@ def test_star_only_folder_cli(tmp_path, rng):
     assert (tmp_path / "ev" / "results.csv").read_text().count("star") >= 2
     pr = run("predict", str(folder), "--out", str(tmp_path / "pr"))
     assert pr.returncode == 0, pr.stderr
+    rn = run("run", str(folder), "--out", str(tmp_path / "rn"))  # the default method reads the star
+    assert rn.returncode == 0, rn.stderr
+    assert (tmp_path / "rn" / "metrics.json").is_file()

@@ -261,8 +261,11 @@ def test_default_method_choice_is_explicit(monkeypatch):
     assert info == {"name": "cnn3d2d-cv", "choice": "default"}
     monkeypatch.setitem(methods._REGISTRY, "cnn3d2d-cv", f"{__name__}:_no_weights")
     method, info = choose_method(None)
-    assert info["name"] == "cost-volume"
+    assert info["name"] == "occlusion-cv"
     assert info["choice"].startswith("default fallback") and "cnn3d2d-cv" in info["choice"]
+    monkeypatch.setitem(methods._REGISTRY, "occlusion-cv", f"{__name__}:_no_weights")
+    method, info = choose_method(None)
+    assert info["name"] == "cost-volume"
     monkeypatch.setitem(methods._REGISTRY, "cost-volume", f"{__name__}:_no_weights")
     method, info = choose_method(None)
     assert info["name"] == "epi-st" and "cost-volume" in info["choice"]

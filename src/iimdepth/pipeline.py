@@ -80,9 +80,10 @@ STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metri
 #: (never trained on) MSE x100 15.1 vs 39.2 for cost-volume, BadPix(0.07) 18.2 vs 19.8 %, BadPix(0.03)
 #: 36.0 vs 41.0 %; on six synthetic test scenes MSE x100 1.5-6.1x lower and BadPix(0.07) lower on five
 #: (README "Beyond the paper"). The network alone (`--method cnn3d2d`) has the lowest MSE on some scenes
-#: but BadPix(0.07) 60 % on antinous. Without the weights (or torch) the fallback is cost-volume, then
-#: epi-st.
-DEFAULT_METHODS = ("cnn3d2d-cv", "cost-volume", "epi-st")
+#: but BadPix(0.07) 60 % on antinous. Without the weights (or torch) the fallback is occlusion-cv (no
+#: network; BadPix(0.07) below cnn3d2d-cv's on antinous and five of the six test scenes, MSE above it:
+#: docs/evaluation.md), then cost-volume, then epi-st.
+DEFAULT_METHODS = ("cnn3d2d-cv", "occlusion-cv", "cost-volume", "epi-st")
 #: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
 #: The network has seen no real microscope views (synthetic training data only): on the real antleg
 #: capture its estimate spans -2.5..+1.3 px per view step, beyond the +-1 px the optics allow, and the
