@@ -267,6 +267,22 @@ class OcclusionCostVolume:
             cost[li], subset[li] = best, best_s
         return cost, subset, labels, (offsets, masks, k)
 
+    def sweep_around(self, lf: LightField, d: np.ndarray, half: float, n: int, *,
+                     interval: int | None = None) -> np.ndarray:
+        """Step 3 of the module doc: the best of ``n`` candidates ``base + offset`` per pixel, offsets within
+        +-``half`` px, ``base`` the weighted median of ``d`` where it stays within ``half`` of it."""
+        from iimdepth.classical.sgm import semi_global
+        from iimdepth.refine import weighted_median
+
+        d = np.asarray(d, np.float32)
+        base = weighted_median(d, lf.centre_view, radius=self.fill_radius)
+        base = np.where(np.abs(base - d) <= half, base, d).astype(np.float32)
+        offs = np.linspace(-half, half, n)
+        rcost = self.cost_volume(lf, interval=interval, base=base, labels=offs)[0]
+        if self.sgm_p2 > 0 and self.residual_sgm:
+            rcost = semi_global(rcost, grey(lf.centre_view), p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
+        return (base + subpixel_argmin(rcost, offs)).astype(np.float32)
+
     def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
         """(disparity, confidence), (H, W) float32 each; disparity per original view step (module doc)."""
         from iimdepth.classical.sgm import semi_global
@@ -284,12 +300,8 @@ class OcclusionCostVolume:
             return semi_global(c, guide, p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
 
         d = subpixel_argmin(aggregated(cost), labels) if self.sgm_p2 > 0 else d_local
-        if self.residual_labels > 0:  # a finer sweep around the smoothed estimate, per-pixel candidates
-            base = weighted_median(d, lf.centre_view, radius=self.fill_radius)
-            base = np.where(np.abs(base - d) <= self.residual_half, base, d).astype(np.float32)
-            offs = np.linspace(-self.residual_half, self.residual_half, self.residual_labels)
-            rcost = self.cost_volume(lf, interval=interval, base=base, labels=offs)[0]
-            d = (base + subpixel_argmin(aggregated(rcost) if self.residual_sgm else rcost, offs)).astype(np.float32)
+        if self.residual_labels > 0:
+            d = self.sweep_around(lf, d, self.residual_half, self.residual_labels, interval=interval)
         if self.fill_confidence > 0:  # ambiguous pixels from their confident neighbours
             low = conf < self.fill_confidence
             filled = weighted_median(d, lf.centre_view, radius=self.fill_radius, mask=~low)
