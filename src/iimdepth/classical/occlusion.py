@@ -167,7 +167,7 @@ class OcclusionCostVolume:
     colour: bool = False
     colour_guide: bool = False
     sgm_p1: float = 0.001
-    sgm_p2: float = 0.02
+    sgm_p2: float = 0.01
     sgm_grad: float = 0.05
     fill_confidence: float = 0.1
     residual_half: float = 0.3
