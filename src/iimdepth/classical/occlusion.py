@@ -42,19 +42,13 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from iimdepth.classical import check_range, grey, shift_image
+from iimdepth.classical import check_lightfield, check_range, grey, shift_image
+from iimdepth.classical.cost_volume import subpixel_argmin
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
 #: normals (dv, du) of the four lines through the centre that split the grid into half-grids
 HALF_GRID_NORMALS = ((0, 1), (1, 0), (1, 1), (1, -1))
-
-
-def grid_interval(lf: LightField, n_views: int, interval: int | None) -> int:
-    """The view interval k of the ``n_views`` x ``n_views`` grid used (default: the largest that fits)."""
-    from iimdepth.classical import check_lightfield
-
-    return check_lightfield(lf, n_views, interval)
 
 
 def grid_views(lf: LightField, n_views: int, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,12 +91,6 @@ def half_grid_masks(offsets: np.ndarray) -> np.ndarray:
     masks = masks[keep]
     _, first = np.unique(masks, axis=0, return_index=True)  # and duplicates (a one-line star)
     return masks[np.sort(first)]
-
-
-def subpixel_argmin(cost: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    from iimdepth.classical.cost_volume import subpixel_argmin as _sa
-
-    return _sa(cost, labels)
 
 
 def cost_confidence(cost: np.ndarray, labels: np.ndarray, disparity: np.ndarray, gap: float) -> np.ndarray:
@@ -218,7 +206,7 @@ class OcclusionCostVolume:
         """
         import cv2
 
-        k = grid_interval(lf, self.n_views, interval)
+        k = check_lightfield(lf, self.n_views, interval)  # the grid's interval: the largest that fits
         offsets, index = grid_views(lf, self.n_views, k)
         masks = half_grid_masks(offsets) if self.half_grids else np.ones((1, len(offsets)), bool)
         colour = self.colour and lf.channels == 3
@@ -236,6 +224,8 @@ class OcclusionCostVolume:
         h, w = lf.size
         if base is not None:
             base = np.asarray(base, np.float32)
+            if base.shape != (h, w) or not np.isfinite(base).all():
+                raise InputError(f"base disparity must be a finite {h}x{w} map, got {base.shape}")
             yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         cost = np.empty((labels.size, h, w), np.float32)
         subset = np.empty((labels.size, h, w), np.uint8)
@@ -293,13 +283,9 @@ class OcclusionCostVolume:
         cost, subset, labels, (offsets, masks, k) = self.cost_volume(lf, interval=interval)
         d_local = subpixel_argmin(cost, labels)
         conf = cost_confidence(cost, labels, d_local, self.confidence_gap)
-
-        def aggregated(c):
-            if self.sgm_p2 <= 0:
-                return c
-            return semi_global(c, guide, p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad)
-
-        d = subpixel_argmin(aggregated(cost), labels) if self.sgm_p2 > 0 else d_local
+        d = d_local
+        if self.sgm_p2 > 0:
+            d = subpixel_argmin(semi_global(cost, guide, p1=self.sgm_p1, p2=self.sgm_p2, grad_scale=self.sgm_grad), labels)
         if self.residual_labels > 0:
             d = self.sweep_around(lf, d, self.residual_half, self.residual_labels, interval=interval)
         if self.fill_confidence > 0:  # ambiguous pixels from their confident neighbours
