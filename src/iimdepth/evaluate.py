@@ -6,6 +6,11 @@ The building blocks are plain functions so that the pipeline and the comparison 
 * `run_method` times one method (any `iimdepth.methods.DepthMethod`) on one light field;
 * `refine_wmf` applies the paper's weighted median filter guided by the centre view;
 * `score` computes every metric of `iimdepth.metrics` for one map (GT metrics only where GT exists);
+* `heldout_score` is the no-ground-truth score of `iimdepth.consistency` on the views a method did not
+  read; `evaluate` adds it to every row, and `rank_correlations` measures how well it ranks the methods
+  of a scene as the ground truth does (Spearman's rho against BadPix(0.07) and MSE x100);
+* methods that give a confidence (`iimdepth.methods.estimate`) get its sparsification curve
+  (`iimdepth.metrics.sparsification`), drawn per scene by `sparsification_figure`;
 * `evaluate` runs methods x scenes (raw and, with ``wmf=True``, WMF-filtered) and returns `Evaluation`;
 * `write_results` writes ``results.md``, ``results.csv``, ``results.json`` and one figure per scene.
 
@@ -42,6 +47,8 @@ METRIC_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("badpix_0.01", "BadPix 0.01 (%)", "{:.2f}"),
     ("de", "DE (bits)", "{:.3f}"),
     ("psd", "PSD", "{:.3f}"),
+    ("heldout_mae", "held-out MAE", "{:.5f}"),
+    ("badpix_0.07_kept80", "BadPix 0.07, 80 % most confident (%)", "{:.2f}"),
 )
 
 GT_ROW = "ground truth"
@@ -58,6 +65,7 @@ class Row:
     metrics: dict[str, float]
     disparity: np.ndarray | None = field(default=None, repr=False)
     cpu_s: float | None = None
+    sparsification: dict | None = field(default=None, repr=False)
 
     @property
     def label(self) -> str:
@@ -67,6 +75,8 @@ class Row:
         d = {"scene": self.scene, "method": self.method, "wmf": self.wmf, "runtime_s": self.runtime_s,
              "cpu_s": self.cpu_s}
         d.update({k: self.metrics.get(k) for k, _, _ in METRIC_COLUMNS})
+        if self.sparsification is not None:
+            d["sparsification"] = self.sparsification
         return d
 
 
@@ -116,15 +126,29 @@ def load_scene(path: str | os.PathLike) -> LightField:
 
 
 # -- stages --------------------------------------------------------------------------------------------
-def run_method(method, lf: LightField, *, interval: int | None = None) -> tuple[np.ndarray, float]:
-    """Run `method` (a `DepthMethod`) on `lf`; return (disparity float32 (H, W), wall-clock seconds)."""
+def run_method(method, lf: LightField, *, interval: int | None = None
+               ) -> tuple[np.ndarray, float, np.ndarray | None]:
+    """Run `method` (a `DepthMethod`) on `lf`; return (disparity float32 (H, W), wall-clock seconds,
+    confidence (H, W) or None where the method gives none: `iimdepth.methods.estimate`)."""
+    from iimdepth.methods import estimate
+
     t0 = time.perf_counter()
-    d = method.estimate(lf, interval=interval)
-    dt = time.perf_counter() - t0
-    d = np.asarray(d)
-    if d.shape != lf.size:
-        raise InputError(f"method {getattr(method, 'name', method)!r} returned shape {d.shape}, expected {lf.size}")
-    return d.astype(np.float32, copy=False), dt
+    d, conf = estimate(method, lf, interval=interval)
+    return d, time.perf_counter() - t0, conf
+
+
+def heldout_score(lf: LightField, disparity: np.ndarray, method, *, interval: int | None = None,
+                  border: int = M.HCI_BORDER) -> float | None:
+    """`iimdepth.consistency` ``heldout_views_mae`` of `disparity` on the views `method` did not read
+    (inside the metrics' border; None where no view is held out)."""
+    from iimdepth.consistency import heldout_consistency
+    from iimdepth.methods import views_read
+
+    h, w = disparity.shape
+    b = border if 2 * border < min(h, w) else 0
+    mask = M.evaluation_mask((h, w), border=b)
+    return heldout_consistency(lf, disparity, views_read(method, lf, interval=interval), mask=mask,
+                               keep_map=False).heldout_views_mae
 
 
 def refine_wmf(disparity: np.ndarray, lf: LightField, **options: Any) -> tuple[np.ndarray, float]:
@@ -246,26 +270,37 @@ def evaluate(
             loaded[name] = LightField(lf.views[vc : vc + 1, uc : uc + 1].copy(), disparity=lf.disparity,
                                       meta=lf.meta)
             gt = lf.disparity
-            if gt is not None:
-                rows.append(Row(name, GT_ROW, False, None, score(gt, None, border=border),
-                                gt if keep_maps else None))
+
+            def scored(d, m, conf):
+                out = score(d, gt, border=border)
+                out["heldout_mae"] = heldout_score(lf, d, m, interval=interval, border=border)
+                curve = None
+                if conf is not None and gt is not None:
+                    curve = M.sparsification(d, gt, conf, border=border)
+                    out["badpix_0.07_kept80"] = curve["badpix_kept_80"]
+                return out, curve
+
+            if gt is not None:  # the GT's own held-out score: the floor set by noise and occlusions
+                rows.append(Row(name, GT_ROW, False, None, scored(gt, objs[0], None)[0], gt if keep_maps else None))
             for m in objs:
                 mname = getattr(m, "name", type(m).__name__)
                 bar.set_postfix_str(f"{name}: {mname}")
                 c0 = time.process_time()
                 try:
-                    d, dt = run_method(m, lf, interval=interval)
+                    d, dt, conf = run_method(m, lf, interval=interval)
                 except InputError as exc:  # name the scene it failed on
                     raise naming(src if not isinstance(src, LightField) else name, exc) from None
                 c1 = time.process_time()
-                rows.append(Row(name, mname, False, dt, score(d, gt, border=border), d if keep_maps else None,
-                                cpu_s=c1 - c0))
+                metrics, curve = scored(d, m, conf)
+                rows.append(Row(name, mname, False, dt, metrics, d if keep_maps else None, cpu_s=c1 - c0,
+                                sparsification=curve))
                 if wmf:
                     c2 = time.process_time()
                     f, ft = refine_wmf(d, lf, **wopts)
                     c3 = time.process_time()
-                    rows.append(Row(name, mname, True, dt + ft, score(f, gt, border=border),
-                                    f if keep_maps else None, cpu_s=(c1 - c0) + (c3 - c2)))
+                    metrics, curve = scored(f, m, conf)
+                    rows.append(Row(name, mname, True, dt + ft, metrics, f if keep_maps else None,
+                                    cpu_s=(c1 - c0) + (c3 - c2), sparsification=curve))
                 bar.update(1)
     finally:
         bar.close()
@@ -322,6 +357,49 @@ def json_text(ev: Evaluation) -> str:
 
     data = {"settings": ev.settings, "rows": [{k: clean(v) for k, v in r.as_dict().items()} for r in ev.rows]}
     return json.dumps(data, indent=2, default=str) + "\n"
+
+
+# -- the no-GT score against the truth ------------------------------------------------------------------
+def rank_correlations(rows: Sequence[Row], *, wmf: bool | None = False) -> dict[str, dict[str, Any]]:
+    """Per scene with GT, Spearman's rank correlation between ``heldout_mae`` and each of BadPix(0.07)
+    and MSE x100 over the scene's method rows (GT row left out); ``wmf``: only raw rows (False), only
+    filtered ones (True), or both (None). Scenes with fewer than 3 scored rows get no entry."""
+    from scipy.stats import spearmanr
+
+    out: dict[str, dict[str, Any]] = {}
+    for scene in dict.fromkeys(r.scene for r in rows):
+        sel = [r for r in rows if r.scene == scene and r.method != GT_ROW and (wmf is None or r.wmf == wmf)
+               and r.metrics.get("heldout_mae") is not None and "badpix_0.07" in r.metrics]
+        if len(sel) < 3:
+            continue
+        score_ = [r.metrics["heldout_mae"] for r in sel]
+        entry: dict[str, Any] = {"rows": [r.label for r in sel]}
+        for key in ("badpix_0.07", "mse_x100"):
+            rho = spearmanr(score_, [r.metrics[key] for r in sel]).statistic
+            entry[key] = None if not np.isfinite(rho) else float(rho)
+        out[scene] = entry
+    return out
+
+
+def _rank_section(rows: Sequence[Row]) -> str:
+    parts = []
+    for wmf, what in ((False, "the methods' raw maps"), (None, "raw and WMF-filtered maps together")):
+        rc = rank_correlations(rows, wmf=wmf)
+        if not rc:
+            continue
+        lines = [f"\n## Held-out-view score against the truth ({what})\n",
+                 "Spearman's rank correlation, per scene across its maps, between `heldout_mae` (no ground "
+                 "truth: `iimdepth.consistency`) and the ground-truth errors (1: the same order).\n",
+                 "| scene | maps | rho with BadPix 0.07 | rho with MSE x100 |", "|---|---:|---:|---:|"]
+        for scene, e in rc.items():
+            lines.append(f"| {scene} | {len(e['rows'])} | {_fmt(e['badpix_0.07'], '{:.3f}')} | "
+                         f"{_fmt(e['mse_x100'], '{:.3f}')} |")
+        for key in ("badpix_0.07", "mse_x100"):
+            vals = [e[key] for e in rc.values() if e[key] is not None]
+            if vals:
+                lines.append(f"\nMean over {len(vals)} scenes, rho with {key}: {np.mean(vals):.3f}")
+        parts.append("\n".join(lines) + "\n")
+    return "".join(parts)
 
 
 # -- figures -----------------------------------------------------------------------------------------
@@ -388,6 +466,38 @@ def figure_grid(
     return Path(path)
 
 
+def sparsification_figure(rows: Sequence[Row], path: str | os.PathLike, *, title: str | None = None,
+                          dpi: int = 80) -> Path:
+    """BadPix(0.07) and MSE x100 of the pixels kept against the fraction removed, least confident first,
+    one line per row with a curve (`Row.sparsification`), its oracle dotted in the same colour."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from iimdepth.io.atomic import atomic_path
+
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    for i, r in enumerate(r for r in rows if r.sparsification):
+        sp, colour = r.sparsification, f"C{i % 10}"
+        x = 100.0 * np.asarray(sp["removed"])
+        for ax, key in zip(axes, ("badpix", "mse_x100")):
+            ax.plot(x, sp[key], color=colour, label=f"{r.label} (AUSE {sp['ause_' + key]:.2f})")
+            ax.plot(x, sp[f"oracle_{key}"], color=colour, linestyle=":", linewidth=1)
+    for ax, label in zip(axes, ("BadPix 0.07 of the pixels kept (%)", "MSE x100 of the pixels kept")):
+        ax.set_xlabel("pixels removed, least confident first (%)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
+    fig.suptitle((title + ": " if title else "") + "sparsification (dotted: oracle order)", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=dpi, format="png")
+    plt.close(fig)
+    return Path(path)
+
+
 def write_results(
     ev: Evaluation, out_dir: str | os.PathLike, *, figures: bool = True, dpi: int = 80
 ) -> dict[str, Path]:
@@ -403,8 +513,12 @@ def write_results(
         f"\nMetrics ignore a {ev.settings.get('border')} px border. MSE x100, RMSE and BadPix need ground "
         "truth; DE (bits) and PSD are of the 8-bit depth image. Runtime: wall-clock seconds of the method "
         "(plus the WMF for WMF rows); CPU: process CPU seconds over all threads (less sensitive to other "
-        "load on the machine).\n"
+        "load on the machine). held-out MAE: `iimdepth.consistency` (no ground truth), the mean absolute "
+        "difference to the centre view of the views the method did not read, warped with its map (the "
+        "ground-truth row: with the first method's star). BadPix 0.07, 80 % most confident: of the pixels "
+        "whose confidence is in the top 80 % (methods that give one).\n"
     )
+    md += _rank_section(ev.rows)
     with atomic_dir(out, overwrite=True, manifest=True) as tmp:
         written["markdown"] = write_text_atomic(tmp / "results.md", md)
         written["csv"] = write_text_atomic(tmp / "results.csv", csv_text(ev.rows))
@@ -415,4 +529,8 @@ def write_results(
                         if r.scene == name and r.method != GT_ROW and r.disparity is not None]
                 safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
                 written[f"figure:{name}"] = figure_grid(lf, maps, tmp / f"figure_{safe}.png", title=name, dpi=dpi)
+                curves = [r for r in ev.rows if r.scene == name and r.sparsification]
+                if curves:
+                    written[f"sparsification:{name}"] = sparsification_figure(
+                        curves, tmp / f"sparsification_{safe}.png", title=name, dpi=dpi)
     return {k: out / Path(v).name for k, v in written.items()}

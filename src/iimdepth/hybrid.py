@@ -165,8 +165,25 @@ class NetworkCostVolume:
         """The compute path of the network inside (`iimdepth.models.inference.CNNMethod.compute`)."""
         return self.net.compute
 
+    @property
+    def n_views(self) -> int:
+        """Views per star direction read (network and cost volume: the larger star holds the smaller)."""
+        return max(int(getattr(self.net, "n_views", 9)), int(self.cv.n_views))
+
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
+        return self._refine(lf, interval)[0]
+
+    def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
+        """``(disparity, confidence)``: the confidence from the last residual volume and the map's local
+        smoothness (`iimdepth.confidence.residual_confidence`), no extra work."""
+        from iimdepth.confidence import residual_confidence
+
+        d, cost = self._refine(lf, interval)
+        return d, residual_confidence(cost, d)
+
+    def _refine(self, lf: LightField, interval: int | None):
+        """(disparity, the last residual cost volume or None): the steps of the module doc."""
         from iimdepth.classical.cost_volume import subpixel_argmin
         from iimdepth.refine import weighted_median
 
@@ -181,10 +198,11 @@ class NetworkCostVolume:
 
         if self.window > 0:
             d = windowed_argmin(self.cv, lf, smoothed(d, self.window), self.window, self.step, interval=interval)
+        cost = None
         for half, n in self.passes:
             base = smoothed(d, half)
             offsets = np.linspace(-half, half, n)
             cost = self.cv.cost_volume(lf, interval=interval, base=base, labels=offsets)
             d = base + subpixel_argmin(cost, offsets)
-        return d.astype(np.float32)
+        return d.astype(np.float32), cost
 

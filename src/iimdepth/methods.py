@@ -5,6 +5,16 @@ disparity of the centre view in pixels per step of ``lf``'s own view grid (HCI s
 method that works on a star at interval k divides by k before returning). ``interval=None`` lets the
 method pick the largest star interval that fits (`LightField.max_star_interval`).
 
+Two optional parts of the interface, each used where present:
+
+* ``estimate_with_confidence(lf, *, interval=None) -> (disparity, confidence)``: the same disparity and
+  a per-pixel confidence in [0, 1] (higher: more likely right), written by ``iimdepth run`` as
+  ``confidence.tif`` and scored by ``iimdepth evaluate`` with the sparsification curve
+  (`iimdepth.metrics.sparsification`). `estimate` calls it for every method.
+* Which views a method reads (`views_read`): ``views_read(lf, *, interval)`` where defined, else the
+  star of the method's ``n_views`` (default 9) per direction at the interval used. The views it does
+  not read are held out for the no-ground-truth score (`iimdepth.consistency`).
+
 Entries are ``"module:factory"`` strings imported on first use, so listing methods imports no torch.
 Add a method by adding one line to `_REGISTRY`; a factory is a class or function taking keyword options
 (a `TypeError` from it is reported as a bad option by `get_method`).
@@ -41,6 +51,40 @@ _REGISTRY: dict[str, str] = {
     "epiorm": "iimdepth.models.epiorm:method",
     "manet": "iimdepth.models.manet:method",
 }
+
+
+def estimate(method: DepthMethod, lf: LightField, *, interval: int | None = None
+             ) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(disparity, confidence or None)`` of `method` on `lf`: its ``estimate_with_confidence`` where it
+    has one, else its ``estimate`` and no confidence. Shapes and the confidence's range are checked."""
+    if hasattr(method, "estimate_with_confidence"):
+        d, conf = method.estimate_with_confidence(lf, interval=interval)
+        conf = np.asarray(conf, np.float32)
+        if conf.shape != lf.size:
+            raise InputError(f"method {method.name!r} returned a confidence of shape {conf.shape}, expected {lf.size}")
+        conf = np.clip(np.nan_to_num(conf, nan=0.0), 0.0, 1.0)
+    else:
+        d, conf = method.estimate(lf, interval=interval), None
+    d = np.asarray(d, np.float32)
+    if d.shape != lf.size:
+        raise InputError(f"method {getattr(method, 'name', method)!r} returned shape {d.shape}, expected {lf.size}")
+    return d, conf
+
+
+def views_read(method: DepthMethod, lf: LightField, *, interval: int | None = None) -> np.ndarray:
+    """(K, 2) int array of the (v, u) views of `lf` that `method` reads at `interval` (module doc).
+
+    ``interval=None`` is the interval the method picks itself (the largest that fits its star).
+    """
+    if hasattr(method, "views_read"):
+        return np.asarray(method.views_read(lf, interval=interval), np.int64).reshape(-1, 2)
+    from iimdepth.lightfield import star_offsets
+
+    n = int(getattr(method, "n_views", 9))
+    k = lf.max_star_interval(n) if interval is None else int(interval)
+    if k < 1:
+        raise InputError(f"a star of {n} views per direction does not fit a {lf.grid[0]}x{lf.grid[1]} view grid")
+    return (star_offsets(n, k) + np.array(lf.centre_index)).reshape(-1, 2)
 
 
 def register(name: str, target: str) -> None:

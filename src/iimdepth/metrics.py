@@ -8,6 +8,11 @@ ignored too. On the remaining pixels, with ``e = estimate - gt``:
 * ``rmse = sqrt(mean(e^2))`` (the paper's Table 1)
 * ``badpix(t) = 100 * mean(|e| > t)`` (percent), for t = 0.07, 0.03, 0.01
 
+A confidence map (higher: more trusted) is scored by its sparsification curve (as in depth-uncertainty
+work, e.g. Poggi et al., CVPR 2020): the error of the pixels left after removing the least confident
+fraction f, for f = 0 .. 0.9, beside the oracle curve that removes the truly worst pixels first
+(`sparsification`); a useful confidence makes the curve fall, and the closer to the oracle the better.
+
 Without ground truth (the paper's Table 2 and Fig. 9):
 
 * ``discrete_entropy``: ``DE = -sum_i p(i) log2 p(i)`` over the 256 grey levels of the 8-bit depth
@@ -124,6 +129,55 @@ def error_metrics(
     for t in thresholds:
         out[f"badpix_{t:g}"] = float(100.0 * np.mean(np.abs(e) > t))
     return out
+
+
+#: Fractions of pixels removed, least confident first, at which `sparsification` measures the error.
+SPARSIFICATION_FRACTIONS = tuple(round(0.05 * i, 2) for i in range(19))  # 0, 0.05, ..., 0.9
+
+
+def sparsification(
+    estimate, gt, confidence, *, threshold: float = 0.07, fractions=SPARSIFICATION_FRACTIONS,
+    border: int = HCI_BORDER, mask=None,
+) -> dict[str, list[float] | float]:
+    """The sparsification curve of `confidence` (H, W) for `estimate` against `gt` (module doc).
+
+    Returns ``removed`` (the fractions), ``badpix`` and ``mse_x100`` of the pixels kept at each fraction,
+    the same for the ``oracle`` order (``oracle_badpix``, ``oracle_mse_x100``: the best any confidence
+    could do), ``badpix_kept_80`` (BadPix(`threshold`) of the 80 % most confident pixels, with
+    ``badpix_all``), and ``ause_badpix`` / ``ause_mse_x100``: the area between curve and oracle over the
+    fractions (lower is better). Ties in confidence are broken by pixel order (stable sort).
+    """
+    conf = _as_map(np.asarray(confidence), "confidence")
+    est = _as_map(estimate, "estimate")
+    if conf.shape != est.shape:
+        raise InputError(f"confidence has shape {conf.shape} but the estimate has {est.shape}")
+    e = np.abs(errors(est, gt, border=border, mask=mask))
+    keep = evaluation_mask(est.shape, border=border, mask=mask) & np.isfinite(np.asarray(gt))
+    c = np.nan_to_num(conf[keep].astype(np.float64), nan=-np.inf)
+    fr = np.asarray(fractions, np.float64)
+    if fr.ndim != 1 or fr.size < 2 or (fr < 0).any() or (fr >= 1).any():
+        raise InputError(f"fractions must be at least two values in [0, 1), got {fractions!r}")
+    n = e.size
+
+    def curve(order: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        se = e[order]
+        bad = np.cumsum(se > threshold)
+        sq = np.cumsum(se * se)
+        k = np.maximum(1, np.rint((1.0 - fr) * n).astype(np.int64))
+        return 100.0 * bad[k - 1] / k, 100.0 * sq[k - 1] / k
+
+    bp, ms = curve(np.argsort(-c, kind="stable"))
+    obp, oms = curve(np.argsort(e, kind="stable"))
+    k80 = max(1, int(round(0.8 * n)))
+    top = np.argsort(-c, kind="stable")[:k80]
+    return {
+        "removed": fr.tolist(), "badpix": bp.tolist(), "mse_x100": ms.tolist(),
+        "oracle_badpix": obp.tolist(), "oracle_mse_x100": oms.tolist(),
+        "badpix_all": float(100.0 * np.mean(e > threshold)),
+        "badpix_kept_80": float(100.0 * np.mean(e[top] > threshold)),
+        "ause_badpix": float(np.trapezoid(bp - obp, fr)), "ause_mse_x100": float(np.trapezoid(ms - oms, fr)),
+        "threshold": float(threshold),
+    }
 
 
 def to_8bit(image: np.ndarray, *, value_range: tuple[float, float] | None = None) -> np.ndarray:

@@ -191,3 +191,12 @@ class StarCostVolume:
         cost = self.cost_volume(lf, interval=interval)
         return subpixel_argmin(cost, self.labels)
 
+    def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
+        """``(disparity, confidence)``, (H, W) float32 each: the confidence of the same volume
+        (`iimdepth.confidence.cost_volume_confidence`: peak ratio and local smoothness)."""
+        from iimdepth.confidence import cost_volume_confidence
+
+        cost = self.cost_volume(lf, interval=interval)
+        d = subpixel_argmin(cost, self.labels)
+        return d, cost_volume_confidence(cost, d)
+
