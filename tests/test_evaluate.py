@@ -71,7 +71,7 @@ def test_scene_without_gt_gets_de_and_psd_only(rng, tmp_path):
     lf = _lf(rng, gt=False)
     ev = evaluate([("nogt", lf)], [Constant()], wmf=False, progress=False)
     assert [r.method for r in ev.rows] == ["constant"]
-    assert set(ev.rows[0].metrics) == {"de", "psd"}
+    assert set(ev.rows[0].metrics) == {"de", "psd", "heldout_mae"}  # the no-GT score needs no GT
     md = markdown_table(ev.rows)
     assert "| nogt | constant | no | – | – |" in md
     written = write_results(ev, tmp_path / "out")
@@ -166,3 +166,40 @@ def test_antinous_crop_accuracy(antinous):
     raw, filt = ev.rows[1], ev.rows[2]
     assert raw.metrics["badpix_0.07"] < 40 and raw.metrics["mse_x100"] < 40
     assert filt.metrics["mse_x100"] <= raw.metrics["mse_x100"] * 1.05
+
+
+def test_heldout_score_ranks_disturbed_maps_and_sparsification_is_drawn(tmp_path):
+    """The no-GT column orders maps as their GT errors do (Spearman 1 here), and a method with a
+    confidence gets its sparsification curve, the 80 % column and a figure."""
+    from iimdepth.evaluate import rank_correlations
+    from iimdepth.synth import generate
+
+    lf = generate(4, size=48, views=9, noise_sigma=0.0)
+
+    class Noisy(Offset):
+        def estimate(self, lf, *, interval=None):
+            rng = np.random.default_rng(0)
+            return (lf.disparity + self.offset * rng.standard_normal(lf.size)).astype(np.float32)
+
+    class Confident(Noisy):
+        def estimate_with_confidence(self, lf, *, interval=None):
+            d = self.estimate(lf)
+            return d, np.exp(-np.abs(d - lf.disparity) / 0.1)  # an oracle confidence
+
+    methods = [Noisy("n1", 0.05), Noisy("n2", 0.2), Noisy("n3", 0.5), Confident("c", 0.1)]
+    ev = evaluate([("s", lf)], methods, wmf=False, progress=False)
+    by = {r.method: r for r in ev.rows}
+    h = [by[m].metrics["heldout_mae"] for m in ("n1", "n2", "n3")]
+    assert h[0] < h[1] < h[2]
+    assert by[GT_ROW].metrics["heldout_mae"] < h[0]
+    rc = rank_correlations(ev.rows)["s"]
+    assert rc["badpix_0.07"] == pytest.approx(1.0) and rc["mse_x100"] == pytest.approx(1.0)
+    assert by["c"].sparsification["badpix"][-1] < by["c"].sparsification["badpix"][0]
+    assert by["c"].metrics["badpix_0.07_kept80"] < by["c"].metrics["badpix_0.07"]
+    assert "badpix_0.07_kept80" not in by["n1"].metrics and by["n1"].sparsification is None
+    written = write_report(ev, tmp_path / "out")
+    assert written["sparsification:s"].stat().st_size > 1000
+    md = written["markdown"].read_text()
+    assert "Held-out-view score against the truth" in md and "| s | 4 | 1.000 | 1.000 |" in md
+    data = json.loads(written["json"].read_text())
+    assert [r for r in data["rows"] if r["method"] == "c"][0]["sparsification"]["ause_badpix"] >= 0

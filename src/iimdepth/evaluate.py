@@ -271,8 +271,8 @@ def evaluate(
                                       meta=lf.meta)
             gt = lf.disparity
 
-            def scored(d, m, conf):
-                out = score(d, gt, border=border)
+            def scored(d, m, conf, truth=gt):
+                out = score(d, truth, border=border)
                 out["heldout_mae"] = heldout_score(lf, d, m, interval=interval, border=border)
                 curve = None
                 if conf is not None and gt is not None:
@@ -281,7 +281,7 @@ def evaluate(
                 return out, curve
 
             if gt is not None:  # the GT's own held-out score: the floor set by noise and occlusions
-                rows.append(Row(name, GT_ROW, False, None, scored(gt, objs[0], None)[0], gt if keep_maps else None))
+                rows.append(Row(name, GT_ROW, False, None, scored(gt, objs[0], None, None)[0], gt if keep_maps else None))
             for m in objs:
                 mname = getattr(m, "name", type(m).__name__)
                 bar.set_postfix_str(f"{name}: {mname}")
