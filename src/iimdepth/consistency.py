@@ -28,13 +28,14 @@ how well it ranks methods as the ground truth does is measured in docs/evaluatio
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
-__all__ = ["Consistency", "heldout_views", "heldout_consistency"]
+__all__ = ["Consistency", "heldout_views", "heldout_consistency", "per_view_figure"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -160,3 +161,32 @@ def heldout_consistency(lf: LightField, disparity: np.ndarray, read, *, mask: np
             cmap = np.where(count > 0, total / np.maximum(count, 1), np.nan).astype(np.float32)
     return Consistency(float(np.mean(per_view[scored])), per_view, cmap, read_mask, int((count > 0).sum()),
                        extra={"occluded_fraction": n_hidden / max(n_inside, 1)})
+
+
+def per_view_figure(c: Consistency, path, *, title: str | None = None):
+    """A PNG of the view grid: each held-out view coloured by its score, the views read (and the centre)
+    grey, so a user sees which views disagree with the map (a tilt, vignetting, a lens defect)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    from iimdepth.io.atomic import atomic_path
+
+    n_v, n_u = c.per_view.shape
+    side = min(6.0, 1.5 + 0.3 * max(n_v, n_u))
+    fig, ax = plt.subplots(figsize=(side + 1.2, side))
+    ax.imshow(np.where(c.read, 1.0, np.nan), cmap="Greys", vmin=0, vmax=3, interpolation="nearest")
+    finite = c.per_view[np.isfinite(c.per_view)]
+    if finite.size:
+        im = ax.imshow(np.ma.masked_invalid(c.per_view), cmap="magma", interpolation="nearest",
+                       vmin=0.0, vmax=float(finite.max()))
+        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).set_label("mean |view - centre| (0..1)", fontsize=8)
+    ax.set_xlabel("view column u")
+    ax.set_ylabel("view row v")
+    score = "none held out" if c.heldout_views_mae is None else f"held-out MAE {c.heldout_views_mae:.4f}"
+    ax.set_title(title or f"views warped to the centre ({score}; grey: read by the method)", fontsize=8)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=90, format="png", bbox_inches="tight")
+    plt.close(fig)
+    return Path(path)

@@ -48,8 +48,10 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     """Score depth methods on scene folders (HCI format or view folders).
 
     Per scene and method: MSE x100, RMSE, BadPix(0.07/0.03/0.01) where the scene has ground truth, the
-    discrete entropy and PSD of the 8-bit depth image, and the runtime. Writes results.md, results.csv,
-    results.json and figure_<scene>.png into --out.
+    discrete entropy and PSD of the 8-bit depth image, the held-out-view score (no GT needed) and the
+    runtime; for methods that give a confidence, BadPix(0.07) of the 80 % most confident pixels and the
+    sparsification curve. Writes results.md (with the rank correlation of the held-out score and the GT
+    errors), results.csv, results.json, figure_<scene>.png and sparsification_<scene>.png into --out.
     """
     from iimdepth.errors import InputError
     from iimdepth.evaluate import evaluate, markdown_table, write_results
