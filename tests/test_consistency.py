@@ -11,21 +11,12 @@ from iimdepth.lightfield import LightField
 from iimdepth.methods import get_method, views_read
 
 
-def _plane_lightfield(rng, d: int = 1, n: int = 9, size: int = 48) -> LightField:
-    """A noise-free fronto-parallel plane of integer disparity `d`: every view is an exact integer
-    shift of one smooth texture (HCI convention), so warping with `d` is exact."""
-    import cv2
+def _plane_lightfield(rng=None, d: int = 1, size: int = 48) -> LightField:
+    """A noise-free fronto-parallel plane of integer disparity `d` (exact integer shifts of one texture,
+    so warping with `d` is exact): the fixture of tests/test_epi.py."""
+    from test_epi import _plane_lf
 
-    pad = d * (n // 2) + 2
-    tex = cv2.GaussianBlur(rng.random((size + 2 * pad, size + 2 * pad, 3)).astype(np.float32), (0, 0), 1.5)
-    vc = n // 2
-    views = np.empty((n, n, size, size, 3), np.float32)
-    for v in range(n):
-        for u in range(n):
-            # centre pixel (y, x) appears in view (v, u) at (y - d (v - vc), x - d (u - uc))
-            oy, ox = pad + d * (v - vc), pad + d * (u - vc)
-            views[v, u] = tex[oy : oy + size, ox : ox + size]
-    return LightField(views, disparity=np.full((size, size), float(d), np.float32))
+    return _plane_lf(d=d, h=size, w=size)
 
 
 def test_heldout_views_of_the_star():
