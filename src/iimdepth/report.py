@@ -26,6 +26,10 @@ FIGURES: tuple[tuple[str, str], ...] = (
     ("disparity_colour.png", "Disparity after the weighted median filter"),
     ("gt_disparity_colour.png", "Ground-truth disparity"),
     ("depth_colour.png", "Depth from the optics"),
+    ("confidence_colour.png", "Confidence of the method's disparity (0..1; higher: more likely right)"),
+    ("consistency_map_colour.png", "Held-out views against the centre view, per pixel (mean |difference|, "
+                                   "0..1; no ground truth needed)"),
+    ("consistency_views.png", "Held-out views against the centre view, per view"),
     ("render_top.png", "Dense point cloud, top view"),
     ("render_oblique.png", "Dense point cloud, oblique view"),
     ("render_side.png", "Dense point cloud, side view"),
@@ -167,6 +171,24 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
         f"{k}: DE {v['de']}, PSD reconstruction {v['psd_reconstruction']}, centre view {v['psd_centre_view']}"
         for k, v in PAPER_TABLE2.items()) + " (other specimens, optics and image sizes: not comparable "
         "number for number).</p>")
+    cons = result.get("consistency")
+    if cons:
+        parts.append("<h2>Quality without ground truth</h2>")
+        parts.append("<p class='sub'>The views the method did not read, warped onto the centre view with the "
+                     "filtered disparity: the mean absolute difference (intensity 0..1) over the pixels that "
+                     "carry signal, leaving out those the map itself hides in a view. Lower is better; it "
+                     "compares methods on one input (a textureless region matches whatever its depth).</p>")
+        rows = [("held-out views MAE (filtered disparity)", cons.get("heldout_views_mae")),
+                ("held-out views MAE (method output)", cons.get("heldout_views_mae_raw")),
+                ("views read / held out", f"{_fmt(cons.get('views_read'))} / {_fmt(cons.get('views_held_out'))}"),
+                ("pixels scored", cons.get("pixels")),
+                ("fraction hidden by the map (occlusion)", cons.get("occluded_fraction"))]
+        if cons.get("reason"):
+            rows.append(("not scored because", cons["reason"]))
+        parts.append(_table(rows))
+    conf = result.get("confidence")
+    if conf:
+        parts.append(_table([(f"confidence: {k}", v) for k, v in conf.items()]))
     gt = result.get("ground_truth")
     if gt:
         parts.append("<h2>Against ground truth (HCI rules: 15 px border)</h2>")
