@@ -31,7 +31,7 @@ def test_smoothness_and_its_range(rng):
     s = smoothness(noisy)
     assert 0 < s.min() and s.max() < 0.2
     cost = rng.random((7, 16, 16)).astype(np.float32)
-    for c in (cost_volume_confidence(cost, noisy), residual_confidence(cost, noisy), residual_confidence(None, flat)):
+    for c in (cost_volume_confidence(cost, noisy, label_step=0.1), residual_confidence(cost, noisy), residual_confidence(None, flat)):
         assert c.shape == (16, 16) and c.min() >= 0 and c.max() <= 1
 
 

@@ -168,6 +168,7 @@ def test_antinous_crop_accuracy(antinous):
     assert filt.metrics["mse_x100"] <= raw.metrics["mse_x100"] * 1.05
 
 
+@pytest.mark.slow
 def test_heldout_score_ranks_disturbed_maps_and_sparsification_is_drawn(tmp_path):
     """The no-GT column orders maps as their GT errors do (Spearman 1 here), and a method with a
     confidence gets its sparsification curve, the 80 % column and a figure."""
@@ -197,7 +198,7 @@ def test_heldout_score_ranks_disturbed_maps_and_sparsification_is_drawn(tmp_path
     assert by["c"].sparsification["badpix"][-1] < by["c"].sparsification["badpix"][0]
     assert by["c"].metrics["badpix_0.07_kept80"] < by["c"].metrics["badpix_0.07"]
     assert "badpix_0.07_kept80" not in by["n1"].metrics and by["n1"].sparsification is None
-    written = write_report(ev, tmp_path / "out")
+    written = write_results(ev, tmp_path / "out")
     assert written["sparsification:s"].stat().st_size > 1000
     md = written["markdown"].read_text()
     assert "Held-out-view score against the truth" in md and "| s | 4 | 1.000 | 1.000 |" in md

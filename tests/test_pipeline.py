@@ -194,6 +194,43 @@ def test_outputs_metrics_and_report(tmp_path):
     assert info["unit"] == "px per view step" and m["outputs"]["depth_ome_tiff"] == "depth.ome.tif"
 
 
+@pytest.mark.slow
+def test_capture_run_writes_the_consistency_score_and_the_confidence(tmp_path, oracle):
+    """A simulated capture: metrics.json's consistency section, confidence.tif in 0..1, their figures in the
+    report; the score is lower for the true disparity than for a disturbed one; --min-confidence thins
+    the cloud and needs a method that gives a confidence."""
+    import tifffile
+
+    lf = _specimen(4, size=32)
+    cap = _capture_folder(lf, tmp_path / "cap", seed=4)
+    res = run(cap, tmp_path / "cv", RunSettings(method="cost-volume", progress=False))
+    out = tmp_path / "cv"
+    c = res.metrics["consistency"]
+    assert c["views_read"] == 33 and c["views_held_out"] == 48 and len(c["per_view"]) == 48
+    assert c["heldout_views_mae"] > 0 and c["heldout_views_mae_raw"] > 0 and c["reason"] is None
+    conf = tifffile.imread(out / "confidence.tif")
+    assert conf.shape == lf.size and conf.min() >= 0 and conf.max() <= 1
+    np.testing.assert_array_equal(conf, res.confidence)
+    for name in ("confidence_colour.png", "consistency_map_colour.png", "consistency_views.png"):
+        assert (out / name).stat().st_size > 1000, name
+    html = (out / "report.html").read_text()
+    assert "Quality without ground truth" in html and f"{c['heldout_views_mae']:.6g}" in html
+    # the true disparity is more consistent with the held-out views than a disturbed one
+    scores = []
+    for k, d in enumerate((lf.disparity, lf.disparity + 0.3)):
+        oracle["disparity"] = d
+        m = run(cap, tmp_path / f"o{k}", RunSettings(method="oracle-test", wmf=False, progress=False)).metrics
+        scores.append(m["consistency"]["heldout_views_mae"])
+        assert m["confidence"] is None and not (tmp_path / f"o{k}" / "confidence.tif").exists()
+    assert scores[0] < 0.8 * scores[1], scores
+    with pytest.raises(InputError, match="gives no confidence"):
+        run(cap, tmp_path / "x", RunSettings(method="oracle-test", min_confidence=0.5, progress=False))
+    thin = run(cap, tmp_path / "thin", RunSettings(method="cost-volume", min_confidence=float(np.median(conf)),
+                                                  progress=False)).metrics
+    assert thin["point_cloud"]["points"] < res.metrics["point_cloud"]["points"]
+    assert thin["confidence"]["pixels_left_out"] > 0.3 * conf.size
+
+
 def test_interrupted_rerun_keeps_the_earlier_result_whole_and_the_next_run_cleans_up(tmp_path, monkeypatch):
     lf = _specimen(3, size=32)
     cap = _capture_folder(lf, tmp_path / "cap", seed=3)

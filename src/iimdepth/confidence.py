@@ -8,9 +8,11 @@ The estimators' ``estimate_with_confidence`` (`iimdepth.methods`) build on these
 * `smoothness`: ``exp(-s / scale)`` with s the local standard deviation of the map over a
   (2 ``radius`` + 1)^2 box: estimates that scatter between neighbours are rarely right, and the
   measure needs no cost volume.
-* `cost_volume_confidence` (the star cost volume, "cost-volume"): the peak ratio, eroded (the minimum
-  over a (2 ``erode`` + 1)^2 box: an ambiguous neighbour makes a pixel doubtful too, since the
-  aggregation window mixes it in), times `smoothness`.
+* `cost_volume_confidence` (the star cost volume, "cost-volume"): the peak ratio with the second
+  minimum more than ``exclude_px`` = 0.2 px away (whatever the label spacing: 2 labels of the default
+  0.1 px, 7 of the captures' 0.029 px), eroded (the minimum over a (2 ``erode`` + 1)^2 box: an
+  ambiguous neighbour makes a pixel doubtful too, since the aggregation window mixes it in), times
+  `smoothness`.
 * `residual_confidence` ("cnn3d2d-cv"): the square root of the peak ratio of its last residual cost
   volume (+-0.3 px around the refined estimate, labels 0.1 px apart) times `smoothness`.
 
@@ -73,12 +75,15 @@ def smoothness(disparity: np.ndarray, *, radius: int = 2, scale: float = 0.1) ->
     return np.exp(-local_std(disparity, radius=radius) / np.float32(scale)).astype(np.float32)
 
 
-def cost_volume_confidence(cost: np.ndarray, disparity: np.ndarray, *, exclude: int = 2, erode: int = 4,
-                           radius: int = 2, scale: float = 0.1) -> np.ndarray:
-    """Confidence of a cost volume's winner-takes-all map: eroded `peak_ratio` times `smoothness`."""
+def cost_volume_confidence(cost: np.ndarray, disparity: np.ndarray, *, label_step: float, exclude_px: float = 0.2,
+                           erode: int = 4, radius: int = 2, scale: float = 0.1) -> np.ndarray:
+    """Confidence of a cost volume's winner-takes-all map: eroded `peak_ratio` (the labels `label_step`
+    px apart, the second minimum more than `exclude_px` away) times `smoothness`."""
     import cv2
 
-    pk = peak_ratio(cost, exclude=exclude)
+    if not label_step > 0:
+        raise InputError(f"label_step must be positive, got {label_step!r}")
+    pk = peak_ratio(cost, exclude=int(round(exclude_px / label_step)))
     if erode > 0:
         pk = cv2.erode(pk, np.ones((2 * int(erode) + 1,) * 2, np.uint8), borderType=cv2.BORDER_REFLECT)
     return (pk * smoothness(disparity, radius=radius, scale=scale)).astype(np.float32)

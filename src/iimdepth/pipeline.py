@@ -23,8 +23,13 @@ and removes what a killed run left beside it. ``metrics.json`` is the marker of 
 ``cloud.ply``                   coloured point cloud, one point per pixel (binary PLY)
 ``cloud_dense.ply``             densified by surface subdivision (~16x points)
 ``render_{top,oblique,side}.png``  renders of the dense cloud
+``confidence.tif``              the method's confidence, 0..1 (float32; methods that give one),
+                                ``confidence_colour.png``
+``consistency_map_colour.png``  the held-out views against the centre view per pixel, and
+``consistency_views.png``       per view (`iimdepth.consistency`; no ground truth needed)
 ``report.html``                 one self-contained page with every figure and number
-``metrics.json``                entropy, PSD, GT errors (if any), timings, settings, choices
+``metrics.json``                entropy, PSD, the held-out-view score (``consistency``), the
+                                confidence (``confidence``), GT errors (if any), timings, settings
 ==============================  ===========================================================
 """
 
@@ -69,8 +74,8 @@ from iimdepth.report import write_report
 
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
            "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
-           "quality_metrics", "ground_truth_metrics", "write_outputs", "run_record", "signal_mask", "STAGES",
-           "is_finished", "capture_optics", "views_read"]
+           "quality_metrics", "consistency_metrics", "confidence_summary", "ground_truth_metrics", "write_outputs",
+           "run_record", "signal_mask", "STAGES", "is_finished", "capture_optics", "views_read"]
 
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
@@ -156,6 +161,9 @@ class RunSettings:
         Pixels whose centre-view grey level lies below this fraction of the way from the background (1st
         percentile) to the 99th percentile are left out of the point clouds and renders (the maps keep
         them). None: decided by `signal_mask` (dark-field images: `DARK_FIELD_MIN_SIGNAL`; else 0).
+    min_confidence : float, optional
+        Pixels whose confidence (`iimdepth.methods.estimate`) is below this value (0..1) are left out of
+        the point clouds and renders too; needs a method that gives a confidence. None: keep them.
     densify_levels : int
         Surface-subdivision levels of the dense cloud (2 -> ~16x points).
     render_size : int
@@ -177,6 +185,7 @@ class RunSettings:
     n_views: int | None = None
     interval: int | None = None
     min_signal: float | None = None
+    min_confidence: float | None = None
     densify_levels: int = 2
     render_size: int = 480
     progress: bool = True
@@ -205,6 +214,9 @@ class RunSettings:
             raise InputError(f"pitch must be a positive number of pixels, got {self.pitch!r}")
         if self.min_signal is not None and not (isinstance(self.min_signal, (int, float)) and 0 <= self.min_signal < 1):
             raise InputError(f"min_signal must be a fraction in [0, 1), got {self.min_signal!r}")
+        if self.min_confidence is not None and not (
+                isinstance(self.min_confidence, (int, float)) and 0 <= self.min_confidence <= 1):
+            raise InputError(f"min_confidence must be a number in [0, 1], got {self.min_confidence!r}")
         if self.balance not in ("auto", "on", "off"):
             raise InputError(f"balance must be 'auto', 'on' or 'off', got {self.balance!r}")
 
@@ -231,6 +243,7 @@ class RunResult:
     disparity_raw: np.ndarray
     disparity: np.ndarray
     depth: np.ndarray
+    confidence: np.ndarray | None = None
 
 
 # -- load -----------------------------------------------------------------------------------------------
@@ -485,17 +498,19 @@ class _Stages:
         self.bar.close()
 
 
-def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str = "input") -> tuple[np.ndarray, int]:
-    """(disparity (H, W) float32 of the centre view, the star interval used): `method` on `lf` at
-    ``settings.interval``, or the largest interval a star of ``settings.n_views`` fits."""
+def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str = "input"
+             ) -> tuple[np.ndarray, int, np.ndarray | None]:
+    """(disparity (H, W) float32 of the centre view, the star interval used, the method's confidence
+    (H, W) in 0..1 or None where it gives none): `method` on `lf` at ``settings.interval``, or the
+    largest interval a star of ``settings.n_views`` fits."""
     try:
         interval = lf.star_interval(settings.n_views, settings.interval)
         if lf.disparity is not None:  # a GT that scores nothing: refused before the work, not after it
             check_ground_truth(lf.disparity, source=source)
-        raw, _ = run_method(method, lf, interval=interval)
+        raw, _, confidence = run_method(method, lf, interval=interval)
     except InputError as exc:
         raise naming(source, exc) from None
-    return raw, interval
+    return raw, interval, confidence
 
 
 def refine(raw: np.ndarray, lf: LightField, settings: RunSettings) -> tuple[np.ndarray, int]:
@@ -523,6 +538,8 @@ class Clouds:
     mask: np.ndarray | None
     min_signal: float
     dark_field: bool
+    signal: np.ndarray | None = None  # the pixels that carry signal (the mask before the confidence)
+    low_confidence: int = 0  # pixels left out by ``min_confidence`` only
 
     @property
     def background(self) -> tuple[int, int, int]:
@@ -530,14 +547,23 @@ class Clouds:
         return (0, 0, 0) if self.dark_field else (255, 255, 255)
 
 
-def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, unit: str = "") -> Clouds:
-    """One point per kept pixel, coloured by the centre view (contrast-stretched for dark-field
-    inputs), and the cloud densified by surface subdivision."""
-    mask, min_signal, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
+def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, unit: str = "",
+                confidence: np.ndarray | None = None) -> Clouds:
+    """One point per kept pixel (signal, `signal_mask`; and confidence, ``settings.min_confidence``),
+    coloured by the centre view (contrast-stretched for dark-field inputs), and the cloud densified by
+    surface subdivision."""
+    signal, min_signal, dark_field = signal_mask(centre.mean(axis=2), settings.min_signal)
+    mask, low = signal, 0
+    if settings.min_confidence is not None and confidence is not None:
+        confident = confidence >= np.float32(settings.min_confidence)
+        kept = np.ones(confident.shape, bool) if signal is None else signal
+        low = int((kept & ~confident).sum())
+        mask = kept & confident
     colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
     cloud = point_cloud(xyz, colours, mask=mask, unit=unit)
     dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=unit)
-    return Clouds(cloud=cloud, dense=dense, mask=mask, min_signal=min_signal, dark_field=dark_field)
+    return Clouds(cloud=cloud, dense=dense, mask=mask, min_signal=min_signal, dark_field=dark_field, signal=signal,
+                  low_confidence=low)
 
 
 def render(clouds: Clouds, settings: RunSettings) -> tuple[dict[str, np.ndarray], float]:
@@ -560,6 +586,32 @@ def quality_metrics(*, centre: np.ndarray, raw_depth: np.ndarray, depth: np.ndar
         "psd_renders": {k: power_spectrum_density(_crop_background(v, background).astype(np.float64))
                         for k, v in renders.items()},
     }
+
+
+def consistency_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, method: Any, interval: int,
+                        signal: np.ndarray | None) -> tuple[dict[str, Any], Any]:
+    """The ``consistency`` section of ``metrics.json`` and the `iimdepth.consistency.Consistency` of the
+    filtered map (for its figures): the held-out-view score of the filtered and the raw map over the
+    pixels that carry signal. A method that reads every view gets None and the reason."""
+    from iimdepth.consistency import heldout_consistency
+    from iimdepth.methods import views_read
+
+    read = views_read(method, lf, interval=interval)
+    filtered = heldout_consistency(lf, disp, read, mask=signal)
+    section = filtered.to_dict()
+    section["heldout_views_mae_raw"] = heldout_consistency(lf, raw, read, mask=signal,
+                                                           keep_map=False).heldout_views_mae
+    section["disparity"] = "filtered" if not np.array_equal(raw, disp) else "raw (no filter)"
+    return section, filtered
+
+
+def confidence_summary(confidence: np.ndarray | None, clouds: Clouds, settings: RunSettings) -> dict | None:
+    """The ``confidence`` section of ``metrics.json``: its statistics and what ``min_confidence`` left out."""
+    if confidence is None:
+        return None
+    p10, p50, p90 = (float(v) for v in np.percentile(confidence, [10, 50, 90]))
+    return {"mean": float(confidence.mean()), "p10": p10, "median": p50, "p90": p90,
+            "min_confidence": settings.min_confidence, "pixels_left_out": clouds.low_confidence}
 
 
 def ground_truth_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray,
@@ -603,7 +655,7 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
                method_info: dict, interval: int, settings: RunSettings, wmf_radius: int, optics: Any,
                optics_source: str, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray, clouds: Clouds,
                z_exaggeration: float, metrics: dict, gt_metrics: dict | None, outputs: dict[str, Path], out: Path,
-               stale: int) -> dict[str, Any]:
+               stale: int, consistency: dict | None = None, confidence: dict | None = None) -> dict[str, Any]:
     """The content of ``metrics.json`` (its one schema; ``timings_s`` is added by `run`)."""
     return {
         "status": "complete",
@@ -625,6 +677,8 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
                         "densify_levels": settings.densify_levels,
                         "render_z_exaggeration": z_exaggeration},
         "metrics": metrics,
+        "consistency": consistency,
+        "confidence": confidence,
         "ground_truth": gt_metrics,
         "settings": to_jsonable(settings.to_dict()),
         "outputs": {k: str(Path(v).relative_to(out)) for k, v in outputs.items()},
@@ -683,6 +737,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     user_optics = load_optics(settings.optics) if settings.optics else None
     method, method_info = choose_method(settings.method, settings.method_options, kind=kind,
                                         n_views=settings.n_views)
+    if settings.min_confidence is not None and not hasattr(method, "estimate_with_confidence"):
+        raise InputError(f"--min-confidence: method {method_info['name']} gives no confidence map (methods that "
+                         f"do: cost-volume, cnn3d2d-cv, epi-st)")
 
     stages = _Stages(src.name or str(src), settings.progress)
     t_start = time.perf_counter()
@@ -693,14 +750,14 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
         with stages("estimate"):
-            raw, interval = estimate(method, lf, settings, source=str(src))
+            raw, interval, confidence = estimate(method, lf, settings, source=str(src))
         centre = lf.centre_view
         with stages("refine"):
             disp, wmf_radius = refine(raw, lf, settings)
         with stages("depth"):
             depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
-            clouds = reconstruct(xyz, centre, settings, unit=optics.unit)
+            clouds = reconstruct(xyz, centre, settings, unit=optics.unit, confidence=confidence)
         with stages("render"):
             renders, z_exaggeration = render(clouds, settings)
         with stages("metrics"):
@@ -708,15 +765,18 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             metrics = quality_metrics(centre=centre, raw_depth=raw_depth, depth=depth, renders=renders,
                                       background=clouds.background)
             gt_metrics = ground_truth_metrics(lf, raw, disp, depth, optics.unit)
+            consistency, held_out = consistency_metrics(lf, raw, disp, method, interval, clouds.signal)
         with atomic_dir(out, overwrite=True, manifest=True) as tmp:  # swapped in whole at the end
             with stages("write"):
                 outputs = write_outputs(tmp, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
-                                        clouds=clouds, renders=renders, gt=lf.disparity)
+                                        clouds=clouds, renders=renders, gt=lf.disparity, confidence=confidence,
+                                        held_out=held_out)
             result = run_record(source=src, bundled=input_path is None, loaded=loaded, view_step=view_step,
                                 method=method, method_info=method_info, interval=interval, settings=settings,
                                 wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw,
                                 disp=disp, depth=depth, clouds=clouds, z_exaggeration=z_exaggeration,
-                                metrics=metrics, gt_metrics=gt_metrics, outputs=outputs, out=tmp, stale=stale)
+                                metrics=metrics, gt_metrics=gt_metrics, outputs=outputs, out=tmp, stale=stale,
+                                consistency=consistency, confidence=confidence_summary(confidence, clouds, settings))
             with stages("report"):
                 result["timings_s"] = {**stages.timings, "report": None}
                 write_report(tmp / "report.html", result, tmp)
@@ -724,7 +784,8 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             write_text_atomic(tmp / METRICS_NAME, json.dumps(result, indent=2, allow_nan=False))
     finally:
         stages.close()
-    return RunResult(out_dir=out, metrics=result, disparity_raw=raw, disparity=disp, depth=depth)
+    return RunResult(out_dir=out, metrics=result, disparity_raw=raw, disparity=disp, depth=depth,
+                     confidence=confidence)
 
 
 def _display_factor(a: np.ndarray, target: int = 256) -> int:
@@ -740,7 +801,8 @@ def _for_display(a: np.ndarray) -> np.ndarray:
 
 def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray,
                   optics: Any, clouds: Clouds, renders: dict[str, np.ndarray],
-                  gt: np.ndarray | None = None) -> dict[str, Path]:
+                  gt: np.ndarray | None = None, confidence: np.ndarray | None = None,
+                  held_out: Any = None) -> dict[str, Path]:
     """Write every output file of a run into `out` (each atomically); return them by key."""
     paths: dict[str, Path] = {"centre_view": write_image(out / "centre_view.png", centre)}
     # one colour scale for raw, filtered (and GT), so the maps compare by eye
@@ -770,4 +832,17 @@ def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.nd
     paths["cloud_dense_ply"] = write_ply(out / "cloud_dense.ply", clouds.dense, comment=comment)
     for name, img in renders.items():
         paths[f"render_{name}"] = write_image(out / f"render_{name}.png", img)
+    if confidence is not None:
+        paths["confidence_tiff"] = write_tiff_float(out / "confidence.tif", confidence)
+        paths["confidence_colour"] = write_colour_png(out / "confidence_colour.png", _for_display(confidence),
+                                                      cmap="cividis", value_range=(0.0, 1.0), label="confidence")
+    if held_out is not None and held_out.map is not None:
+        from iimdepth.consistency import per_view_figure
+
+        finite = held_out.map[np.isfinite(held_out.map)]
+        paths["consistency_map_colour"] = write_colour_png(
+            out / "consistency_map_colour.png", _for_display(held_out.map), cmap="magma",
+            value_range=(0.0, max(float(np.percentile(finite, 99)), 1e-6) if finite.size else 1.0),
+            label="|held-out view - centre|")
+        paths["consistency_views"] = per_view_figure(held_out, out / "consistency_views.png")
     return paths

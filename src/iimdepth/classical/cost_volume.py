@@ -198,5 +198,6 @@ class StarCostVolume:
 
         cost = self.cost_volume(lf, interval=interval)
         d = subpixel_argmin(cost, self.labels)
-        return d, cost_volume_confidence(cost, d)
+        labels = self.labels
+        return d, cost_volume_confidence(cost, d, label_step=float(labels[1] - labels[0]))
 

@@ -48,6 +48,9 @@ def _parse_option(text: str):
 @click.option("--min-signal", type=float,
               help="Leave pixels below this fraction of the way from the background to the 99th percentile "
                    "of the centre view out of the clouds (default: 0.15 for dark-field images, else 0).")
+@click.option("--min-confidence", type=float,
+              help="Also leave pixels whose confidence (confidence.tif, 0..1) is below this out of the clouds "
+                   "(methods that give one: cost-volume, cnn3d2d-cv, epi-st).")
 @click.option("--densify-levels", type=int, default=2, show_default=True,
               help="Surface-subdivision levels of the dense cloud (2: about 16x the points).")
 @click.option("--render-size", type=int, default=480, show_default=True, help="Render size in px.")
@@ -58,7 +61,8 @@ def _parse_option(text: str):
 @click.option("--force", is_flag=True, help="Batch: redo captures whose output is already complete.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(input_path, out_dir, white, dark, optics, method, method_options, wmf, wmf_radius, pitch, balance,
-            n_views, interval, min_signal, densify_levels, render_size, workers, scheduler, force, quiet) -> None:
+            n_views, interval, min_signal, min_confidence, densify_levels, render_size, workers, scheduler, force,
+            quiet) -> None:
     """Depth, metric depth, point clouds, renders, metrics.json and report.html for INPUT.
 
     INPUT is a raw elemental-image-array capture (an image file, with --white/--dark, or a capture
@@ -80,7 +84,8 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     settings = RunSettings(
         method=method, method_options=opts, wmf=wmf, wmf_radius=wmf_radius, optics=optics,
         white=str(white) if white else None, dark=str(dark) if dark else None, pitch=pitch, balance=balance,
-        n_views=n_views, interval=interval, min_signal=min_signal, densify_levels=densify_levels, render_size=render_size,
+        n_views=n_views, interval=interval, min_signal=min_signal, min_confidence=min_confidence,
+        densify_levels=densify_levels, render_size=render_size,
         progress=not quiet,
     )
     if input_path is not None and detect_input(input_path) == "batch":
@@ -112,6 +117,12 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     mm = m["metrics"]
     click.echo(f"  DE(depth) {mm['discrete_entropy_depth']:.3f} bits; PSD centre view {mm['psd_centre_view']:.3f}, "
                f"render {mm['psd_render_top']:.3f}")
+    c = m.get("consistency") or {}
+    if c.get("heldout_views_mae") is not None:
+        click.echo(f"  held-out views MAE {c['heldout_views_mae']:.5f} ({c['views_held_out']} views the method did "
+                   f"not read; no ground truth needed)")
+    elif c.get("reason"):
+        click.echo(f"  held-out views MAE: none ({c['reason']})")
     for w in m["input"].get("warnings", []) or []:
         click.echo(f"  warning: {w}", err=True)
     click.echo(f"  {m['timings_s']['total']:.2f} s; report: {result.out_dir / 'report.html'}")
