@@ -31,11 +31,45 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
 __all__ = ["Consistency", "heldout_views", "heldout_consistency", "per_view_figure"]
+
+
+@njit(nogil=True, cache=True)
+def _visible_in_view(d, keep, dv, du, tol):  # pragma: no cover - compiled
+    """(inside, visible) (H, W) bool for the view at offset (dv, du): inside = a kept pixel whose lookup
+    ``(y - d dv, x - d du)`` lies in the frame; visible = inside and no kept pixel lands on the same
+    (rounded) view pixel with a disparity larger by more than `tol` (a z-buffer of the map).
+    Compiled: numpy's ``maximum.at`` took 0.12 s per 512x512 view, 6 s for the 48 of a 9x9 grid."""
+    h, w = d.shape
+    zbuf = np.full((h, w), -np.inf, np.float32)
+    target = np.full((h, w), -1, np.int64)
+    inside = np.zeros((h, w), np.bool_)
+    for y in range(h):
+        for x in range(w):
+            if not keep[y, x]:
+                continue
+            ty = y - d[y, x] * dv
+            tx = x - d[y, x] * du
+            if ty < 0.0 or ty > h - 1 or tx < 0.0 or tx > w - 1:
+                continue
+            iy = int(np.floor(ty + 0.5))
+            ix = int(np.floor(tx + 0.5))
+            inside[y, x] = True
+            target[y, x] = iy * w + ix
+            if d[y, x] > zbuf[iy, ix]:
+                zbuf[iy, ix] = d[y, x]
+    visible = np.zeros((h, w), np.bool_)
+    for y in range(h):
+        for x in range(w):
+            t = target[y, x]
+            if t >= 0 and zbuf[t // w, t % w] <= d[y, x] + tol:
+                visible[y, x] = True
+    return inside, visible
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,24 +163,21 @@ def heldout_consistency(lf: LightField, disparity: np.ndarray, read, *, mask: np
     centre = lf.centre_view
     vc, uc = lf.centre_index
     d0 = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     total = np.zeros((h, w), np.float64)
     count = np.zeros((h, w), np.int32)
     n_inside = n_hidden = 0
     for v, u in np.argwhere(held):
         dv, du = float(v - vc), float(u - uc)
         # the lookup of warp_view_to_centre: (y - d dv, x - d du); outside the frame it only replicates
-        ty, tx = yy - d0 * dv, xx - d0 * du
-        inside = keep & (np.abs(ty - (h - 1) / 2) <= (h - 1) / 2) & (np.abs(tx - (w - 1) / 2) <= (w - 1) / 2)
+        inside, visible = _visible_in_view(d0, keep, dv, du, np.float32(1.0 / max(abs(dv), abs(du))))
+        n_in = int(inside.sum())
+        if not n_in:
+            continue
+        n_inside += n_in
+        n_hidden += n_in - int(visible.sum())
+        inside = visible
         if not inside.any():
             continue
-        iy, ix = np.rint(ty[inside]).astype(np.int64), np.rint(tx[inside]).astype(np.int64)
-        zbuf = np.full((h, w), -np.inf, np.float32)
-        np.maximum.at(zbuf, (iy, ix), d0[inside])
-        visible = zbuf[iy, ix] <= d0[inside] + np.float32(1.0 / max(abs(dv), abs(du)))
-        n_inside += int(inside.sum())
-        n_hidden += int((~visible).sum())
-        inside[inside] = visible
         diff = np.abs(warp_view_to_centre(lf.views[v, u], d0, dv, du) - centre).mean(axis=-1)
         per_view[v, u] = float(diff[inside].mean())
         total[inside] += diff[inside]

@@ -10,7 +10,8 @@ Two optional parts of the interface, each used where present:
 * ``estimate_with_confidence(lf, *, interval=None) -> (disparity, confidence)``: the same disparity and
   a per-pixel confidence in [0, 1] (higher: more likely right), written by ``iimdepth run`` as
   ``confidence.tif`` and scored by ``iimdepth evaluate`` with the sparsification curve
-  (`iimdepth.metrics.sparsification`). `estimate` calls it for every method.
+  (`iimdepth.metrics.sparsification`). The module's `estimate` calls it where a method has it, else
+  `estimate` (and returns no confidence): the pipeline and `evaluate` call every method through it.
 * Which views a method reads (`views_read`): ``views_read(lf, *, interval)`` where defined, else the
   star of the method's ``n_views`` (default 9) per direction at the interval used. The views it does
   not read are held out for the no-ground-truth score (`iimdepth.consistency`).
