@@ -14,8 +14,8 @@ the centre view (channel mean, intensity units of the centre view, 0..1), on the
 signal (the caller's mask: `iimdepth.pipeline.signal_mask`, the point cloud's dark-field rule), whose
 lookup lies inside the view, and that the map itself does not hide in that view. Occlusion matters:
 with the true disparity a background point next to a nearer object is looked up on the object in the
-views where the object hides it, while a wrong, smooth map looks up the background beside it; the plain
-mean then scored the ground truth worse than every method on three of four test scenes. So, per view,
+views where the object hides it, while a wrong, smooth map looks up the background beside it, so the
+plain mean can score the ground truth worse than wrong maps (docs/evaluation.md). So, per view,
 the map is splatted onto the view's pixel grid (a z-buffer keeping the nearest, largest disparity) and
 a pixel counts only where no other scored pixel lands on the same view pixel with a disparity larger by
 more than ``1 / r`` px (a parallax of more than a pixel over that view's ring r = max(|v - vc|,
@@ -44,7 +44,7 @@ def _visible_in_view(d, keep, dv, du, tol):  # pragma: no cover - compiled
     """(inside, visible) (H, W) bool for the view at offset (dv, du): inside = a kept pixel whose lookup
     ``(y - d dv, x - d du)`` lies in the frame; visible = inside and no kept pixel lands on the same
     (rounded) view pixel with a disparity larger by more than `tol` (a z-buffer of the map).
-    Compiled: numpy's ``maximum.at`` took 0.12 s per 512x512 view, 6 s for the 48 of a 9x9 grid."""
+    Compiled, as numpy's ``maximum.at`` is slow for this (docs/performance.md)."""
     h, w = d.shape
     zbuf = np.full((h, w), -np.inf, np.float32)
     target = np.full((h, w), -1, np.int64)
