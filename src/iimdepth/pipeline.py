@@ -766,6 +766,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                       background=clouds.background)
             gt_metrics = ground_truth_metrics(lf, raw, disp, depth, optics.unit)
             consistency, held_out = consistency_metrics(lf, raw, disp, method, interval, clouds.signal)
+            confidence_info = confidence_summary(confidence, clouds, settings)
         with atomic_dir(out, overwrite=True, manifest=True) as tmp:  # swapped in whole at the end
             with stages("write"):
                 outputs = write_outputs(tmp, centre=centre, raw=raw, disp=disp, depth=depth, optics=optics,
@@ -776,7 +777,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                 wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw,
                                 disp=disp, depth=depth, clouds=clouds, z_exaggeration=z_exaggeration,
                                 metrics=metrics, gt_metrics=gt_metrics, outputs=outputs, out=tmp, stale=stale,
-                                consistency=consistency, confidence=confidence_summary(confidence, clouds, settings))
+                                consistency=consistency, confidence=confidence_info)
             with stages("report"):
                 result["timings_s"] = {**stages.timings, "report": None}
                 write_report(tmp / "report.html", result, tmp)
