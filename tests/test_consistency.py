@@ -96,3 +96,17 @@ def test_views_read_follows_the_method():
     small = views_read(get_method("cost-volume", n_views=5), lf, interval=2)
     assert {tuple(x) for x in small} >= {(4, 0), (4, 8), (0, 0), (8, 8), (0, 8)}
     assert len({tuple(x) for x in small}) == 17
+
+
+def test_a_method_reading_every_view_gets_no_score(rng):
+    """occlusion-cv reads its whole 9x9 grid: on a 9x9 light field nothing is held out (the reason is
+    given); on a 13x13 grid the views outside its grid at interval 1 are."""
+    from iimdepth.consistency import heldout_consistency
+
+    lf = _plane_lightfield(rng, size=24)
+    m = get_method("occlusion-cv")
+    assert views_read(m, lf).shape == (81, 2)
+    c = heldout_consistency(lf, lf.disparity, views_read(m, lf))
+    assert c.heldout_views_mae is None and "every view" in c.reason
+    big = LightField(np.zeros((13, 13, 8, 8, 1), np.float32))
+    assert heldout_views(big.grid, views_read(m, big, interval=1)).sum() == 169 - 81

@@ -152,12 +152,12 @@ def heldout_consistency(lf: LightField, disparity: np.ndarray, read, *, mask: np
         if m.shape != (h, w):
             raise InputError(f"mask has shape {m.shape} but the views are {(h, w)}")
         keep &= m
-    held = heldout_views(lf.grid, read)
+    held = heldout_views(lf.grid, read) & lf.views_present  # a star-only folder holds no other views
     per_view = np.full(lf.grid, np.nan)
     read_mask = ~held
     if not held.any():
         return Consistency(None, per_view, None, read_mask, int(keep.sum()),
-                           reason="the method read every view of the grid: none is held out")
+                           reason="the method read every view the light field holds: none is held out")
     if not keep.any():
         return Consistency(None, per_view, None, read_mask, 0, reason="no pixel carries signal")
     centre = lf.centre_view

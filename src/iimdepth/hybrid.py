@@ -165,11 +165,6 @@ class NetworkCostVolume:
         """The compute path of the network inside (`iimdepth.models.inference.CNNMethod.compute`)."""
         return self.net.compute
 
-    @property
-    def n_views(self) -> int:
-        """Views per star direction read (network and cost volume: the larger star holds the smaller)."""
-        return max(int(getattr(self.net, "n_views", 9)), int(self.cv.n_views))
-
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
         return self._refine(lf, interval)[0]

@@ -12,8 +12,9 @@ Two optional parts of the interface, each used where present:
   ``confidence.tif`` and scored by ``iimdepth evaluate`` with the sparsification curve
   (`iimdepth.metrics.sparsification`). The module's `estimate` calls it where a method has it, else
   `estimate` (and returns no confidence): the pipeline and `evaluate` call every method through it.
-* Which views a method reads (`views_read`): ``views_read(lf, *, interval)`` where defined, else the
-  star of the method's ``n_views`` (default 9) per direction at the interval used. The views it does
+* Which views a method reads (`views_read`): ``views_read(lf, *, interval)`` where defined (a method
+  that reads more than the star, e.g. "occlusion-cv"), else the star of `star_views` (default 9) per
+  direction at the interval used. The views it does
   not read are held out for the no-ground-truth score (`iimdepth.consistency`).
 
 Entries are ``"module:factory"`` strings imported on first use, so listing methods imports no torch.
@@ -72,6 +73,17 @@ def estimate(method: DepthMethod, lf: LightField, *, interval: int | None = None
     return d, conf
 
 
+def star_views(method: Any) -> int | None:
+    """Star views per direction that `method` reads: its network's (also inside `iimdepth.hybrid`), or
+    its ``n_views`` option; None where it says nothing."""
+    for obj in (method, getattr(method, "net", None)):
+        model = getattr(obj, "model", None)
+        if isinstance(getattr(model, "n_views", None), int):
+            return model.n_views
+    n = getattr(method, "n_views", None)
+    return n if isinstance(n, int) else None
+
+
 def views_read(method: DepthMethod, lf: LightField, *, interval: int | None = None) -> np.ndarray:
     """(K, 2) int array of the (v, u) views of `lf` that `method` reads at `interval` (module doc).
 
@@ -81,7 +93,7 @@ def views_read(method: DepthMethod, lf: LightField, *, interval: int | None = No
         return np.asarray(method.views_read(lf, interval=interval), np.int64).reshape(-1, 2)
     from iimdepth.lightfield import star_offsets
 
-    n = int(getattr(method, "n_views", 9))
+    n = star_views(method) or 9
     k = lf.max_star_interval(n) if interval is None else int(interval)
     if k < 1:
         raise InputError(f"a star of {n} views per direction does not fit a {lf.grid[0]}x{lf.grid[1]} view grid")

@@ -65,7 +65,7 @@ from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
-from iimdepth.methods import accepts, available, get_method
+from iimdepth.methods import accepts, available, get_method, star_views
 from iimdepth.metrics import check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density
 from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
@@ -409,14 +409,9 @@ def view_step_px(loaded: LoadedInput, optics: Any) -> float:
 # -- method -----------------------------------------------------------------------------------------------
 
 def views_read(method: Any) -> int | None:
-    """Star views per direction that `method` reads: its network's (also inside `iimdepth.hybrid`), or
-    its ``n_views`` option; None where it says nothing."""
-    for obj in (method, getattr(method, "net", None)):
-        model = getattr(obj, "model", None)
-        if isinstance(getattr(model, "n_views", None), int):
-            return model.n_views
-    n = getattr(method, "n_views", None)
-    return n if isinstance(n, int) else None
+    """Star views per direction that `method` reads (`iimdepth.methods.star_views`); None where it says
+    nothing."""
+    return star_views(method)
 
 
 def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None,

@@ -306,6 +306,12 @@ class OcclusionCostVolume:
         conf = np.where(np.abs(d - d_local) > self.confidence_gap, np.float32(0), conf).astype(np.float32)
         return d.astype(np.float32), conf
 
+    def views_read(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
+        """(K, 2) (v, u) of the views read (`iimdepth.methods.views_read`): every present view of the grid
+        and the centre, so `iimdepth.consistency` holds out only the views outside the grid."""
+        k = check_lightfield(lf, self.n_views, interval)
+        return np.concatenate([grid_views(lf, self.n_views, k)[1], [lf.centre_index]])
+
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
         return self.estimate_with_confidence(lf, interval=interval)[0]

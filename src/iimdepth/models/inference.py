@@ -268,11 +268,6 @@ class CNNMethod:
 
         return compute_path(str(self.device), self.precision)
 
-    @property
-    def n_views(self) -> int:
-        """Views per star direction the network reads (`iimdepth.methods.views_read`)."""
-        return int(self.model.n_views)
-
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity in pixels per step of `lf`'s view grid (HCI convention)."""
         from iimdepth.epi import star_tensor
