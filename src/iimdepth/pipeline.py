@@ -734,7 +734,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                         n_views=settings.n_views)
     if settings.min_confidence is not None and not hasattr(method, "estimate_with_confidence"):
         raise InputError(f"--min-confidence: method {method_info['name']} gives no confidence map (methods that "
-                         f"do: cost-volume, cnn3d2d-cv, epi-st)")
+                         f"do: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st)")
 
     stages = _Stages(src.name or str(src), settings.progress)
     t_start = time.perf_counter()

@@ -50,7 +50,7 @@ def _parse_option(text: str):
                    "of the centre view out of the clouds (default: 0.15 for dark-field images, else 0).")
 @click.option("--min-confidence", type=float,
               help="Also leave pixels whose confidence (confidence.tif, 0..1) is below this out of the clouds "
-                   "(methods that give one: cost-volume, cnn3d2d-cv, epi-st).")
+                   "(methods that give one: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st).")
 @click.option("--densify-levels", type=int, default=2, show_default=True,
               help="Surface-subdivision levels of the dense cloud (2: about 16x the points).")
 @click.option("--render-size", type=int, default=480, show_default=True, help="Render size in px.")
