@@ -147,8 +147,11 @@ def heldout_score(lf: LightField, disparity: np.ndarray, method, *, interval: in
     h, w = disparity.shape
     b = border if 2 * border < min(h, w) else 0
     mask = M.evaluation_mask((h, w), border=b)
-    return heldout_consistency(lf, disparity, views_read(method, lf, interval=interval), mask=mask,
-                               keep_map=False).heldout_views_mae
+    try:
+        read = views_read(method, lf, interval=interval)
+    except InputError:  # the method's star does not fit: the method itself says so, naming the scene
+        return None
+    return heldout_consistency(lf, disparity, read, mask=mask, keep_map=False).heldout_views_mae
 
 
 def refine_wmf(disparity: np.ndarray, lf: LightField, **options: Any) -> tuple[np.ndarray, float]:
