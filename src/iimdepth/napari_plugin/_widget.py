@@ -51,7 +51,7 @@ def estimate_depth_steps(loaded, settings) -> Generator[str, None, list[LayerDat
     optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
     view_step = view_step_px(loaded, optics)
     yield STEPS[0]
-    raw, interval = estimate(method, loaded.lightfield, settings, source=loaded.source)
+    raw, interval, _ = estimate(method, loaded.lightfield, settings, source=loaded.source)
     yield STEPS[1]
     disp, _ = refine(raw, loaded.lightfield, settings)
     yield STEPS[2]
