@@ -219,9 +219,7 @@ def decode(
         Bad capture, no lattice, a lattice that does not fit the capture.
     """
     from iimdepth.io.capture import Capture
-    from iimdepth.iim.flatfield import (CaptureWarning, check_saturation, correct, flat_field_constants,
-                                       sample_rows, saturation_threshold)
-    from iimdepth.iim.grid import MIN_PITCH, Lattice, estimate_lattice
+    from iimdepth.iim.flatfield import check_saturation, correct, flat_field_constants, saturation_threshold
 
     if not isinstance(capture, Capture):
         raise InputError(f"capture must be a Capture (iimdepth.io.capture), got {type(capture).__name__}")
@@ -229,25 +227,7 @@ def decode(
     source = capture.meta.get("source") or {}
     eia_name = source.get("eia") or "capture"  # messages name the files the frames came from
     white_name = f"white frame {source['white']}" if source.get("white") else "white frame"
-    if lattice is None:
-        if capture.white is not None:
-            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name=white_name)
-        else:
-            lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name=eia_name)
-    elif isinstance(lattice, dict):
-        lattice = Lattice.from_dict(lattice)
-    if not isinstance(lattice, Lattice):
-        raise InputError(f"lattice must be a Lattice, got {type(lattice).__name__}")
-    if tuple(lattice.image_shape) not in ((0, 0), (h, w)):
-        raise InputError(
-            f"{eia_name}: the lattice was fitted on a {lattice.image_shape[1]}x{lattice.image_shape[0]} frame "
-            f"but the capture is {w}x{h}"
-        )
-    if min(lattice.n_lenses) < 1:
-        raise InputError("the lattice has no complete lens in the capture")
-    if min(lattice.pitch_x, lattice.pitch_y) < MIN_PITCH:
-        raise InputError(f"lattice pitch {lattice.pitch_x:.2f}x{lattice.pitch_y:.2f} px is below the smallest "
-                         f"supported pitch of {MIN_PITCH} px")
+    lattice = _fit_or_check_lattice(capture, lattice, pitch, eia_name, white_name)
     n_v, n_u = _views_per_lens(lattice, views_per_lens)
     _labels: list = []
 
@@ -259,42 +239,17 @@ def decode(
     level = capture.white_level
     sat_level = saturation_threshold(level)
     if capture.white is not None and flat_field:
-        if float(capture.white.max()) >= sat_level:
-            n = int((capture.white >= sat_level).sum())
-            if n > 0.001 * capture.white.size:
-                import warnings
-
-                warnings.warn(f"{white_name}: {n} pixels at full scale ({level:g}); the flat field is clipped "
-                              "there", CaptureWarning, stacklevel=2)
-
+        _warn_saturated_white(capture.white, sat_level, level, white_name)
     white = capture.white if flat_field else None
     try:
         consts = flat_field_constants(white, capture.dark, white_level=level)
     except InputError as exc:  # name the frames it is about
         frames = ", ".join(str(source[k]) for k in ("white", "dark") if source.get(k)) or eia_name
         raise InputError(f"{frames}: {exc}") from None
-    # normalisation to [0, 1], decided on a row sample, then applied in the correction's single pass
-    scale = 1.0
-    e = capture.eia
-    rows = sample_rows(e.shape[0], e[0].size)
-    sample = correct(e[rows], white=None if white is None else white[rows],
-                     dark=None if capture.dark is None else capture.dark[rows], constants=consts, workers=1)
-    p = float(np.percentile(sample, 99.9))
-    if p <= 0 and float(correct(e, white=white, dark=capture.dark, constants=consts).max()) <= 0:
-        # (the whole frame is read only when the row sample is black)
-        below = " at or below the dark frame" if capture.dark is not None else " zero"
-        raise InputError(f"{eia_name}: the capture holds no signal (every pixel is{below}); "
-                         "check the exposure, the illumination and the dark frame")
-    if normalize == "auto":
-        if p > 0 and not (0.5 <= p <= 1.0):
-            scale = 1.0 / p
-    elif normalize is not None:
-        if not isinstance(normalize, (int, float)) or not normalize > 0:
-            raise InputError(f"normalize must be 'auto', a positive number or None, got {normalize!r}")
-        scale = float(normalize)
+    scale = _normalisation(capture, white, consts, normalize, eia_name)
     # On the exact path the per-view levels (of the white frame when there is one, else of the EIA's
     # own views) are summed in the correction's single pass; a white frame not used for the flat field
-    # is read separately below.
+    # is read separately (`_view_levels`).
     block = exact_block(lattice, n_v, n_u)
     fuse_levels = block is not None and (capture.white is None or white is not None)
     corr, stats = correct(capture.eia, white=white, dark=capture.dark, constants=consts, gain=scale, clip=True,
@@ -306,26 +261,10 @@ def decode(
         sat_info = check_saturation(capture.eia, level, name=eia_name, labels=labels(),
                                     n_labels=int(np.prod(lattice.n_lenses)))
     views, exact = _views(corr, lattice, n_v, n_u, labels, progress)
-
-    # relative white level of each view -> ROI
     if fuse_levels:
         levels = levels_from_sums(stats["view_sums"])
-    elif capture.white is not None:
-        # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty. Views and
-        # their sums are linear in the frame, so the dark frame's per-view sums are subtracted from the
-        # white frame's (no full-size white - dark: it was +1x the input at the peak).
-        step = 3 if min(lattice.n_lenses) >= 30 else 1
-
-        def view_sums(frame):
-            v = _views(frame if frame.ndim == 3 else frame[..., None], lattice, n_v, n_u, labels, False, step)[0]
-            return v.sum(axis=(2, 3, 4), dtype=np.float64)
-
-        sums = view_sums(capture.white)
-        if capture.dark is not None:
-            sums -= view_sums(capture.dark)
-        levels = levels_from_sums(sums)
     else:
-        levels = relative_view_levels(views)
+        levels = _view_levels(capture, views, lattice, n_v, n_u, labels)
     roi = usable_views(levels, threshold=roi_threshold)
     probe = LightField(np.zeros((roi, roi, 1, 1, 1), np.float32))
     star_interval = probe.max_star_interval(n_star) if roi >= n_star else 0
@@ -348,6 +287,94 @@ def decode(
         if key in capture.meta:
             meta[key] = capture.meta[key]
     return LightField(views=views, meta=meta)
+
+
+def _fit_or_check_lattice(capture, lattice, pitch, eia_name: str, white_name: str):
+    """The `Lattice` to decode with: `lattice` (a `Lattice` or its dict) or one fitted on the white frame
+    (on the EIA when there is none); `InputError` when it does not fit the capture."""
+    from iimdepth.iim.grid import MIN_PITCH, Lattice, estimate_lattice
+
+    h, w = capture.shape
+    if lattice is None:
+        if capture.white is not None:
+            lattice = estimate_lattice(capture.white, pitch_hint=pitch, name=white_name)
+        else:
+            lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name=eia_name)
+    elif isinstance(lattice, dict):
+        lattice = Lattice.from_dict(lattice)
+    if not isinstance(lattice, Lattice):
+        raise InputError(f"lattice must be a Lattice, got {type(lattice).__name__}")
+    if tuple(lattice.image_shape) not in ((0, 0), (h, w)):
+        raise InputError(
+            f"{eia_name}: the lattice was fitted on a {lattice.image_shape[1]}x{lattice.image_shape[0]} frame "
+            f"but the capture is {w}x{h}"
+        )
+    if min(lattice.n_lenses) < 1:
+        raise InputError("the lattice has no complete lens in the capture")
+    if min(lattice.pitch_x, lattice.pitch_y) < MIN_PITCH:
+        raise InputError(f"lattice pitch {lattice.pitch_x:.2f}x{lattice.pitch_y:.2f} px is below the smallest "
+                         f"supported pitch of {MIN_PITCH} px")
+    return lattice
+
+
+def _warn_saturated_white(white: np.ndarray, sat_level: float, level: float, white_name: str) -> None:
+    """A `CaptureWarning` (attributed to `decode`'s caller) when over 0.1 % of the white frame is at full
+    scale: the flat field is clipped there."""
+    from iimdepth.iim.flatfield import CaptureWarning
+
+    if float(white.max()) >= sat_level:
+        n = int((white >= sat_level).sum())
+        if n > 0.001 * white.size:
+            import warnings
+
+            warnings.warn(f"{white_name}: {n} pixels at full scale ({level:g}); the flat field is clipped "
+                          "there", CaptureWarning, stacklevel=3)
+
+
+def _normalisation(capture, white, consts, normalize, eia_name: str) -> float:
+    """The gain that brings the corrected EIA to [0, 1] (see `decode`'s `normalize`), decided on a row
+    sample corrected on its own; `InputError` when the capture holds no signal."""
+    from iimdepth.iim.flatfield import correct, sample_rows
+
+    scale = 1.0
+    e = capture.eia
+    rows = sample_rows(e.shape[0], e[0].size)
+    sample = correct(e[rows], white=None if white is None else white[rows],
+                     dark=None if capture.dark is None else capture.dark[rows], constants=consts, workers=1)
+    p = float(np.percentile(sample, 99.9))
+    if p <= 0 and float(correct(e, white=white, dark=capture.dark, constants=consts).max()) <= 0:
+        # (the whole frame is read only when the row sample is black)
+        below = " at or below the dark frame" if capture.dark is not None else " zero"
+        raise InputError(f"{eia_name}: the capture holds no signal (every pixel is{below}); "
+                         "check the exposure, the illumination and the dark frame")
+    if normalize == "auto":
+        if p > 0 and not (0.5 <= p <= 1.0):
+            scale = 1.0 / p
+    elif normalize is not None:
+        if not isinstance(normalize, (int, float)) or not normalize > 0:
+            raise InputError(f"normalize must be 'auto', a positive number or None, got {normalize!r}")
+        scale = float(normalize)
+    return scale
+
+
+def _view_levels(capture, views, lattice, n_v: int, n_u: int, labels) -> np.ndarray:
+    """``(V, U)`` relative white level of each view when the correction did not sum it: of the white
+    frame's views (dark removed) when there is one, else of the decoded `views`."""
+    if capture.white is None:
+        return relative_view_levels(views)
+    # the per-view white level is a mean over lenses: every 3rd lens per axis is plenty. Views and
+    # their sums are linear in the frame, so the dark frame's per-view sums are subtracted from the
+    # white frame's (no full-size white - dark: it was +1x the input at the peak).
+    step = 3 if min(lattice.n_lenses) >= 30 else 1
+
+    def view_sums(frame):
+        v = _views(frame if frame.ndim == 3 else frame[..., None], lattice, n_v, n_u, labels, False, step)[0]
+        return v.sum(axis=(2, 3, 4), dtype=np.float64)
+
+    sums = view_sums(capture.white)
+    if capture.dark is not None:
+        sums -= view_sums(capture.dark)
+    return levels_from_sums(sums)
 
 
 def roi(lf: LightField) -> LightField:

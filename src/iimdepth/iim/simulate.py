@@ -110,95 +110,19 @@ def simulate_capture(
     if px < 3 or py < 3:
         raise InputError(f"pitch must be at least 3 px, got {px}x{py}")
     ox, oy = _pair(offset, "offset")
-    for name, val in (("vignetting", vignetting), ("field_vignetting", field_vignetting)):
-        if not 0 <= val < 1:
-            raise InputError(f"{name} must be in [0, 1), got {val}")
-    if not 0 < exposure <= 1:
-        raise InputError(f"exposure must be in (0, 1], got {exposure}")
-    if supersample < 1 or int(supersample) != supersample:
-        raise InputError(f"supersample must be a positive integer, got {supersample}")
-    t = math.radians(rotation_deg)
-    basis = np.array([[px * math.cos(t), -py * math.sin(t)], [px * math.sin(t), py * math.cos(t)]])
-    # place the lattice: bounding box of all cell corners, shifted to start at `margin`
-    cr = np.array([[-0.5, -0.5], [n_c - 0.5, -0.5], [-0.5, n_r - 0.5], [n_c - 0.5, n_r - 0.5]])
-    corners = cr @ basis.T  # (x, y) relative to lens (0, 0)
-    lo = corners.min(axis=0)
-    hi = corners.max(axis=0)
-    origin = np.array([margin - 0.5 - lo[0] + ox, margin - 0.5 - lo[1] + oy])
-    w = int(math.ceil(hi[0] - lo[0] + 2 * margin + max(ox, 0.0)))
-    h = int(math.ceil(hi[1] - lo[1] + 2 * margin + max(oy, 0.0)))
-    inv = np.linalg.inv(basis)
+    _check_sensor(vignetting, field_vignetting, exposure, supersample)
+    basis, origin, (h, w) = _place_lattice(px, py, rotation_deg, (ox, oy), margin, n_r, n_c)
     full = float(2**bits - 1)
     rng = np.random.default_rng(seed)
 
-    # flat (V*U*R*C, C) table: one np.take per bilinear corner is much faster than 4-D fancy indexing
-    flat = np.ascontiguousarray(lf.views, np.float32).reshape(n_v * n_u * n_r * n_c, n_ch)
-    plane = n_r * n_c
-    radiance = np.zeros((h, w, n_ch), np.float32)
-    lens_gain = np.zeros((h, w), np.float32)
-    s = int(supersample)
-    sub = (np.arange(s) + 0.5) / s - 0.5
-    xs = np.arange(w, dtype=np.float64)
-    rows_per_chunk = max(1, 1_000_000 // max(w, 1))
-    for y0 in range(0, h, rows_per_chunk):
-        ys = np.arange(y0, min(h, y0 + rows_per_chunk), dtype=np.float64)
-        acc = np.zeros((len(ys) * w, n_ch), np.float32)
-        gacc = np.zeros(len(ys) * w, np.float32)
-        for sy in sub:
-            for sx in sub:
-                dy = (ys + sy - origin[1])[:, None]
-                dx = (xs + sx - origin[0])[None, :]
-                cf = (inv[0, 0] * dx + inv[0, 1] * dy).ravel()
-                rf = (inv[1, 0] * dx + inv[1, 1] * dy).ravel()
-                c = np.floor(cf + 0.5)
-                r = np.floor(rf + 0.5)
-                du = (cf - c).astype(np.float32)
-                dv = (rf - r).astype(np.float32)
-                c = c.astype(np.int64)
-                r = r.astype(np.int64)
-                inside = (c >= 0) & (c < n_c) & (r >= 0) & (r < n_r)
-                base = np.clip(r, 0, n_r - 1) * n_c + np.clip(c, 0, n_c - 1)
-                uu = np.clip(du * n_u + (n_u - 1) / 2, 0, n_u - 1)
-                vv = np.clip(dv * n_v + (n_v - 1) / 2, 0, n_v - 1)
-                u0 = np.minimum(uu.astype(np.int64), max(n_u - 2, 0))
-                v0 = np.minimum(vv.astype(np.int64), max(n_v - 2, 0))
-                fu = (uu - u0)[:, None]
-                fv = (vv - v0)[:, None]
-                u1 = np.minimum(u0 + 1, n_u - 1)
-                v1 = np.minimum(v0 + 1, n_v - 1)
-
-                def at(v, u):
-                    return np.take(flat, (v * n_u + u) * plane + base, axis=0)
-
-                val = (1 - fv) * ((1 - fu) * at(v0, u0) + fu * at(v0, u1)) + fv * ((1 - fu) * at(v1, u0) + fu * at(v1, u1))
-                g = (1.0 - vignetting * 2.0 * (du**2 + dv**2)) * inside
-                acc += val * g[:, None]
-                gacc += g
-        sl = slice(y0, y0 + len(ys))
-        radiance[sl] = (acc / (s * s)).reshape(len(ys), w, n_ch)
-        lens_gain[sl] = (gacc / (s * s)).reshape(len(ys), w)
-    yy, xx = np.mgrid[0:h, 0:w]
-    rr = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
-    field = (1.0 - field_vignetting * rr).astype(np.float32)
+    radiance, lens_gain = _integrate_lenses(lf.views, np.linalg.inv(basis), origin, (h, w), vignetting,
+                                            int(supersample))
+    field = _field_vignetting((h, w), field_vignetting)
     gain = (lens_gain * field)[..., None]  # white frame: vignetting only
 
     def expose(signal_fs: np.ndarray, frames: int) -> np.ndarray:
-        """signal in fractions of full scale -> raw DN with noise, averaged over `frames`."""
-        if shot_noise:
-            lam = np.maximum(signal_fs * (float(shot_noise) * frames), 0.0)
-            # Poisson where few electrons; above 400 its normal limit (indistinguishable, 10x faster)
-            noisy = lam + np.sqrt(lam) * rng.standard_normal(lam.shape, dtype=np.float32)
-            few = (lam > 0) & (lam <= 400.0)
-            if few.any():
-                noisy[few] = rng.poisson(lam[few])
-            noisy[lam == 0] = 0.0
-            noisy = noisy / frames + rng.standard_normal(lam.shape, dtype=np.float32) * (read_noise / math.sqrt(frames))
-            dn = noisy * (full / float(shot_noise))
-        else:
-            dn = signal_fs * full + rng.standard_normal(signal_fs.shape, dtype=np.float32) * (
-                read_noise * 1e-4 * full / math.sqrt(frames))
-        dn = dn + dark_level * full
-        return np.clip(np.rint(dn), 0, full).astype(np.float32)
+        return _expose(signal_fs, frames, rng, full=full, shot_noise=shot_noise, read_noise=read_noise,
+                       dark_level=dark_level)
 
     eia = expose(exposure * radiance * field[..., None], 1)  # radiance already holds the lens vignetting
     white = expose(exposure * np.broadcast_to(gain, (h, w, n_ch)).astype(np.float32), white_frames)
@@ -215,8 +139,124 @@ def simulate_capture(
         "views": [n_v, n_u],
         "sensor": {"exposure": exposure, "dark_level": dark_level, "shot_noise": shot_noise,
                    "read_noise": read_noise, "vignetting": vignetting, "field_vignetting": field_vignetting,
-                   "supersample": s, "seed": seed},
+                   "supersample": int(supersample), "seed": seed},
     }
     if lf.disparity is not None:
         meta["disparity_range"] = [float(lf.disparity.min()), float(lf.disparity.max())]
     return Capture(eia=eia, white=white, dark=dark, meta=meta)
+
+
+def _check_sensor(vignetting, field_vignetting, exposure, supersample) -> None:
+    """`InputError` for sensor options outside their ranges."""
+    for name, val in (("vignetting", vignetting), ("field_vignetting", field_vignetting)):
+        if not 0 <= val < 1:
+            raise InputError(f"{name} must be in [0, 1), got {val}")
+    if not 0 < exposure <= 1:
+        raise InputError(f"exposure must be in (0, 1], got {exposure}")
+    if supersample < 1 or int(supersample) != supersample:
+        raise InputError(f"supersample must be a positive integer, got {supersample}")
+
+
+def _place_lattice(px, py, rotation_deg, offset, margin, n_r, n_c):
+    """``(basis, origin, (h, w))``: the lattice basis (columns: lens steps in px), the centre of lens
+    (0, 0) and the sensor size, so that the bounding box of all cell corners starts `margin` px in."""
+    ox, oy = offset
+    t = math.radians(rotation_deg)
+    basis = np.array([[px * math.cos(t), -py * math.sin(t)], [px * math.sin(t), py * math.cos(t)]])
+    cr = np.array([[-0.5, -0.5], [n_c - 0.5, -0.5], [-0.5, n_r - 0.5], [n_c - 0.5, n_r - 0.5]])
+    corners = cr @ basis.T  # (x, y) relative to lens (0, 0)
+    lo = corners.min(axis=0)
+    hi = corners.max(axis=0)
+    origin = np.array([margin - 0.5 - lo[0] + ox, margin - 0.5 - lo[1] + oy])
+    w = int(math.ceil(hi[0] - lo[0] + 2 * margin + max(ox, 0.0)))
+    h = int(math.ceil(hi[1] - lo[1] + 2 * margin + max(oy, 0.0)))
+    return basis, origin, (h, w)
+
+
+def _integrate_lenses(views, inv, origin, shape, vignetting, s):
+    """``(radiance (h, w, C), lens_gain (h, w))``: every sensor pixel's view sample (bilinear between
+    views) times the lens vignetting, and that vignetting alone, averaged over ``s x s`` sub-samples;
+    processed in chunks of rows of about 1 M pixels."""
+    n_v, n_u, n_r, n_c, n_ch = views.shape
+    h, w = shape
+    # flat (V*U*R*C, C) table: one np.take per bilinear corner is much faster than 4-D fancy indexing
+    flat = np.ascontiguousarray(views, np.float32).reshape(n_v * n_u * n_r * n_c, n_ch)
+    radiance = np.zeros((h, w, n_ch), np.float32)
+    lens_gain = np.zeros((h, w), np.float32)
+    sub = (np.arange(s) + 0.5) / s - 0.5
+    xs = np.arange(w, dtype=np.float64)
+    rows_per_chunk = max(1, 1_000_000 // max(w, 1))
+    for y0 in range(0, h, rows_per_chunk):
+        ys = np.arange(y0, min(h, y0 + rows_per_chunk), dtype=np.float64)
+        acc = np.zeros((len(ys) * w, n_ch), np.float32)
+        gacc = np.zeros(len(ys) * w, np.float32)
+        for sy in sub:
+            for sx in sub:
+                val, g = _sample_views(flat, views.shape, inv, (ys + sy - origin[1])[:, None],
+                                       (xs + sx - origin[0])[None, :], vignetting)
+                acc += val * g[:, None]
+                gacc += g
+        sl = slice(y0, y0 + len(ys))
+        radiance[sl] = (acc / (s * s)).reshape(len(ys), w, n_ch)
+        lens_gain[sl] = (gacc / (s * s)).reshape(len(ys), w)
+    return radiance, lens_gain
+
+
+def _sample_views(flat, shape, inv, dy, dx, vignetting):
+    """``(value (N, C), gain (N,))`` at the sensor points ``(dx, dy)`` px from lens (0, 0): the lens
+    holding each point, the view its offset under the lens selects (bilinear between views), and the
+    lens vignetting (0 outside the lattice)."""
+    n_v, n_u, n_r, n_c, _ = shape
+    plane = n_r * n_c
+    cf = (inv[0, 0] * dx + inv[0, 1] * dy).ravel()
+    rf = (inv[1, 0] * dx + inv[1, 1] * dy).ravel()
+    c = np.floor(cf + 0.5)
+    r = np.floor(rf + 0.5)
+    du = (cf - c).astype(np.float32)
+    dv = (rf - r).astype(np.float32)
+    c = c.astype(np.int64)
+    r = r.astype(np.int64)
+    inside = (c >= 0) & (c < n_c) & (r >= 0) & (r < n_r)
+    base = np.clip(r, 0, n_r - 1) * n_c + np.clip(c, 0, n_c - 1)
+    uu = np.clip(du * n_u + (n_u - 1) / 2, 0, n_u - 1)
+    vv = np.clip(dv * n_v + (n_v - 1) / 2, 0, n_v - 1)
+    u0 = np.minimum(uu.astype(np.int64), max(n_u - 2, 0))
+    v0 = np.minimum(vv.astype(np.int64), max(n_v - 2, 0))
+    fu = (uu - u0)[:, None]
+    fv = (vv - v0)[:, None]
+    u1 = np.minimum(u0 + 1, n_u - 1)
+    v1 = np.minimum(v0 + 1, n_v - 1)
+
+    def at(v, u):
+        return np.take(flat, (v * n_u + u) * plane + base, axis=0)
+
+    val = (1 - fv) * ((1 - fu) * at(v0, u0) + fu * at(v0, u1)) + fv * ((1 - fu) * at(v1, u0) + fu * at(v1, u1))
+    g = (1.0 - vignetting * 2.0 * (du**2 + dv**2)) * inside
+    return val, g
+
+
+def _field_vignetting(shape, field_vignetting) -> np.ndarray:
+    """``(h, w)`` float32 gain: 1 at the sensor centre, ``1 - field_vignetting`` at its corners."""
+    h, w = shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    rr = ((xx - (w - 1) / 2) ** 2 + (yy - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    return (1.0 - field_vignetting * rr).astype(np.float32)
+
+
+def _expose(signal_fs: np.ndarray, frames: int, rng, *, full, shot_noise, read_noise, dark_level) -> np.ndarray:
+    """Signal in fractions of full scale -> raw DN with noise and dark offset, averaged over `frames`."""
+    if shot_noise:
+        lam = np.maximum(signal_fs * (float(shot_noise) * frames), 0.0)
+        # Poisson where few electrons; above 400 its normal limit (indistinguishable, 10x faster)
+        noisy = lam + np.sqrt(lam) * rng.standard_normal(lam.shape, dtype=np.float32)
+        few = (lam > 0) & (lam <= 400.0)
+        if few.any():
+            noisy[few] = rng.poisson(lam[few])
+        noisy[lam == 0] = 0.0
+        noisy = noisy / frames + rng.standard_normal(lam.shape, dtype=np.float32) * (read_noise / math.sqrt(frames))
+        dn = noisy * (full / float(shot_noise))
+    else:
+        dn = signal_fs * full + rng.standard_normal(signal_fs.shape, dtype=np.float32) * (
+            read_noise * 1e-4 * full / math.sqrt(frames))
+    dn = dn + dark_level * full
+    return np.clip(np.rint(dn), 0, full).astype(np.float32)
