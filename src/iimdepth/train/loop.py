@@ -26,6 +26,7 @@ import math
 import os
 import signal
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,7 +43,11 @@ _STOP_REASONS = ("done", "max_steps", "max_minutes", "budget_minutes", "signal")
 
 
 class _Stop(Exception):
-    pass
+    """Raised to end a session early; `reason` is one of `_STOP_REASONS`."""
+
+    def __init__(self, reason: str):
+        super().__init__(reason)
+        self.reason = reason
 
 
 def lr_at(cfg: Config, epoch: int, step: int) -> float:
@@ -166,6 +171,74 @@ def initial_weights(path: str | os.PathLike, model) -> dict:
     return state
 
 
+@dataclass
+class _Progress:
+    """Where a run stands: what a checkpoint saves and `--resume` restores."""
+
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+    wall_s: float = 0.0  # time in training steps, summed over sessions
+    log: list = field(default_factory=list)  # the rows of log.csv
+    best: float = math.inf  # lowest validation MSE x100 so far
+    ep_loss_sum: float = 0.0
+    ep_loss_n: int = 0
+
+    @classmethod
+    def from_checkpoint(cls, state: dict) -> "_Progress":
+        return cls(epoch=state["epoch"], step_in_epoch=state["step_in_epoch"], global_step=state["global_step"],
+                   wall_s=state["wall_s"], log=state["log"], best=state.get("best", math.inf),
+                   ep_loss_sum=state.get("ep_loss_sum", 0.0), ep_loss_n=state.get("ep_loss_n", 0))
+
+
+@dataclass
+class _Session:
+    """What one session of a run works with (fixed while it runs)."""
+
+    cfg: Config
+    model: object  # the network; `net` is it, or its DDP wrapper
+    net: object
+    opt: object
+    sampler: object
+    batches: object
+    device: object
+    precision: str  # "bf16" or "fp32" (`iimdepth.compute.training_precision`)
+    autocast: object
+    world: int
+    is_main: bool
+    out: Path
+    steps_per_epoch: int
+    val_scenes: list
+    t0: float = field(default_factory=time.time)  # session start, for max_minutes
+    last_ckpt: float = field(default_factory=time.time)
+    steps: int = 0  # optimiser steps in this session, for max_steps
+    ep_t0: float = 0.0  # when this session began the current epoch, and its patches since
+    ep_patches: int = 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def snapshot(self, p: _Progress) -> dict:
+        d_cfg = self.cfg.data
+        return {
+            "model": self.model.state_dict(), "optimizer": self.opt.state_dict(), "epoch": p.epoch,
+            "step_in_epoch": p.step_in_epoch, "global_step": p.global_step, "wall_s": p.wall_s, "log": p.log,
+            "best": p.best, "ep_loss_sum": p.ep_loss_sum, "ep_loss_n": p.ep_loss_n, "config": self.cfg.to_dict(),
+            "config_digest": self.cfg.digest(), "config_path": self.cfg.path, "model_name": self.cfg.model.name,
+            "model_options": dict(self.model.options), "world_size": self.world,
+            "sampler": None if d_cfg.workers else self.sampler.state(),  # worker streams are not resumed exactly
+        }
+
+    def save_checkpoint(self, p: _Progress) -> None:
+        _save(self.checkpoint_path, self.snapshot(p))
+        self.last_ckpt = time.time()
+
+
 def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps: int | None = None) -> dict:
     """Train according to `cfg`; returns a summary dict (also for the model card).
 
@@ -173,107 +246,30 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     """
     import torch
     import torch.distributed as dist
-    from tqdm import tqdm
 
     import iimdepth.epi  # noqa: F401  (imported now: a long run keeps the code it started with)
     import iimdepth.io.hci  # noqa: F401
     import iimdepth.metrics  # noqa: F401
-    from iimdepth.models import build_model
-    from iimdepth.compute import resolve_device, to_channels_last, training_precision, why_not_bf16
-    from iimdepth.train.data import PatchSampler, batch_stream, load_scenes, stream_seed
 
-    t_cfg, d_cfg = cfg.train, cfg.data
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
-    device = resolve_device(t_cfg.device)
-    if device.type == "cuda" and world > 1:
-        device = torch.device("cuda", local_rank)
-        torch.cuda.set_device(device)
-    distributed = world > 1
-    if distributed and not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-    if t_cfg.threads > 0:
-        torch.set_num_threads(t_cfg.threads)
+    t_cfg = cfg.train
+    world, rank, device = _start_processes(t_cfg)
     is_main = rank == 0
     out = Path(t_cfg.out)
-    ckpt_path, best_path = out / "checkpoint.pt", out / "best.pt"
-    log_path, png_path = out / "log.csv", out / "curves.png"
-
-    state = None
-    if resume:
-        from iimdepth.train.config import strip_runtime
-
-        state = load_checkpoint(ckpt_path)
-        theirs, ours = strip_runtime(state.get("config", {})), cfg.math_dict()
-        # more epochs extend a run: the schedule depends on the epoch only, so the history is unchanged
-        theirs.get("train", {}).pop("epochs", None)
-        ours.get("train", {}).pop("epochs", None)
-        if t_cfg.epochs < state["epoch"]:
-            raise InputError(f"{ckpt_path}: the run is at epoch {state['epoch']}, beyond [train] epochs = {t_cfg.epochs}")
-        if theirs != ours:
-            diff = sorted(f"{sec}.{k}" for sec in set(theirs) | set(ours)
-                          for k in set(theirs.get(sec, {})) | set(ours.get(sec, {}))
-                          if theirs.get(sec, {}).get(k) != ours.get(sec, {}).get(k))
-            raise InputError(
-                f"{ckpt_path}: was written with another config (differs in {', '.join(diff) or 'structure'}); "
-                f"resume with the same config or start a new run in another [train] out"
-            )
-    elif is_main and ckpt_path.exists():
-        raise InputError(f"{ckpt_path}: a run already exists there; pass --resume to continue it, or change [train] out")
-
-    torch.manual_seed(t_cfg.seed)
-    model = build_model(cfg.model.name, **cfg.model.options).to(device)
-    if t_cfg.channels_last:
-        to_channels_last(model)
-    opt = torch.optim.Adam(model.parameters(), lr=t_cfg.lr)
-    epoch, step_in_epoch, global_step, wall_s, log_rows = 0, 0, 0, 0.0, []
-    best = math.inf
-    ep_loss_sum, ep_loss_n = 0.0, 0
-    if state is None and t_cfg.init:
-        model.load_state_dict(initial_weights(t_cfg.init, model))
-    if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        epoch, step_in_epoch, global_step = state["epoch"], state["step_in_epoch"], state["global_step"]
-        wall_s, log_rows, best = state["wall_s"], state["log"], state.get("best", math.inf)
-        ep_loss_sum, ep_loss_n = state.get("ep_loss_sum", 0.0), state.get("ep_loss_n", 0)
-
-    # Rank 0 renders and caches missing scenes first; the others then only read the cache (two ranks
-    # writing one cache folder at once crashed a torchrun test run).
-    if distributed and not is_main:
-        dist.barrier()
-    scenes = load_scenes(d_cfg, progress=progress and is_main)
-    if distributed and is_main:
-        dist.barrier()
-    seed = stream_seed(t_cfg.seed, rank, global_step)
-    sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=seed)
-    if state is not None and is_main and state.get("sampler") is not None and not d_cfg.workers:
-        sampler.set_state(state["sampler"])  # rank 0 continues its patch stream exactly
-    if t_cfg.batch_size % world:
-        raise InputError(f"[train] batch_size {t_cfg.batch_size} is the global batch; it must be divisible by the "
-                         f"{world} processes")
-    per_rank = t_cfg.batch_size // world
-    batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=seed, pin_memory=device.type == "cuda")
-    per_epoch = d_cfg.patches_per_epoch or sampler.grid_patches
-    steps_per_epoch = max(1, math.ceil(per_epoch / t_cfg.batch_size))
-
-    val_scenes = []
-    if is_main and cfg.validation.scenes:
-        from iimdepth.io.hci import read_hci
-
-        val_scenes = [(p, read_hci(p)) for p in cfg.validation.scenes]
-        for p, lf in val_scenes:
-            if lf.disparity is None:
-                raise InputError(f"{p}: a validation scene needs GT disparity")
-
+    state = _checkpoint_to_resume(cfg, out / "checkpoint.pt") if resume else None
+    if not resume and is_main and (out / "checkpoint.pt").exists():
+        raise InputError(f"{out / 'checkpoint.pt'}: a run already exists there; pass --resume to continue it, "
+                         "or change [train] out")
+    model, opt, prog = _model_and_optimiser(cfg, device, state)
+    sampler, batches, steps_per_epoch = _patch_stream(cfg, world, rank, device, prog, state, progress)
+    val_scenes = _validation_scenes(cfg) if is_main else []
     net = model
-    if distributed:
+    if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
-    precision = training_precision(t_cfg.bf16, device)
-    if t_cfg.bf16 and precision == "fp32" and is_main:  # said once per run, not per step
-        tqdm.write(f"[train] bf16 = true, but {why_not_bf16(device)}: training and validation run in fp32")
+    precision = _training_precision(t_cfg, device, is_main)
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    s = _Session(cfg=cfg, model=model, net=net, opt=opt, sampler=sampler, batches=batches, device=device,
+                 precision=precision, autocast=autocast, world=world, is_main=is_main, out=out,
+                 steps_per_epoch=steps_per_epoch, val_scenes=val_scenes)
 
     stop_flag = {"stop": False}
 
@@ -284,134 +280,274 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     # ranks stop together and rank 0 checkpoints (with the handler on rank 0 only, a SIGTERM to the other
     # workers killed them mid-step and rank 0 then died on the closed connection, losing the epoch).
     old_term = signal.signal(signal.SIGTERM, _on_term)
-
-    def snapshot() -> dict:
-        return {
-            "model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": epoch,
-            "step_in_epoch": step_in_epoch, "global_step": global_step, "wall_s": wall_s, "log": log_rows,
-            "best": best, "ep_loss_sum": ep_loss_sum, "ep_loss_n": ep_loss_n, "config": cfg.to_dict(),
-            "config_digest": cfg.digest(), "config_path": cfg.path, "model_name": cfg.model.name,
-            "model_options": dict(model.options), "world_size": world,
-            "sampler": None if d_cfg.workers else sampler.state(),  # worker streams are not resumed exactly
-        }
-
-    session_t0 = time.time()
-    last_ckpt = time.time()
-    steps_this_session = 0
     reason = "done"
     try:
-        if t_cfg.budget_minutes > 0 and wall_s > 60 * t_cfg.budget_minutes:
-            reason = "budget_minutes"  # a resumed run whose budget is spent: nothing to do (all ranks agree)
-            raise _Stop
-        while epoch < t_cfg.epochs:
-            bar = tqdm(total=steps_per_epoch, initial=step_in_epoch, desc=f"epoch {epoch + 1}/{t_cfg.epochs}",
-                       unit="step", disable=not (progress and is_main), dynamic_ncols=True)
-            t_ep = time.time()
-            patches_ep = 0
-            model_pad = getattr(model, "pad", 4)  # the paper's network pads 4 px
-            while step_in_epoch < steps_per_epoch:
-                t0 = time.time()
-                lr = lr_at(cfg, epoch, global_step)
-                for g in opt.param_groups:
-                    g["lr"] = lr
-                x, y, m = (a.to(device, non_blocking=True) for a in next(batches))
-                model.train()
-                with autocast:
-                    # Patches cut with exactly the network's own padding of real context skip the padding
-                    # (EPINET pads 11 px, EPI-ORM 35: without this they do 2.4x / 6.7x the work).
-                    pred = net(x, pre_padded=True) if d_cfg.context == model_pad else net(x)
-                if d_cfg.context not in (0, model_pad):
-                    c = d_cfg.context
-                    pred = pred[:, c:-c, c:-c]
-                loss = masked_mae(pred, y, m)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                if t_cfg.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), t_cfg.grad_clip)
-                opt.step()
-                lv = float(loss.detach())
-                if not math.isfinite(lv):
-                    raise InputError(f"training diverged at step {global_step} (loss {lv}); lower [train] lr")
-                ep_loss_sum += lv
-                ep_loss_n += 1
-                step_in_epoch += 1
-                global_step += 1
-                steps_this_session += 1
-                patches_ep += t_cfg.batch_size
-                dt = time.time() - t0
-                wall_s += dt
-                bar.set_postfix(loss=f"{lv:.4f}", avg=f"{ep_loss_sum / ep_loss_n:.4f}", lr=f"{lr:.2e}",
-                                pps=f"{t_cfg.batch_size / dt:.1f}")
-                bar.update(1)
-                stop = stop_flag["stop"]
-                if t_cfg.max_minutes > 0 and time.time() - session_t0 > 60 * t_cfg.max_minutes:
-                    stop, reason = True, "max_minutes"
-                if t_cfg.budget_minutes > 0 and wall_s > 60 * t_cfg.budget_minutes:
-                    stop, reason = True, "budget_minutes"
-                if max_steps is not None and steps_this_session >= max_steps:
-                    stop, reason = True, "max_steps"
-                if stop_flag["stop"]:
-                    reason = "signal"
-                if distributed:  # every rank stops together, and names the same reason (each rank
-                    # times its own steps, so one may cross the budget a step before the others)
-                    code = torch.tensor([float(_STOP_REASONS.index(reason)) if stop else 0.0])
-                    dist.all_reduce(code, op=dist.ReduceOp.MAX)
-                    stop = code.item() > 0
-                    if stop:
-                        reason = _STOP_REASONS[int(code.item())]
-                if is_main and (stop or time.time() - last_ckpt > 60 * t_cfg.checkpoint_minutes):
-                    _save(ckpt_path, snapshot())
-                    last_ckpt = time.time()
-                if stop:
-                    raise _Stop
-            bar.close()
-            # -- end of epoch: validate, log, checkpoint
-            row = {"epoch": epoch + 1, "step": global_step, "patches": global_step * t_cfg.batch_size,
-                   "train_mae": ep_loss_sum / max(1, ep_loss_n), "lr": lr_at(cfg, epoch, global_step),
-                   "wall_s": round(wall_s, 1), "patches_per_s": round(patches_ep / max(1e-9, time.time() - t_ep), 2)}
-            epoch += 1
-            step_in_epoch, ep_loss_sum, ep_loss_n = 0, 0.0, 0
-            if is_main:
-                if val_scenes and (epoch % cfg.validation.every == 0 or epoch == t_cfg.epochs):
-                    tv = time.time()
-                    try:
-                        metrics = validate(model, val_scenes, cfg, device=device, precision=precision)
-                    except Exception as exc:  # a validation failure must not kill a long run
-                        tqdm.write(f"epoch {epoch}: validation failed ({type(exc).__name__}: {exc})")
-                        metrics = {"mse_x100": math.inf, "badpix_0.07": math.nan}
-                    row.update({f"val_{k}": round(v, 5) for k, v in metrics.items() if f"val_{k}" in LOG_FIELDS})
-                    row["val_s"] = round(time.time() - tv, 1)
-                    if metrics["mse_x100"] < best:
-                        best = metrics["mse_x100"]
-                        log_rows.append(row)
-                        _save(best_path, snapshot())
-                    else:
-                        log_rows.append(row)
-                    if progress:
-                        tqdm.write(f"epoch {epoch}: train MAE {row['train_mae']:.4f}, val MSE x100 "
-                                   f"{metrics['mse_x100']:.3f}, BadPix(0.07) {metrics['badpix_0.07']:.2f} %")
-                else:
-                    log_rows.append(row)
-                _write_log(log_path, log_rows)
-                plot_curves(log_path, png_path, title=f"{cfg.model.name} ({Path(cfg.path).name})")
-                _save(ckpt_path, snapshot())
-                last_ckpt = time.time()
-            if distributed:
+        if t_cfg.budget_minutes > 0 and prog.wall_s > 60 * t_cfg.budget_minutes:
+            raise _Stop("budget_minutes")  # a resumed run whose budget is spent: nothing to do (all ranks agree)
+        while prog.epoch < t_cfg.epochs:
+            _train_epoch(s, prog, stop_flag, max_steps=max_steps, progress=progress)
+            _end_epoch(s, prog, progress=progress)
+            if s.distributed:
                 dist.barrier()
-    except _Stop:
-        pass
+    except _Stop as stop:
+        reason = stop.reason
     except KeyboardInterrupt:
         if is_main:
-            _save(ckpt_path, snapshot())
+            _save(s.checkpoint_path, s.snapshot(prog))
         raise
     finally:
         signal.signal(signal.SIGTERM, old_term)
         batches.close()  # stops the data workers, if any
-        if distributed and dist.is_initialized():
+        if s.distributed and dist.is_initialized():
             dist.barrier()
             dist.destroy_process_group()
-    return {"epoch": epoch, "global_step": global_step, "wall_s": wall_s, "reason": reason if epoch < t_cfg.epochs else "done",
-            "best_val_mse_x100": best, "steps_per_epoch": steps_per_epoch, "out": str(out), "world_size": world}
+    return {"epoch": prog.epoch, "global_step": prog.global_step, "wall_s": prog.wall_s,
+            "reason": reason if prog.epoch < t_cfg.epochs else "done", "best_val_mse_x100": prog.best,
+            "steps_per_epoch": steps_per_epoch, "out": str(out), "world_size": world}
+
+
+def _start_processes(t_cfg) -> tuple:
+    """``(world, rank, device)`` from the ``torchrun`` environment; joins the process group (NCCL on
+    CUDA, gloo on CPU) and sets the thread count."""
+    import torch
+    import torch.distributed as dist
+
+    from iimdepth.compute import resolve_device
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(t_cfg.device)
+    if device.type == "cuda" and world > 1:
+        device = torch.device("cuda", local_rank)
+        torch.cuda.set_device(device)
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+    if t_cfg.threads > 0:
+        torch.set_num_threads(t_cfg.threads)
+    return world, rank, device
+
+
+def _checkpoint_to_resume(cfg: Config, ckpt_path: Path) -> dict:
+    """The checkpoint at `ckpt_path`; `InputError` unless it was written with the same config (up to
+    settings that do not change the result, and a larger ``epochs``)."""
+    from iimdepth.train.config import strip_runtime
+
+    state = load_checkpoint(ckpt_path)
+    theirs, ours = strip_runtime(state.get("config", {})), cfg.math_dict()
+    # more epochs extend a run: the schedule depends on the epoch only, so the history is unchanged
+    theirs.get("train", {}).pop("epochs", None)
+    ours.get("train", {}).pop("epochs", None)
+    if cfg.train.epochs < state["epoch"]:
+        raise InputError(f"{ckpt_path}: the run is at epoch {state['epoch']}, beyond [train] epochs = {cfg.train.epochs}")
+    if theirs != ours:
+        diff = sorted(f"{sec}.{k}" for sec in set(theirs) | set(ours)
+                      for k in set(theirs.get(sec, {})) | set(ours.get(sec, {}))
+                      if theirs.get(sec, {}).get(k) != ours.get(sec, {}).get(k))
+        raise InputError(
+            f"{ckpt_path}: was written with another config (differs in {', '.join(diff) or 'structure'}); "
+            f"resume with the same config or start a new run in another [train] out"
+        )
+    return state
+
+
+def _model_and_optimiser(cfg: Config, device, state: dict | None) -> tuple:
+    """``(model, Adam, _Progress)``: seeded, from ``[train] init`` on a new run, from `state` on resume."""
+    import torch
+
+    from iimdepth.compute import to_channels_last
+    from iimdepth.models import build_model
+
+    t_cfg = cfg.train
+    torch.manual_seed(t_cfg.seed)
+    model = build_model(cfg.model.name, **cfg.model.options).to(device)
+    if t_cfg.channels_last:
+        to_channels_last(model)
+    opt = torch.optim.Adam(model.parameters(), lr=t_cfg.lr)
+    prog = _Progress()
+    if state is None and t_cfg.init:
+        model.load_state_dict(initial_weights(t_cfg.init, model))
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        prog = _Progress.from_checkpoint(state)
+    return model, opt, prog
+
+
+def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, state: dict | None,
+                  progress: bool) -> tuple:
+    """``(sampler, batches, steps_per_epoch)``: this rank's stream of training batches, continued where
+    `state` left it."""
+    import torch.distributed as dist
+
+    from iimdepth.train.data import PatchSampler, batch_stream, load_scenes, stream_seed
+
+    t_cfg, d_cfg = cfg.train, cfg.data
+    is_main = rank == 0
+    # Rank 0 renders and caches missing scenes first; the others then only read the cache (two ranks
+    # writing one cache folder at once crashed a torchrun test run).
+    if world > 1 and not is_main:
+        dist.barrier()
+    scenes = load_scenes(d_cfg, progress=progress and is_main)
+    if world > 1 and is_main:
+        dist.barrier()
+    seed = stream_seed(t_cfg.seed, rank, prog.global_step)
+    sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=seed)
+    if state is not None and is_main and state.get("sampler") is not None and not d_cfg.workers:
+        sampler.set_state(state["sampler"])  # rank 0 continues its patch stream exactly
+    if t_cfg.batch_size % world:
+        raise InputError(f"[train] batch_size {t_cfg.batch_size} is the global batch; it must be divisible by the "
+                         f"{world} processes")
+    per_rank = t_cfg.batch_size // world
+    batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=seed, pin_memory=device.type == "cuda")
+    per_epoch = d_cfg.patches_per_epoch or sampler.grid_patches
+    return sampler, batches, max(1, math.ceil(per_epoch / t_cfg.batch_size))
+
+
+def _validation_scenes(cfg: Config) -> list:
+    """``[(path, LightField)]`` of ``[validation] scenes``; `InputError` for one without GT disparity."""
+    if not cfg.validation.scenes:
+        return []
+    from iimdepth.io.hci import read_hci
+
+    scenes = [(p, read_hci(p)) for p in cfg.validation.scenes]
+    for p, lf in scenes:
+        if lf.disparity is None:
+            raise InputError(f"{p}: a validation scene needs GT disparity")
+    return scenes
+
+
+def _training_precision(t_cfg, device, is_main: bool) -> str:
+    from tqdm import tqdm
+
+    from iimdepth.compute import training_precision, why_not_bf16
+
+    precision = training_precision(t_cfg.bf16, device)
+    if t_cfg.bf16 and precision == "fp32" and is_main:  # said once per run, not per step
+        tqdm.write(f"[train] bf16 = true, but {why_not_bf16(device)}: training and validation run in fp32")
+    return precision
+
+
+def _train_epoch(s: _Session, p: _Progress, stop_flag: dict, *, max_steps: int | None, progress: bool) -> None:
+    """The steps left in the current epoch; a checkpoint every ``checkpoint_minutes``; `_Stop` when the
+    run must stop early (then after a checkpoint)."""
+    from tqdm import tqdm
+
+    t_cfg = s.cfg.train
+    bar = tqdm(total=s.steps_per_epoch, initial=p.step_in_epoch, desc=f"epoch {p.epoch + 1}/{t_cfg.epochs}",
+               unit="step", disable=not (progress and s.is_main), dynamic_ncols=True)
+    s.ep_t0, s.ep_patches = time.time(), 0
+    while p.step_in_epoch < s.steps_per_epoch:
+        t0 = time.time()
+        lr = lr_at(s.cfg, p.epoch, p.global_step)
+        lv = _train_step(s, lr)
+        if not math.isfinite(lv):
+            raise InputError(f"training diverged at step {p.global_step} (loss {lv}); lower [train] lr")
+        p.ep_loss_sum += lv
+        p.ep_loss_n += 1
+        p.step_in_epoch += 1
+        p.global_step += 1
+        s.steps += 1
+        s.ep_patches += t_cfg.batch_size
+        dt = time.time() - t0
+        p.wall_s += dt
+        bar.set_postfix(loss=f"{lv:.4f}", avg=f"{p.ep_loss_sum / p.ep_loss_n:.4f}", lr=f"{lr:.2e}",
+                        pps=f"{t_cfg.batch_size / dt:.1f}")
+        bar.update(1)
+        stop, reason = _stop_reason(s, p, stop_flag["stop"], max_steps)
+        if s.is_main and (stop or time.time() - s.last_ckpt > 60 * t_cfg.checkpoint_minutes):
+            s.save_checkpoint(p)
+        if stop:
+            raise _Stop(reason)
+    bar.close()
+
+
+def _train_step(s: _Session, lr: float) -> float:
+    """One optimiser step on the next batch at learning rate `lr`; returns the loss."""
+    import torch
+
+    t_cfg, d_cfg = s.cfg.train, s.cfg.data
+    for g in s.opt.param_groups:
+        g["lr"] = lr
+    x, y, m = (a.to(s.device, non_blocking=True) for a in next(s.batches))
+    s.model.train()
+    model_pad = getattr(s.model, "pad", 4)  # the paper's network pads 4 px
+    with s.autocast:
+        # Patches cut with exactly the network's own padding of real context skip the padding
+        # (EPINET pads 11 px, EPI-ORM 35: without this they do 2.4x / 6.7x the work).
+        pred = s.net(x, pre_padded=True) if d_cfg.context == model_pad else s.net(x)
+    if d_cfg.context not in (0, model_pad):
+        c = d_cfg.context
+        pred = pred[:, c:-c, c:-c]
+    loss = masked_mae(pred, y, m)
+    s.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if t_cfg.grad_clip > 0:
+        torch.nn.utils.clip_grad_norm_(s.model.parameters(), t_cfg.grad_clip)
+    s.opt.step()
+    return float(loss.detach())
+
+
+def _stop_reason(s: _Session, p: _Progress, signalled: bool, max_steps: int | None) -> tuple[bool, str]:
+    """``(stop, reason)`` after a step: a signal, ``max_minutes``, ``budget_minutes`` or `max_steps`;
+    under DDP every rank stops together and names the same reason (each rank times its own steps, so
+    one may cross the budget a step before the others)."""
+    t_cfg = s.cfg.train
+    stop, reason = signalled, "done"
+    if t_cfg.max_minutes > 0 and time.time() - s.t0 > 60 * t_cfg.max_minutes:
+        stop, reason = True, "max_minutes"
+    if t_cfg.budget_minutes > 0 and p.wall_s > 60 * t_cfg.budget_minutes:
+        stop, reason = True, "budget_minutes"
+    if max_steps is not None and s.steps >= max_steps:
+        stop, reason = True, "max_steps"
+    if signalled:
+        reason = "signal"
+    if s.distributed:
+        import torch
+        import torch.distributed as dist
+
+        code = torch.tensor([float(_STOP_REASONS.index(reason)) if stop else 0.0])
+        dist.all_reduce(code, op=dist.ReduceOp.MAX)
+        stop = code.item() > 0
+        if stop:
+            reason = _STOP_REASONS[int(code.item())]
+    return stop, reason
+
+
+def _end_epoch(s: _Session, p: _Progress, *, progress: bool) -> None:
+    """Close the epoch: its log row; on rank 0 validation (every ``[validation] every`` epochs and at the
+    last), ``best.pt``, log.csv, curves.png and a checkpoint."""
+    from tqdm import tqdm
+
+    cfg, t_cfg = s.cfg, s.cfg.train
+    row = {"epoch": p.epoch + 1, "step": p.global_step, "patches": p.global_step * t_cfg.batch_size,
+           "train_mae": p.ep_loss_sum / max(1, p.ep_loss_n), "lr": lr_at(cfg, p.epoch, p.global_step),
+           "wall_s": round(p.wall_s, 1), "patches_per_s": round(s.ep_patches / max(1e-9, time.time() - s.ep_t0), 2)}
+    p.epoch += 1
+    p.step_in_epoch, p.ep_loss_sum, p.ep_loss_n = 0, 0.0, 0
+    if not s.is_main:
+        return
+    if s.val_scenes and (p.epoch % cfg.validation.every == 0 or p.epoch == t_cfg.epochs):
+        tv = time.time()
+        try:
+            metrics = validate(s.model, s.val_scenes, cfg, device=s.device, precision=s.precision)
+        except Exception as exc:  # a validation failure must not kill a long run
+            tqdm.write(f"epoch {p.epoch}: validation failed ({type(exc).__name__}: {exc})")
+            metrics = {"mse_x100": math.inf, "badpix_0.07": math.nan}
+        row.update({f"val_{k}": round(v, 5) for k, v in metrics.items() if f"val_{k}" in LOG_FIELDS})
+        row["val_s"] = round(time.time() - tv, 1)
+        p.log.append(row)
+        if metrics["mse_x100"] < p.best:
+            p.best = metrics["mse_x100"]
+            _save(s.out / "best.pt", s.snapshot(p))
+        if progress:
+            tqdm.write(f"epoch {p.epoch}: train MAE {row['train_mae']:.4f}, val MSE x100 "
+                       f"{metrics['mse_x100']:.3f}, BadPix(0.07) {metrics['badpix_0.07']:.2f} %")
+    else:
+        p.log.append(row)
+    _write_log(s.out / "log.csv", p.log)
+    plot_curves(s.out / "log.csv", s.out / "curves.png", title=f"{cfg.model.name} ({Path(cfg.path).name})")
+    s.save_checkpoint(p)
 
 
 def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which: str = "best",
