@@ -1,45 +1,29 @@
 """``cnn3d2d-cv``: the paper's network, refined by a residual star cost volume around its estimate.
 
-Beyond the paper. The two kinds of estimator fail differently (antinous, shipped weights): the
-network is robust -- few gross errors, MSE x100 16.0 against 39.2 for the global cost volume -- but
-rarely within 0.07 px (BadPix 0.07: 60 % against 20 %); the cost volume is precise where the
-photo-consistency has one clear minimum and wrong by pixels where it has several. Searching the cost
-volume only in a narrow window around the network's (filtered) estimate keeps the network's choice of
-minimum and the cost volume's sub-pixel precision:
+Beyond the paper. The two kinds of estimator fail differently: the network is robust (few gross
+errors) but rarely within 0.07 px; the cost volume is precise where the photo-consistency has one
+clear minimum and wrong by pixels where it has several. Searching the cost volume only in a narrow
+window around the network's (filtered) estimate keeps the network's choice of minimum and the cost
+volume's sub-pixel precision:
 
 1. ``d0`` = the network (`iimdepth.models.inference.CNNMethod`);
 2. ``base`` = the weighted median of ``d0`` guided by the centre view (`iimdepth.refine`): the
-   volume is aggregated over a window, so its base must be piecewise smooth (with the raw, noisy
-   ``d0`` as base: BadPix 44 % instead of 30 % after the first search on antinous, stage-1 weights);
-   where the median moved ``d0`` by more than the search half-width it has erased a structure thinner
-   than its window (a bar, a wire), and ``d0`` is kept (without this guard a synthetic scene with bars
-   went from MSE x100 7.3 to 46 instead of to 3.3);
+   volume is aggregated over a window, so its base must be piecewise smooth; where the median moved
+   ``d0`` by more than the search half-width it has erased a structure thinner than its window (a
+   bar, a wire), and ``d0`` is kept;
 3. ``d1`` = the minimum of the *plain* star cost volume (`iimdepth.classical.cost_volume.StarCostVolume`,
-   fronto-parallel labels every 0.1 px, the cost-volume method's own spacing) within ``base +- 0.6`` px,
-   parabola-refined: the cost volume's own answer wherever its minimum lies near the network's, the
-   nearest local minimum elsewhere. Labels no pixel's window reaches are not computed, and the
-   minimum is taken label by label (O(H W) memory);
+   fronto-parallel labels every 0.1 px, the cost-volume method's own spacing) within ``base +- 0.6``
+   px, parabola-refined: the cost volume's own answer wherever its minimum lies near the network's,
+   the nearest local minimum elsewhere. Labels no pixel's window reaches are not computed, and the
+   minimum is taken label by label (O(H W) memory). A residual volume here instead mixes, through its
+   guided-filter aggregation, the costs of neighbours whose base is off by different amounts;
 4. ``d2`` = ``base' + argmin`` of a *residual* volume over ``base' + [-0.3, 0.3]`` px in 7 steps,
    ``base'`` the weighted median of ``d1``: per-pixel candidates follow slanted surfaces, which
    fronto-parallel labels cannot.
 
-Why step 3 searches the plain volume (measured 12:30-12:40 UTC on 2026-12-13, shipped stage-2 weights,
-no WMF, antinous + the six synthetic test scenes of README "Beyond the paper"): the earlier form searched
-a residual volume twice (+-0.6 px in 13 steps, then +-0.3 px). Its guided-filter aggregation mixes
-costs of neighbours whose residual minima differ wherever the base is off by a varying amount, so it
-missed 0.07 px on pixels where the plain volume was right and within 0.3 px of it (3.8 % of antinous,
-6-8 % of three synthetic scenes). MSE x100 / BadPix(0.07), earlier form -> this form (cost volume):
-antinous 14.49 / 20.38 -> 15.06 / 18.24 (39.22 / 19.80); synthetic benchmark 9000 19.01 / 25.13 ->
-18.60 / 18.23 (69.93 / 18.67), 9001 12.59 / 17.28 -> 14.08 / 15.64 (85.99 / 16.01), 9002 21.26 /
-17.14 -> 20.29 / 11.04 (35.51 / 6.55), 9003 39.57 / 61.91 -> 47.08 / 49.26 (258.97 / 53.51);
-specimen 9100 1.36 / 6.34 -> 1.80 / 5.14 (7.35 / 8.52), 9101 1.14 / 10.19 -> 1.91 / 10.48 (2.96 /
-12.30). BadPix(0.07) falls on six of seven scenes and beats the cost volume's on six; MSE x100 rises on
-four but stays 1.5-6x below the cost volume's on all seven. On a small synthetic scene with many
-slopes (tests/test_hybrid.py) the residual form is better (MSE x100 3.3 against 7.3): fronto-parallel
-labels cannot follow slants, which the residual pass 4 corrects only within +-0.3 px. Measured
-alternative: keeping the base where the window's minimum lies on its first or last label (7 % of
-antinous) gave 13.10 / 19.50 on antinous but higher BadPix on six of seven scenes; not used. Errors
-of the network beyond the +-0.9 px of the two searches are not corrected (antinous' shadowed side).
+Errors of the network beyond the +-0.9 px of the two searches are not corrected. The measurements
+behind each step and the alternatives tried are in docs/decisions.md; the scores in README
+("Beyond the paper") and docs/model_card_cnn3d2d.md.
 """
 
 from __future__ import annotations

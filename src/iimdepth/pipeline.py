@@ -90,9 +90,9 @@ STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metri
 #: docs/evaluation.md), then cost-volume, then epi-st.
 DEFAULT_METHODS = ("cnn3d2d-cv", "occlusion-cv", "cost-volume", "epi-st")
 #: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
-#: The network has seen no real microscope views (synthetic training data only): on the real antleg
-#: capture its estimate spans -2.5..+1.3 px per view step, beyond the +-1 px the optics allow, and the
-#: depth range doubles; the range-limited cost volume stays inside it. `--method cnn3d2d-cv` still runs it.
+#: The network has seen no real microscope views (synthetic training data only) and on a real capture
+#: leaves the +-1 px per view step the optics allow; the range-limited cost volume stays inside it
+#: (docs/decisions.md). `--method cnn3d2d-cv` still runs it.
 DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
 
 METRICS_NAME = "metrics.json"
@@ -151,7 +151,7 @@ class RunSettings:
         Brightness balance between the decoded views (`iimdepth.iim.decode.balance_views`). "auto"
         balances only captures without a white frame: a flat field already removes the vignetting,
         and balancing histograms of views that differ by parallax then adds gain errors of a few
-        percent (measured on simulated specimens: 0.975..1.014 where the truth is 1).
+        percent (docs/decisions.md).
     n_views : int, optional
         Star views per direction, handed to the method as its ``n_views`` (a network, which reads a fixed
         number, is refused for another); None: ``method_options["n_views"]`` where given, else 9.
@@ -310,8 +310,8 @@ def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
 
 
 #: Lens lattices fitted in this process, by white frame file (resolved path, mtime, size) and pitch
-#: hint: the captures of a series share one white frame, and the fit (1.1-1.5 s on the 2592x2160 antleg
-#: frame, 1.9 s at 4028x4028) is then done once per worker instead of once per capture.
+#: hint: the captures of a series share one white frame, and the fit (a large part of a capture's time:
+#: docs/pipeline.md, "Batch mode") is then done once per worker instead of once per capture.
 _LATTICES: dict[tuple, Any] = {}
 
 

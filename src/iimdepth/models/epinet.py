@@ -2,7 +2,7 @@
 
 "EPINET: A Fully-Convolutional Neural Network Using Epipolar Geometry for Depth from Light Field Images",
 arXiv:1804.02379. Architecture as in the paper's Fig. 2 and the authors' code
-(``chshin10/epinet``, ``epinet_fun/func_epinetmodel.py``, read through the ``search`` tool):
+(``chshin10/epinet``, ``epinet_fun/func_epinetmodel.py``):
 
 * four streams, one per star direction (0, 90, 45, 135 deg); each stream's input is the direction's N = 9
   grey views stacked as image channels, ``(B, 9, H, W)``;
@@ -17,10 +17,10 @@ Parameter count at the paper's sizes (RGB or grey star, N = 9): **5,118,681** tr
 (the paper: "about 5.1 M"; Keras' summary adds 5,600 BatchNorm running statistics), pinned by
 ``tests/test_models_compare.py``.
 
-Choices the paper leaves open, or that this harness makes differently (documented, not hidden):
+Choices the paper leaves open, or that this port makes differently (documented, not hidden):
 
 * **Grey input**: the authors' code converts RGB to grey (BT.601 luma) and scales to [0, 1]; here the
-  network takes the harness' RGB star and does the same conversion inside (``grey=True``, default);
+  network takes the package's RGB star and does the same conversion inside (``grey=True``, default);
   ``grey=False`` stacks the N x C channels instead (27 input channels).
 * **Spatial size**: the original returns an output 22 px smaller than its input; here a whole image is
   edge-replicated by 11 px first (``pad_mode``) so the output has the input's size, the contract of
@@ -30,11 +30,17 @@ Choices the paper leaves open, or that this harness makes differently (documente
   scratch, the order only has to be consistent, which it is.
 * **BatchNorm**: Keras defaults (eps = 1e-3, momentum 0.99, i.e. torch momentum 0.01).
 * **Training recipe** of the paper (RMSprop at 1e-5, 23 x 23 patches, MAE, its own augmentation, masking
-  of reflective regions) is replaced by the harness' shared recipe (``configs/epinet.toml``) so that all
+  of reflective regions) is replaced by the package's shared recipe (``configs/epinet.toml``) so that all
   networks compare on the same data, augmentation and wall-clock budget.
 * Initialisation: PyTorch defaults (the original: Keras' glorot-uniform).
 
 Output: disparity ``(B, H, W)`` in pixels per step of the star.
+
+References
+----------
+.. [1] Shin, Jeon, Yoon, Kweon, Kim, "EPINET: A Fully-Convolutional Neural Network
+   Using Epipolar Geometry for Depth from Light Field Images", CVPR 2018, arXiv:1804.02379.
+   Code: https://github.com/chshin10/epinet
 """
 
 from __future__ import annotations

@@ -2,8 +2,7 @@
 
 "EPI-based Oriented Relation Networks for Light Field Depth Estimation", arXiv:2007.04538. Architecture as
 in the authors' released Keras code (``lkyahpu/EPI_ORM``, ``func_epimodel.py``; README: "the network
-predicts the depth of the centre pixel from the pair of EPI patches" of size 9 x 29 x 3), read through
-the ``search`` tool:
+predicts the depth of the centre pixel from the pair of EPI patches" of size 9 x 29 x 3):
 
 * input per pixel: its **horizontal and vertical EPI patches**, 9 views x 29 pixels x RGB (the 0 and
   90 deg directions of the star, 14 pixels on each side of the pixel along the direction);
@@ -29,15 +28,13 @@ The one structural choice this port makes -- ``relation``:
 * ``"patch"`` is the released network exactly: every output pixel cuts its own pair of 9 x 29 patches and
   the relations use positions *inside that patch* (channel i = relation with the patch's i-th centre
   pixel). It is not convolutional -- no computation is shared between neighbouring pixels -- and costs
-  about 1.17e8 multiply-adds per pixel (about 3e13 for a 512 x 512 image; measured with
-  ``torch.utils.flop_counter``): a reference for small inputs.
+  about 1.17e8 multiply-adds per pixel (docs/model_card_epiorm.md): a reference for small inputs.
 * ``"relative"`` (default) indexes the relations by **offset from the EPI position itself** (channel m =
   relation with the centre-view pixel at offset m - 14 from that position; in the second ORM, with the
   position at offset m - 7). At the pixel the network predicts (the patch centre) both indexings are the
   same; elsewhere in the patch the relative one re-orders the same kind of relation so that every layer
-  becomes a convolution along the EPI line, shared by all pixels of the line. The cost drops to about
-  6.8e6 multiply-adds per pixel (measured on 128 x 128), which makes the network trainable and testable in this harness. Each
-  output pixel then sees 35 px along each direction (``margin = pad = 35``; 14 in ``"patch"`` mode).
+  becomes a convolution along the EPI line, shared by all pixels of the line, about 17x less work per
+  pixel, which makes the network trainable on a CPU. Each output pixel then sees 35 px along each direction (``margin = pad = 35``; 14 in ``"patch"`` mode).
   The same weights run in both modes (the tests check that the modes agree exactly once the relations
   are switched off, i.e. that the convolutional rewrite is the released network).
 
@@ -48,13 +45,19 @@ Other choices left open or changed (documented, not hidden):
   edge-replicated by `pad` px so the output keeps its size; training patches cut with
   ``[data] context = 35`` see only real pixels (``pre_padded``).
 * The **refocusing-based data augmentation** of the paper (re-synthesising the light field at other
-  focus planes to get other EPI slopes) is a training-data step, not part of the network; the harness
-  trains every network on the same data and augmentation (its scale augmentation also changes slopes).
+  focus planes to get other EPI slopes) is a training-data step, not part of the network; every network
+  of the package is trained on the same data and augmentation (its scale augmentation also changes slopes).
 * ORM 1x1 convs start from a truncated normal (std 0.05, weights and biases) as released; other layers
   use PyTorch's default initialisation; BatchNorm uses Keras defaults (eps 1e-3, momentum 0.99).
-* The released training (RMSprop at 1e-4, MAE, one pixel per sample) is replaced by the harness' recipe.
+* The released training (RMSprop at 1e-4, MAE, one pixel per sample) is replaced by the package's shared
+  recipe (``configs/epiorm.toml``).
 
 Output: disparity ``(B, H, W)`` in pixels per step of the star.
+
+References
+----------
+.. [1] Li, Zhang, Sun, Zhang, Gao, "EPI-based Oriented Relation Networks for Light Field
+   Depth Estimation", arXiv:2007.04538, 2020. Code: https://github.com/lkyahpu/EPI_ORM
 """
 
 from __future__ import annotations

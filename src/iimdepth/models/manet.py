@@ -1,9 +1,8 @@
 """MANET (Li, Zhang, Wang, Lafruit, ICASSP 2020), registered as ``"manet"``.
 
-"MANet: Multi-scale Aggregated Network for Light Field Depth Estimation". The paper's text is not in the
-stored material this project can read; the architecture follows the authors' released TensorFlow code
-(``YanWQ/MANet``: ``model.py``, ``submodule.py``, ``dataset.py``, ``infer.py``, read through the
-``search`` tool), which is what the paper's pretrained model runs:
+"MANet: Multi-scale Aggregated Network for Light Field Depth Estimation". The architecture follows the
+authors' released TensorFlow code (``YanWQ/MANet``: ``model.py``, ``submodule.py``, ``dataset.py``,
+``infer.py``), which is what the paper's pretrained model runs (the sources: docs/model_card_manet.md):
 
 * input: N = 7 grey views per direction in [0, 1] (``input_chns = 7``), four directions;
 * **cost-volume branch** (multi-scale, uses the 90 and 0 deg directions): a feature extractor shared by
@@ -26,7 +25,7 @@ gives no count that we could read).
 
 Choices left open, or made differently from the released code (documented, not hidden):
 
-* **Grey conversion** inside the network (BT.601 luma) from the harness' RGB star; ``grey=False`` is not
+* **Grey conversion** inside the network (BT.601 luma) from the package's RGB star; ``grey=False`` is not
   offered (the feature extractor of the released code reads one channel per view).
 * **Disparity range** ``[-max_disp, max_disp)`` with ``n_labels`` labels is an option (default the
   released 4 px and 80 labels). The soft-argmin output can never leave that range: widen it for data with
@@ -40,7 +39,7 @@ Choices left open, or made differently from the released code (documented, not h
 * **Padding of 'same' convs** follows TensorFlow for the 2x2 kernels (the extra row/column at the bottom/
   right); the 3x3x3 stride-2 convs pad symmetrically (PyTorch), a one-voxel alignment difference.
 * **Training losses**: the released model exposes the cost-volume, 2D and averaged outputs; the training
-  code is not released. The harness trains on the averaged output (MAE), as for every network.
+  code is not released. The package trains on the averaged output (MAE), as for every network.
 * **Tiling**: the cost-volume branch's receptive field is large and its stride-8 grid depends on the tile
   origin, so tiled inference (``margin = 64``) matches a whole-image pass only approximately; the default
   tile (512 px) runs the benchmark scenes in one pass.
@@ -48,6 +47,11 @@ Choices left open, or made differently from the released code (documented, not h
   the released sampler does.
 
 Output: disparity ``(B, H, W)`` in pixels per step of the star.
+
+References
+----------
+.. [1] Li, Zhang, Wang, Lafruit, "MANet: Multi-scale Aggregated Network for Light Field Depth
+   Estimation", ICASSP 2020. Code: https://github.com/YanWQ/MANet
 """
 
 from __future__ import annotations
