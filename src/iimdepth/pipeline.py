@@ -81,13 +81,11 @@ __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_inp
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
 
 #: Default methods, in order (the first that can be built is used; the choice is recorded). First the
-#: shipped network refined by the star cost volume around its estimate (`iimdepth.hybrid`): on antinous
-#: (never trained on) MSE x100 15.1 vs 39.2 for cost-volume, BadPix(0.07) 18.2 vs 19.8 %, BadPix(0.03)
-#: 36.0 vs 41.0 %; on six synthetic test scenes MSE x100 1.5-6.1x lower and BadPix(0.07) lower on five
-#: (README "Beyond the paper"). The network alone (`--method cnn3d2d`) has the lowest MSE on some scenes
-#: but BadPix(0.07) 60 % on antinous. Without the weights (or torch) the fallback is occlusion-cv (no
-#: network; BadPix(0.07) below cnn3d2d-cv's on antinous and five of the six test scenes, MSE above it:
-#: docs/evaluation.md), then cost-volume, then epi-st.
+#: shipped network refined by the star cost volume around its estimate (`iimdepth.hybrid`), which beats
+#: the cost volume on MSE x100 and BadPix(0.07) on antinous and on most synthetic test scenes, where the
+#: network alone (`--method cnn3d2d`) is rarely within 0.07 px (README "Beyond the paper"). Without the
+#: weights (or torch) the fallback is occlusion-cv (no network; a lower BadPix(0.07) than cnn3d2d-cv's on
+#: most scenes, a higher MSE: docs/evaluation.md), then cost-volume, then epi-st.
 DEFAULT_METHODS = ("cnn3d2d-cv", "occlusion-cv", "cost-volume", "epi-st")
 #: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
 #: The network has seen no real microscope views (synthetic training data only) and on a real capture

@@ -196,8 +196,8 @@ def subdivide(
     p = np.where(valid[..., None], xyz64, 0.0)
     normals = grid_normals(np.where(valid[..., None], xyz64, np.nanmean(xyz64[valid], axis=0) if valid.any() else 0))
     # planes: w, w*x, w*y, w*z, w*z^2, w*rgb, w*normal (float32: half the memory and time), planes first
-    # (contiguous per-plane filtering and gathering) and the kept values in float32 (stored so): 4.1 M
-    # points of antinous at 2 levels, 2.05 s channels last and in float64 -> 0.57 s
+    # (contiguous per-plane filtering and gathering) and the kept values in float32 (stored so): several
+    # times faster than channels last in float64 (docs/performance.md, "the dense point cloud")
     stack = np.concatenate(
         [w[None], np.moveaxis(w[..., None] * p, 2, 0), (w * p[..., 2] ** 2)[None],
          np.moveaxis(w[..., None] * image, 2, 0), np.moveaxis(w[..., None] * normals, 2, 0)], axis=0).astype(np.float32)
@@ -273,7 +273,7 @@ def render(
     img = np.empty((h, w, 3), np.uint8)
     img[:] = np.asarray(background, np.uint8)
     # subsample before any float64 work (a dense cloud has ~8x more points than a render has pixels)
-    p = cloud.points  # three column tests: 14 ms for 4.1 M points, .all(axis=1) over the short axis 60 ms
+    p = cloud.points  # three column tests: faster than .all(axis=1) over the short axis (docs/performance.md)
     idx = np.flatnonzero(np.isfinite(p[:, 0]) & np.isfinite(p[:, 1]) & np.isfinite(p[:, 2]))
     if idx.size == 0:
         return img

@@ -7,9 +7,8 @@ it by the truncated absolute colour difference ``min(mean_c |I_v - I_c|, truncat
 
 * Occlusion: each star direction has two arms (the views before and after the centre). An occluder
   usually hides a point from one arm only, so a direction's cost is that of the arm whose cost is lower
-  over a (2 ``arm_radius`` + 1)^2 box (deciding on raw per-pixel costs mostly follows noise: on
-  antinous BadPix 0.07 was 34.9 % that way, 19.8 % with the box decision and 24.7 % with all views
-  averaged); the four directions are averaged.
+  over a (2 ``arm_radius`` + 1)^2 box (deciding on raw per-pixel costs mostly follows noise:
+  docs/decisions.md); the four directions are averaged.
 * Edge-aware aggregation: each cost slice is smoothed by a guided filter (He et al., TPAMI 2013) guided
   by the centre view (``radius``, ``eps``), so the support follows image edges.
 * Winner-takes-all with parabolic sub-pixel refinement: ``delta = (C[-1] - C[+1]) / (2 (C[-1] - 2 C[0] +

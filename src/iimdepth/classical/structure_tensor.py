@@ -96,8 +96,8 @@ class EPIStructureTensor:
     inner_sigma, outer_sigma : float
         Inner (pre-smoothing) and outer (integration) Gaussian scales, pixels.
     select_sigma : float
-        Gaussian scale (px) over which coherences are compared when choosing the shear (0: per pixel;
-        2-5 px changed MSE x100 by -2..+5 % on antinous and two synthetic scenes, so it is off).
+        Gaussian scale (px) over which coherences are compared when choosing the shear (0, the
+        default: per pixel; a neighbourhood gained nothing: docs/decisions.md).
 
     Examples
     --------

@@ -23,8 +23,8 @@ import click
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
 @click.option("--pattern", default=None, help="View file pattern for non-HCI folders, e.g. '*_{v}_{u}.png'.")
 @click.option("--tta", is_flag=True, default=False,
-              help="Average the 8 rotations/transposes of the light field (8x the time; on antinous MSE x100 "
-                   "15.98 -> 12.55, BadPix(0.07) 60.5 -> 47.8 %).")
+              help="Average the 8 rotations/transposes of the light field (8x the time; its scores: "
+                   "docs/model_card_cnn3d2d.md).")
 def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int | None, precision: str, tile: int,
             device: str, pattern: str | None, tta: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""

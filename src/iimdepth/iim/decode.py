@@ -101,8 +101,8 @@ def _remap(img: np.ndarray, lattice, n_v: int, n_u: int, labels: np.ndarray, pro
            lens_step: int = 1) -> np.ndarray:
     """Lens-aware bilinear sampling of `img` (H, W, C) -> ``(n_v, n_u, rows, cols, C)`` float32
     (every `lens_step`-th lens along each axis): `iimdepth.iim.kernels.remap_rows`, a few lens rows per
-    thread at a time. 4028x4028x3, 52x52 views of 75x75 lenses (pitch 52.7 px), 2 threads: 2.33 s in
-    numpy (four fancy-indexed gathers and their temporaries per view row), 0.29 s compiled."""
+    thread at a time (compiled: numpy needs four fancy-indexed gathers and their temporaries per view row,
+    several times slower; docs/performance.md, "Non-integer pitch")."""
     from tqdm.auto import tqdm
 
     from iimdepth.iim import kernels

@@ -345,7 +345,7 @@ def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=Non
     raw = spec.real.astype(np.float64) ** 2 + spec.imag.astype(np.float64) ** 2
     del spec
     # OpenCV on a wrap-padded copy: the same 3x3 mean and 5x5 maximum as scipy.ndimage's wrap mode
-    # (within 1e-14 / exactly) at 2592x2160: 92 -> 36 ms and 146 -> 27 ms
+    # (within 1e-14 / exactly), several times faster (docs/performance.md, "Lattice fit")
     power = cv2.blur(np.pad(raw, 1, mode="wrap"), (3, 3))[1:-1, 1:-1]
     fy = np.fft.fftfreq(h)[:, None]
     fx = np.fft.fftfreq(w)[None, :]

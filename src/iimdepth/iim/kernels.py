@@ -5,10 +5,9 @@ Why compiled: the correction is memory-bound, and numpy can only express it as s
 (subtract, divide, clip, a max, then the view levels read the output again). Each pass over a chunk
 costs time even from the cache, and the per-view sums are a second trip through memory. This kernel
 reads every input pixel once, writes the output once, and, while the row is in the L1 cache, counts
-saturated raw values and adds the row to the per-view sums of the exact (integer-pitch) block.
-4028x4028x3 float32, no white frame, 2 threads: numpy chunked correction + clip + max 40 ms and the
-view levels another 15 ms, this kernel 24 ms for all of it (np.copyto of the same array: 15 ms);
-``benchmarks/bench_pipeline.py`` has the whole-decode figures.
+saturated raw values and adds the row to the per-view sums of the exact (integer-pitch) block. The
+correction alone runs at the speed of a memory copy (docs/performance.md, "Compiled kernel";
+``benchmarks/bench_pipeline.py``).
 
 Inputs are float32 and finite (`iimdepth.io.capture.Capture` converts and checks), which is what
 ``fastmath`` assumes. The kernels are single-threaded and release the GIL: the caller runs one row

@@ -5,7 +5,7 @@
   on every side (clipped at the image edge, where the network pads as it does for a whole image); the
   centre of each tile is kept. The cuboid means used for the zero-mean normalisation are those of the
   whole image, so the result equals a whole-image pass up to float rounding, with peak memory bounded by
-  the tile size (a 512 px tile of the paper's network needs about 2 GB in bf16).
+  the tile size (docs/performance.md, "Memory").
 * Precision (`iimdepth.compute`): ``"auto"`` uses bf16 where it is the faster precision (CPUs with AMX or
   AVX512-BF16, CUDA GPUs with bf16) and fp32 elsewhere; ``"fp32"`` is the reference path.
 * Weights: ``<name>.safetensors`` (tensors, stored as bfloat16 to keep the file small; loaded as float32)
@@ -183,7 +183,7 @@ def predict_star(
         model = model.to(dev)
     prec = resolve_precision(precision, dev)
     _, n, c, h, w = star.shape
-    # float64 accumulation without a float64 copy of the star (the copy was +3.4 GB at 2048x2048)
+    # float64 accumulation without a float64 copy of the star (which would double its memory)
     mean = torch.from_numpy(star.mean(axis=(1, 2, 3, 4), dtype=np.float64).astype(np.float32))[None].to(dev)
     runner = model
     if fast and dev.type == "cpu":
