@@ -13,6 +13,10 @@ it by the truncated absolute colour difference ``min(mean_c |I_v - I_c|, truncat
   by the centre view (``radius``, ``eps``), so the support follows image edges.
 * Winner-takes-all with parabolic sub-pixel refinement: ``delta = (C[-1] - C[+1]) / (2 (C[-1] - 2 C[0] +
   C[+1]))`` label steps, clipped to +-0.5.
+
+References
+----------
+.. [1] K. He, J. Sun, X. Tang, "Guided Image Filtering", IEEE TPAMI 35(6), 2013.
 """
 
 from __future__ import annotations

@@ -16,6 +16,12 @@ do for larger disparity ranges) the stacks are sheared by candidate disparities 
 ``shear_step`` apart over ``disparity_range``; each shear measures the residual ``D - s``. Per pixel, the
 four directions are merged by coherence-weighted averaging, and the shear whose residual lies in its own
 interval (|D - s| <= 0.75 shear_step) with the highest coherence wins.
+
+References
+----------
+.. [1] S. Wanner, B. Goldluecke, "Globally Consistent Depth Labeling of 4D Light Fields", CVPR 2012.
+.. [2] S. Wanner, B. Goldluecke, "Variational Light Field Analysis for Disparity Estimation and
+   Super-Resolution", IEEE TPAMI 36(3), 2014.
 """
 
 from __future__ import annotations

@@ -6,6 +6,11 @@ from the top-left camera), ``parameters.cfg`` (INI: intrinsics, extrinsics, meta
 of a square grid (the centre row and column and both diagonals, as EPINET distributes the HCI scenes);
 its missing views are NaN and ``meta["views_present"]`` marks the views read
 (`iimdepth.lightfield.LightField.views_present`).
+
+References
+----------
+.. [1] K. Honauer, O. Johannsen, D. Kondermann, B. Goldluecke, "A Dataset and Evaluation Methodology for
+   Depth Estimation on 4D Light Fields", ACCV 2016.
 """
 
 from __future__ import annotations
