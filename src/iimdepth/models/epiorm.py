@@ -34,7 +34,8 @@ The one structural choice this port makes -- ``relation``:
   position at offset m - 7). At the pixel the network predicts (the patch centre) both indexings are the
   same; elsewhere in the patch the relative one re-orders the same kind of relation so that every layer
   becomes a convolution along the EPI line, shared by all pixels of the line, about 17x less work per
-  pixel, which makes the network trainable on a CPU. Each output pixel then sees 35 px along each direction (``margin = pad = 35``; 14 in ``"patch"`` mode).
+  pixel, which makes the network trainable on a CPU. Each output pixel then sees 35 px along each
+  direction (``margin = pad = 35``; 14 in ``"patch"`` mode).
   The same weights run in both modes (the tests check that the modes agree exactly once the relations
   are switched off, i.e. that the convolutional rewrite is the released network).
 
