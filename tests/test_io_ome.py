@@ -68,3 +68,19 @@ def test_info_describes_an_ome_map(tmp_path):
     r = CliRunner().invoke(cli, ["info", str(path)])
     assert r.exit_code == 0, r.output
     assert "OME-TIFF map of depth, 4 x 3 px, 6.25 um per pixel" in r.output and "12.5 .. 12.5" in r.output
+
+
+def test_ome_map_bytes_are_deterministic_and_uuid_follows_the_content(tmp_path, rng):
+    """Two writes of the same map are byte-identical (tifffile's default UUID is random per write), and
+    another map gets another UUID."""
+    a = rng.normal(size=(6, 7)).astype(np.float32)
+    p1 = write_ome_map(tmp_path / "a.ome.tif", a, quantity="depth", unit="um", pixel_size_um=6.25)
+    p2 = write_ome_map(tmp_path / "b.ome.tif", a, quantity="depth", unit="um", pixel_size_um=6.25)
+    p3 = write_ome_map(tmp_path / "c.ome.tif", a + 1, quantity="depth", unit="um", pixel_size_um=6.25)
+    assert p1.read_bytes() == p2.read_bytes()
+
+    def uuid_of(p):
+        with tifffile.TiffFile(p) as tif:
+            return tifffile.xml2dict(tif.ome_metadata)["OME"]["UUID"]
+
+    assert uuid_of(p1).startswith("urn:uuid:") and uuid_of(p1) != uuid_of(p3)

@@ -10,8 +10,10 @@ reads back). The TIFF resolution tags carry the same scale for readers that igno
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
+import uuid
 from pathlib import Path
 from typing import Any
 
@@ -78,6 +80,12 @@ def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit
         "Channel": {"Name": f"{quantity} [{unit}]"},
         "MapAnnotation": {"Namespace": OME_NAMESPACE, "quantity": quantity, "unit": unit},
     }
+    # OME needs a UUID; tifffile draws a random one per write, so two runs on the same input differed.
+    # A name-based UUID of the content keeps outputs byte-identical and distinct maps distinct.
+    data = np.ascontiguousarray(a, np.float32)
+    digest = hashlib.sha256(data.tobytes() + repr(sorted(metadata.items())).encode()
+                            + repr(pixel_size_um).encode()).hexdigest()
+    metadata["UUID"] = f"urn:uuid:{uuid.uuid5(uuid.NAMESPACE_URL, 'iimdepth:' + digest)}"
     options: dict[str, Any] = {}
     if pixel_size_um is not None:
         metadata.update(PhysicalSizeX=float(pixel_size_um), PhysicalSizeXUnit="µm",
@@ -85,7 +93,7 @@ def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit
         # TIFF resolution (pixels per centimetre) for readers that do not parse OME-XML
         options.update(resolution=(1e4 / pixel_size_um, 1e4 / pixel_size_um), resolutionunit="CENTIMETER")
     with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, a.astype(np.float32, copy=False), ome=True, photometric="minisblack",
+        tifffile.imwrite(tmp, data, ome=True, photometric="minisblack",
                          metadata=metadata, **options)
     return Path(path)
 
