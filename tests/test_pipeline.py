@@ -455,6 +455,16 @@ def test_the_network_runs_in_the_pipeline(tmp_path, monkeypatch):
     compute = res.metrics["compute"]  # the network's compute path, as `iimdepth info` prints it
     assert compute["network"] is True and compute["device"] == "cpu" and compute["isa"]
     assert compute["precision"] == ("bf16" if bf16_fast(torch.device("cpu")) else "fp32")
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    r = CliRunner().invoke(cli, ["run", str(cap), "--out", str(tmp_path / "cli"), "--method", "cnn3d2d",
+                                 "-o", f"weights={weights}"])
+    assert r.exit_code == 0, r.output
+    line = next(x for x in r.output.splitlines() if x.startswith("  network on "))
+    assert f"cpu, {compute['precision']}, ISA {compute['isa']}" in line
+    assert ("occlusion-cv needs no network" in line) == (compute["precision"] == "fp32")
     assert res.disparity_raw.shape == lf.size and np.isfinite(res.disparity_raw).all()
     assert is_finished(tmp_path / "out")
     _, info = choose_method("cnn3d2d", {"weights": str(weights)})

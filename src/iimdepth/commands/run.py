@@ -111,6 +111,13 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         click.echo(f"  capture {frames['eia']}; white frame {frames['white'] or 'none'}; dark frame "
                    f"{frames['dark'] or 'none'}")
     click.echo(f"  method {m['method']['name']} ({m['method']['choice']}), star interval {m['method']['interval']}")
+    compute = m.get("compute") or {}
+    if compute.get("network"):
+        from iimdepth.compute import describe
+
+        slow = compute["device"] == "cpu" and compute["precision"] == "fp32"
+        hint = "; no fast bf16 on this CPU: --method occlusion-cv needs no network" if slow else ""
+        click.echo(f"  network on {describe(compute)}{hint}")
     d = m["depth"]
     click.echo(f"  depth {d.get('min', float('nan')):.4g} .. {d.get('max', float('nan')):.4g} {d['unit']}; "
                f"{m['point_cloud']['points']} points, {m['point_cloud']['dense_points']} dense")
