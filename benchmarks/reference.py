@@ -163,19 +163,8 @@ def load_average() -> tuple[float, float, float]:
 
 # -- machine description -----------------------------------------------------------------------------
 def cpu_info() -> dict[str, Any]:
-    """CPU model, visible cores and the instruction-set flags that matter here (from /proc/cpuinfo)."""
-    model, flags = platform.processor() or "unknown", set()
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-        for line in text.splitlines():
-            key, _, value = line.partition(":")
-            key = key.strip()
-            if key == "model name":
-                model = value.strip()
-            elif key == "flags" and not flags:
-                flags = set(value.split())
-    except OSError:
-        pass
+    """CPU model, visible cores and the instruction-set flags that matter here (`iimdepth.compute`)."""
+    model, flags = compute.cpu_model(), compute.cpu_flags()
     try:
         visible = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux

@@ -39,16 +39,31 @@ def forced_fp32() -> bool:
 
 
 @functools.lru_cache(maxsize=1)
-def cpu_flags() -> frozenset[str]:
-    """The CPU's feature flags as Linux names them (empty where /proc/cpuinfo is not readable)."""
+def _cpuinfo() -> tuple[str, frozenset[str]]:
+    """(CPU model name, feature flags as Linux names them) from /proc/cpuinfo, read once per process."""
+    model, flags = "", frozenset()
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return frozenset()
+        text = ""
     for line in text.splitlines():
-        if line.startswith(("flags", "Features")):
-            return frozenset(line.split(":", 1)[1].split())
-    return frozenset()
+        key, _, value = line.partition(":")
+        key = key.strip()
+        if key == "model name" and not model:
+            model = value.strip()
+        elif key in ("flags", "Features") and not flags:
+            flags = frozenset(value.split())
+    return model or platform.processor() or "unknown", flags
+
+
+def cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags as Linux names them (empty where /proc/cpuinfo is not readable)."""
+    return _cpuinfo()[1]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``platform.processor()`` where /proc/cpuinfo has none)."""
+    return _cpuinfo()[0]
 
 
 def _onednn_isa_allows(least: str) -> bool:
@@ -212,7 +227,7 @@ def compute_path(device: str | None = "auto", precision: str = "auto") -> dict:
         "isa": isa_name(),
         "onednn_max_cpu_isa": os.environ.get("ONEDNN_MAX_CPU_ISA") or None,
         "cpu_flags": [f for f in RELEVANT_FLAGS if f in flags],
-        "cpu": _cpu_model(),
+        "cpu": cpu_model(),
         "machine": platform.machine(),
         "threads": torch.get_num_threads(),
         "torch": torch.__version__,
@@ -226,7 +241,7 @@ def method_compute(method) -> dict:
     if isinstance(path, dict):
         return {"network": True, **path}
     flags = cpu_flags()
-    return {"network": False, "cpu": _cpu_model(), "machine": platform.machine(),
+    return {"network": False, "cpu": cpu_model(), "machine": platform.machine(),
             "cpu_flags": [f for f in RELEVANT_FLAGS if f in flags]}
 
 
@@ -237,13 +252,3 @@ def describe(path: dict) -> str:
         bf = f"off ({FORCE_FP32_ENV})"
     return (f"{path['device']}, {path['precision']}, ISA {path['isa']} (bf16: {bf}), "
             f"{path['threads']} thread(s), torch {path['torch']}")
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
