@@ -249,11 +249,10 @@ class CNNMethod:
         self.device = resolve_device(device)
         if model is None:
             path = Path(DEFAULT_WEIGHTS if weights is None else weights)
-            if name is not None and path.is_file():
-                recorded = read_weights_info(path).get("model")
-                if recorded != name:
-                    raise InputError(f"{path}: these weights are for model {recorded!r}, not {name!r}")
-            model = load_weights(path, device=str(self.device))
+            model = load_weights(path, device=str(self.device))  # builds the model its metadata records
+            recorded = model.weights_info["model"]
+            if name is not None and recorded != name:
+                raise InputError(f"{path}: these weights are for model {recorded!r}, not {name!r}")
         self.model = model
         self.name = name or getattr(model, "registry_name", "network")
         self.precision = resolve_precision(precision, self.device)
