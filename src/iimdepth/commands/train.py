@@ -24,9 +24,12 @@ import click
               help="Do not train: write the run's weights to this .safetensors (+ .json) and exit.")
 @click.option("--export-from", type=click.Choice(["best", "checkpoint"]), default="best", show_default=True,
               help="Which state --export writes.")
+@click.option("--prepare", is_flag=True,
+              help="Do not train: render the missing scenes and compute the [data] teacher's targets into the "
+                   "cache with every core, then exit (under torchrun rank 0 would do it on one thread).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes: float | None, out_dir: Path | None,
-            export_path: Path | None, export_from: str, quiet: bool) -> None:
+            export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
     """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png)."""
     from iimdepth.errors import InputError
     from iimdepth.io.atomic import check_output_dir, check_output_file
@@ -37,6 +40,8 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         overrides["train.max_minutes"] = max_minutes
     if out_dir is not None:
         overrides["train.out"] = str(out_dir.resolve())
+    if prepare:  # render in parallel processes (a setting that does not change the scenes)
+        overrides["data.workers"] = max(2, __import__("os").cpu_count() or 1)
     cfg = load_config(config_path, overrides=overrides)
     if export_path is not None:
         from iimdepth.train.loop import export_weights
@@ -46,6 +51,13 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         check_output_file(export_path, what="--export file")
         p = export_weights(cfg.train.out, export_path, which=export_from)
         click.echo(f"wrote {p} and {p.with_suffix('.json')}")
+        return
+    if prepare:
+        from iimdepth.train.data import load_scenes
+
+        scenes = load_scenes(cfg.data, progress=not quiet)
+        click.echo(f"{len(scenes)} scene(s) ready in {cfg.data.cache}"
+                   + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else ""))
         return
     if max_steps is not None and max_steps < 1:
         raise InputError(f"--max-steps must be >= 1, got {max_steps}")

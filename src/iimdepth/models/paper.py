@@ -248,6 +248,55 @@ class CNN3D2D(nn.Module):
             self.merge_conv = saved
 
 
+def pruned_state(state: dict, model: CNN3D2D) -> dict:
+    """`state` of a wider `CNN3D2D` cut down to `model`'s widths: per layer the output maps of largest
+    L1 norm, and the next layer's matching input maps (filter pruning, Li et al. 2017).
+
+    The start of a distilled slimmer network: it keeps the teacher's strongest filters instead of a
+    random initialisation. `InputError` unless `state` is a CNN3D2D of the same depth, views and channels
+    with at least `model`'s widths.
+
+    References
+    ----------
+    .. [1] Li, Kadav, Durdanovic, Samet, Graf, "Pruning Filters for Efficient ConvNets", ICLR 2017.
+    """
+    target = model.state_dict()
+    if set(state) != set(target):
+        raise InputError(f"pruning: the weights are not a cnn3d2d of the same structure "
+                         f"(keys differ: {sorted(set(state) ^ set(target))[:3]})")
+    out: dict = {}
+
+    def chain(prefix: str, layers: list[int], keep_in: torch.Tensor | None) -> torch.Tensor:
+        """Prune one Sequential; returns the indices of its last layer's kept output maps."""
+        for idx in layers:
+            w, b = state[f"{prefix}.{idx}.weight"], state[f"{prefix}.{idx}.bias"]
+            want_out, want_in = target[f"{prefix}.{idx}.weight"].shape[:2]
+            if w.shape[0] < want_out or w.shape[2:] != target[f"{prefix}.{idx}.weight"].shape[2:]:
+                raise InputError(f"pruning: {prefix}.{idx} has {w.shape[0]} maps, fewer than the {want_out} wanted")
+            if keep_in is not None:
+                w = w[:, keep_in]
+            if w.shape[1] != want_in:
+                raise InputError(f"pruning: {prefix}.{idx} reads {w.shape[1]} maps, the model {want_in}")
+            norms = w.abs().flatten(1).sum(dim=1)
+            keep = torch.sort(torch.argsort(norms, descending=True)[:want_out]).values
+            out[f"{prefix}.{idx}.weight"], out[f"{prefix}.{idx}.bias"] = w[keep].clone(), b[keep].clone()
+            keep_in = keep
+        return keep_in
+
+    conv_idx = lambda seq: [i for i, m in enumerate(seq) if isinstance(m, (nn.Conv2d, nn.Conv3d))]
+    kept = [chain(f"branches.{k}.convs", conv_idx(model.branches[k].convs), None) for k in range(4)]
+    for j in range(2):
+        full = state[f"branches.{2 * j}.convs.{conv_idx(model.branches[0].convs)[-1]}.weight"].shape[0]
+        keep_in = torch.cat([kept[2 * j], kept[2 * j + 1] + full])  # the pair reads cat(branch 2j, 2j+1)
+        chain(f"pairs.{j}.convs", conv_idx(model.pairs[j].convs), keep_in)
+    for k in target:
+        if k not in out:  # the merge (never scaled)
+            if state[k].shape != target[k].shape:
+                raise InputError(f"pruning: {k} has shape {tuple(state[k].shape)}, the model {tuple(target[k].shape)}")
+            out[k] = state[k].clone()
+    return out
+
+
 def count_parameters(model: nn.Module) -> int:
     """Number of trainable parameters."""
     return sum(p.numel() for p in model.parameters() if p.requires_grad)

@@ -61,6 +61,9 @@ class DataConfig:
     # stream (seeded by the step), and "grid" sampling is refused (each worker would walk its own grid).
     # For a GPU, whose steps outrun one process's ~150-300 patches/s; on the 2-core CPU keep 0.
     workers: int = 0
+    # Distillation (`iimdepth.train.distill`): a .safetensors network whose whole-image predictions replace
+    # every scene's ground truth as the target; hci sources may then lack GT (star-only folders). "" = GT.
+    teacher: str = ""
 
 
 @dataclass(frozen=True)
@@ -101,6 +104,9 @@ class TrainConfig:
     # instead of a fresh initialisation: a second training stage with its own data and schedule. The
     # optimiser, epoch count and learning-rate schedule start fresh; "" = fresh initialisation.
     init: str = ""
+    # With init: cut a wider network's weights down to the configured widths (the filters of largest L1
+    # norm, `iimdepth.models.paper.pruned_state`) instead of requiring the same shapes; cnn3d2d only.
+    init_prune: bool = False
 
 
 @dataclass(frozen=True)
@@ -253,7 +259,8 @@ def config_from_dict(
             src = dataclasses.replace(src, paths=tuple(_resolve(base, p) for p in src.paths))
         sources.append(src)
     data = _build(DataConfig, data_raw, f"{where} [data]")
-    data = dataclasses.replace(data, sources=tuple(sources), cache=_resolve(base, data.cache))
+    data = dataclasses.replace(data, sources=tuple(sources), cache=_resolve(base, data.cache),
+                               teacher=_resolve(base, data.teacher) if data.teacher else "")
     if data.sampling not in ("grid", "random"):
         raise InputError(f"{where} [data]: sampling must be 'grid' or 'random', got {data.sampling!r}")
     if data.patch < 8 or data.stride < 1 or data.context < 0:
@@ -275,6 +282,8 @@ def config_from_dict(
     train = _build(TrainConfig, raw.get("train", {}), f"{where} [train]")
     train = dataclasses.replace(train, out=_resolve(base, train.out),
                                 init=_resolve(base, train.init) if train.init else "")
+    if train.init_prune and not (train.init and name == "cnn3d2d"):
+        raise InputError(f"{where} [train]: init_prune needs init = <weights> and [model] name = 'cnn3d2d'")
     if train.loss not in ("mae",):
         raise InputError(f"{where} [train]: loss must be 'mae', got {train.loss!r}")
     if train.device not in ("auto", "cpu", "cuda"):

@@ -124,8 +124,10 @@ def synthetic_scene(seed: int, *, size: int, views: int, family: str, cache: str
     return _load_scene(folder, key)
 
 
-def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike) -> Scene:
-    """Read (or load from `cache`) an HCI-format scene folder with GT disparity."""
+def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike, require_gt: bool = True) -> Scene:
+    """Read (or load from `cache`) an HCI-format scene folder with GT disparity (without, when not
+    `require_gt`: its disparity is then NaN, for distillation targets; a star-only folder's missing
+    views are stored as 0 and never read by the star)."""
     from iimdepth.io.hci import read_hci
 
     path = Path(path).resolve()
@@ -133,8 +135,11 @@ def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike) -> Scene:
     folder = Path(cache) / f"hci-{path.name}-{stamp}"
     if not (folder / "disparity.npy").exists():
         lf = read_hci(path)
-        if lf.disparity is None:
-            raise InputError(f"{path}: a training scene needs gt_disp_lowres.pfm")
+        if lf.disparity is None and require_gt:
+            raise InputError(f"{path}: a training scene needs gt_disp_lowres.pfm (or [data] teacher)")
+        if lf.disparity is None or not lf.views_present.all():
+            lf = LightField(np.nan_to_num(lf.views, nan=0.0),
+                            disparity=np.full(lf.size, np.nan, np.float32) if lf.disparity is None else lf.disparity)
         _save_scene(folder, lf, _lf_mask(lf), {"source": str(path)})
     return _load_scene(folder, f"hci-{path.name}")
 
@@ -181,7 +186,7 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
         if kind == "synthetic":
             scenes.append(synthetic_scene(arg, **synth_kw(src)))
         else:
-            scenes.append(hci_scene(arg, cache=data_cfg.cache))
+            scenes.append(hci_scene(arg, cache=data_cfg.cache, require_gt=not data_cfg.teacher))
     for s in scenes:
         V, U = s.views.shape[:2]
         if min(V, U) < views:
@@ -191,6 +196,11 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
             )
         if min(s.size) < data_cfg.patch:
             raise InputError(f"scene {s.name}: {s.size[0]}x{s.size[1]} px is smaller than the patch {data_cfg.patch}")
+    if data_cfg.teacher:
+        from iimdepth.train.distill import with_teacher_targets
+
+        scenes = with_teacher_targets(scenes, data_cfg.teacher, cache=data_cfg.cache, n_views=data_cfg.n_views,
+                                      interval=data_cfg.interval, progress=progress)
     return scenes
 
 

@@ -153,9 +153,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
         raise InputError(f"{path}: corrupt checkpoint ({type(exc).__name__}: {exc})") from None
 
 
-def initial_weights(path: str | os.PathLike, model) -> dict:
+def initial_weights(path: str | os.PathLike, model, *, prune: bool = False) -> dict:
     """The state dict of ``[train] init``: a run's ``checkpoint.pt``/``best.pt`` or a ``.safetensors``
-    export; `InputError` when it is missing, unreadable or does not fit `model`."""
+    export (with `prune`: of a wider cnn3d2d, cut to `model`'s widths); `InputError` when it is missing,
+    unreadable or does not fit `model`."""
     from iimdepth.models.inference import check_state_fits, read_weights_state
 
     path = Path(path)
@@ -167,6 +168,13 @@ def initial_weights(path: str | os.PathLike, model) -> dict:
         state = load_checkpoint(path).get("model")
         if not isinstance(state, dict):
             raise InputError(f"{path}: not a training checkpoint (no model state)")
+    if prune:
+        from iimdepth.models.paper import pruned_state
+
+        try:
+            state = pruned_state(state, model)
+        except InputError as exc:
+            raise InputError(f"{path}: [train] init_prune: {exc}") from None
     check_state_fits(state, model, f"{path}: [train] init weights do not fit the configured model")
     return state
 
@@ -366,7 +374,7 @@ def _model_and_optimiser(cfg: Config, device, state: dict | None) -> tuple:
     opt = torch.optim.Adam(model.parameters(), lr=t_cfg.lr)
     prog = _Progress()
     if state is None and t_cfg.init:
-        model.load_state_dict(initial_weights(t_cfg.init, model))
+        model.load_state_dict(initial_weights(t_cfg.init, model, prune=t_cfg.init_prune))
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])

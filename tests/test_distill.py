@@ -1,0 +1,138 @@
+"""Distillation of a slimmer cnn3d2d: filter pruning, teacher targets, the shipped networks' choice."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from iimdepth.errors import InputError
+from iimdepth.models.paper import CNN3D2D, pruned_state
+
+
+def _conv_layers(seq):
+    return [m for m in seq if isinstance(m, (torch.nn.Conv2d, torch.nn.Conv3d))]
+
+
+def test_pruning_keeps_the_strongest_filters_exactly():
+    """A wide network whose extra maps are dead (zero filters) computes exactly what its pruned copy
+    computes: pruning must find the live maps and slice the next layers' inputs to match (the pair
+    stacks read two branches' maps concatenated)."""
+    torch.manual_seed(0)
+    big, small = CNN3D2D(width=0.5).eval(), CNN3D2D(width=0.25).eval()
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for seq in [b.convs for b in big.branches] + [p.convs for p in big.pairs]:
+            for conv in _conv_layers(seq):
+                n = conv.out_channels  # half of them live (the one-map output layer keeps its map)
+                keep = torch.randperm(n, generator=gen)[: max(1, int(round(n / 2)))]
+                dead = torch.ones(n, dtype=torch.bool)
+                dead[keep] = False
+                conv.weight[dead] = 0
+                conv.bias[dead] = 0
+                conv.bias[~dead] = 0.01
+    state = pruned_state(big.state_dict(), small)
+    small.load_state_dict(state)
+    x = torch.rand(1, 4, 9, 3, 24, 20, generator=gen)
+    with torch.no_grad():
+        a, b = big(x), small(x)
+    assert torch.allclose(a, b, atol=1e-5), (a - b).abs().max()
+    # the live maps were found: no kept filter is all zero
+    assert all(state[k].flatten(1).abs().sum(1).min() > 0 for k in state if k.endswith(".weight") and "merge" not in k)
+
+
+def test_pruning_refuses_weights_that_cannot_be_cut():
+    with pytest.raises(InputError, match="fewer than"):
+        pruned_state(CNN3D2D(width=0.25).state_dict(), CNN3D2D(width=0.5))
+    with pytest.raises(InputError, match="same structure"):
+        pruned_state({"x": torch.zeros(1)}, CNN3D2D(width=0.25))
+
+
+def _teacher(tmp_path: Path) -> Path:
+    from iimdepth.models.inference import save_weights
+
+    torch.manual_seed(3)
+    return save_weights(CNN3D2D(width=0.125), tmp_path / "teacher.safetensors", dtype="float32")
+
+
+def test_teacher_targets_replace_the_ground_truth_and_are_cached(tmp_path, monkeypatch):
+    from iimdepth.io.hci import write_hci
+    from iimdepth.models.inference import load_weights
+    from iimdepth.synth import generate
+    from iimdepth.train import distill
+    from iimdepth.train.data import hci_scene
+
+    write_hci(generate(5, size=32, views=9), tmp_path / "scene")
+    scene = hci_scene(tmp_path / "scene", cache=tmp_path / "cache")
+    teacher = _teacher(tmp_path)
+    [got] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", n_views=9, interval=1,
+                                         progress=False)
+    want = distill.teacher_map(load_weights(teacher), scene.views, n_views=9, interval=1)
+    assert got.mask is None and np.array_equal(got.disparity, want)
+    assert not np.allclose(got.disparity, scene.disparity, atol=0.5)  # an untrained teacher is no GT
+    # the second time the cached map is read; the teacher is not run again
+    monkeypatch.setattr("iimdepth.models.inference.load_weights",
+                        lambda *a, **k: (_ for _ in ()).throw(AssertionError("teacher run twice")))
+    [again] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", n_views=9, interval=1,
+                                           progress=False)
+    assert np.array_equal(again.disparity, want)
+    with pytest.raises(InputError, match="teacher weights not found"):
+        distill.with_teacher_targets([scene], tmp_path / "none.safetensors", cache=tmp_path / "cache", n_views=9,
+                                     interval=1, progress=False)
+
+
+def test_star_only_folder_trains_only_with_a_teacher(tmp_path):
+    """A folder without GT (the star-only HCI scenes) is training data for distillation, refused without."""
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+    from iimdepth.train.config import config_from_dict
+    from iimdepth.train.data import load_scenes
+    from iimdepth.train.loop import train
+
+    lf = generate(6, size=40, views=9)
+    write_hci(dataclasses.replace(lf, disparity=None), tmp_path / "nogt")  # no GT written
+    teacher = _teacher(tmp_path)
+
+    def cfg(**data):
+        raw = {"model": {"width": 0.125},
+               "data": {"cache": str(tmp_path / "cache"), "patch": 16, "patches_per_epoch": 8,
+                        "sources": [{"kind": "hci", "paths": [str(tmp_path / "nogt")]}], **data},
+               "train": {"epochs": 1, "batch_size": 4, "out": str(tmp_path / "run"), "bf16": False, "threads": 1,
+                         "init": str(teacher.with_name("big.safetensors")), "init_prune": True}}
+        return config_from_dict(raw, base=tmp_path)
+
+    from iimdepth.models.inference import save_weights
+
+    torch.manual_seed(4)
+    save_weights(CNN3D2D(width=0.25), tmp_path / "big.safetensors", dtype="float32")
+    with pytest.raises(InputError, match="needs gt_disp_lowres"):
+        load_scenes(cfg().data, progress=False)
+    c = cfg(teacher=str(teacher))
+    [scene] = load_scenes(c.data, progress=False)
+    assert np.isfinite(scene.disparity).all() and scene.mask is None
+    summary = train(c, progress=False, max_steps=2)  # pruned init from the width-0.25 net, teacher targets
+    assert summary["global_step"] == 2
+
+
+def test_init_prune_needs_init(tmp_path):
+    from iimdepth.train.config import config_from_dict
+
+    with pytest.raises(InputError, match="init_prune needs init"):
+        config_from_dict({"train": {"init_prune": True}}, base=tmp_path)
+
+
+def test_auto_weights_follow_the_compute_path(monkeypatch):
+    from iimdepth.models import inference
+
+    monkeypatch.setattr(inference, "resolve_precision", lambda p, d: "fp32")
+    path, why = inference.choose_weights(None, "cpu")
+    assert path == inference.SLIM_WEIGHTS and "fp32" in why
+    monkeypatch.setattr(inference, "resolve_precision", lambda p, d: "bf16")
+    assert inference.choose_weights("auto", "cpu")[0] == inference.PAPER_WEIGHTS
+    assert inference.choose_weights("slim", "cpu")[0] == inference.SLIM_WEIGHTS
+    assert inference.choose_weights("paper", "cpu")[0] == inference.PAPER_WEIGHTS
+    assert inference.choose_weights("my.safetensors", "cpu")[0] == Path("my.safetensors")
+
