@@ -91,18 +91,18 @@ def best_child(cmd: list[str], repeat: int) -> dict[str, Any]:
     return best
 
 
-def weights_file(tmp: Path) -> tuple[Path, str]:
-    """The shipped weights, or a seeded random cnn3d2d saved into `tmp`."""
-    from iimdepth.models.inference import DEFAULT_WEIGHTS, save_weights
+def weights_file(tmp: Path) -> tuple[str, str]:
+    """``"auto"`` (the shipped network the commands choose here), or a seeded random cnn3d2d saved into `tmp`."""
+    from iimdepth.models.inference import PAPER_WEIGHTS, SLIM_WEIGHTS, choose_weights, save_weights
 
-    if DEFAULT_WEIGHTS.is_file():
-        return DEFAULT_WEIGHTS, "shipped weights"
+    if PAPER_WEIGHTS.is_file() and SLIM_WEIGHTS.is_file():
+        return "auto", f"shipped weights, auto: {choose_weights('auto', 'cpu')[0].name}"
     import torch
 
     from iimdepth.models import build_model
 
     torch.manual_seed(0)
-    return save_weights(build_model("cnn3d2d"), tmp / "random.safetensors"), "random init (no shipped weights)"
+    return str(save_weights(build_model("cnn3d2d"), tmp / "random.safetensors")), "random init (no shipped weights)"
 
 
 def has_command(name: str) -> bool:
@@ -122,13 +122,16 @@ def bench_startup(repeat: int) -> list[list[Any]]:
     return rows
 
 
-def bench_predict(scene: Path, weights: Path, tmp: Path, repeat: int, precision: str) -> dict[str, Any]:
+def bench_predict(scene: Path, weights: str, tmp: Path, repeat: int, precision: str) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "iimdepth", "predict", str(scene), "--out", str(tmp / f"predict_{precision}"),
            "--weights", str(weights), "--precision", precision]
     r = best_child(cmd, repeat)
     m = re.search(r"in ([0-9.]+) s", r["output"])
     r["network_s"] = float(m.group(1)) if m else float("nan")
-    r["command"] = f"iimdepth predict {scene.name} --precision {precision}"
+    w = re.search(r"\((\S+\.safetensors), width", r["output"])
+    r["command"] = (f"iimdepth predict {scene.name} --precision {precision}"
+                    + (f" --weights {weights}" if weights in ("paper", "slim") else "")
+                    + (f" ({w.group(1)})" if w else ""))
     return r
 
 
@@ -301,9 +304,15 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 rows = []
                 results["predict"] = {}
-                for prec in ("auto", "fp32") if compute_line["precision"] == "bf16" else ("auto",):
-                    r = bench_predict(args.scene, weights, tmp, args.repeat if prec == "auto" else 1, prec)
-                    results["predict"][prec] = {k: r[k] for k in ("wall_s", "network_s", "rss_mib", "cpu_s", "command")}
+                runs = [("auto", weights, args.repeat)]
+                if compute_line["precision"] == "bf16":
+                    runs.append(("fp32", weights, 1))
+                elif weights == "auto":  # the slim network is the default here: the paper's for comparison
+                    runs.append(("paper", "paper", 1))
+                for key, w, rep in runs:
+                    prec = "fp32" if key == "fp32" else "auto"
+                    r = bench_predict(args.scene, w, tmp, rep, prec)
+                    results["predict"][key] = {k: r[k] for k in ("wall_s", "network_s", "rss_mib", "cpu_s", "command")}
                     rows.append([r["command"], r["wall_s"], r["network_s"],
                                  r["wall_s"] - r["network_s"], r["rss_mib"]])
                 print(f"\n## iimdepth predict on {args.scene.name} (fresh process, {wdesc}), {isa_note}\n")

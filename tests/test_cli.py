@@ -132,3 +132,8 @@ def test_info_without_path_prints_the_compute_path():
     assert lines[1].startswith("compute: cpu, ") and f"ISA {torch.backends.cpu.get_cpu_capability()}" in lines[1]
     forced = run_cli("info", env_extra={"IIMDEPTH_FP32": "1"})
     assert "compute: cpu, fp32," in forced.stdout and "IIMDEPTH_FP32" in forced.stdout
+    # which shipped network "auto" takes, and on the fp32 path the hint to the slim one
+    from iimdepth.models.inference import SLIM_FOR_FP32_CPUS
+
+    assert f"network weights: cnn3d2d{'_slim' if SLIM_FOR_FP32_CPUS else ''}.safetensors" in forced.stdout
+    assert "--weights slim" in forced.stdout or SLIM_FOR_FP32_CPUS

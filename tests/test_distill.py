@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 from pathlib import Path
 
 import numpy as np
@@ -115,6 +116,14 @@ def test_star_only_folder_trains_only_with_a_teacher(tmp_path):
     assert np.isfinite(scene.disparity).all() and scene.mask is None
     summary = train(c, progress=False, max_steps=2)  # pruned init from the width-0.25 net, teacher targets
     assert summary["global_step"] == 2
+    from iimdepth.models.inference import read_weights_info
+    from iimdepth.train.loop import export_weights
+
+    out = export_weights(tmp_path / "run", tmp_path / "student.safetensors", which="checkpoint")
+    assert read_weights_info(out)["distilled_from"] == "teacher.safetensors"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as an ordinary open() makes it, not 0600
 
 
 def test_init_prune_needs_init(tmp_path):
@@ -128,11 +137,23 @@ def test_auto_weights_follow_the_compute_path(monkeypatch):
     from iimdepth.models import inference
 
     monkeypatch.setattr(inference, "resolve_precision", lambda p, d: "fp32")
+    monkeypatch.setattr(inference, "SLIM_FOR_FP32_CPUS", True)
     path, why = inference.choose_weights(None, "cpu")
     assert path == inference.SLIM_WEIGHTS and "fp32" in why
+    monkeypatch.setattr(inference, "SLIM_FOR_FP32_CPUS", False)  # the paper's, with the hint to the slim one
+    path, why = inference.choose_weights(None, "cpu")
+    assert path == inference.PAPER_WEIGHTS and "--weights slim" in why
     monkeypatch.setattr(inference, "resolve_precision", lambda p, d: "bf16")
     assert inference.choose_weights("auto", "cpu")[0] == inference.PAPER_WEIGHTS
     assert inference.choose_weights("slim", "cpu")[0] == inference.SLIM_WEIGHTS
     assert inference.choose_weights("paper", "cpu")[0] == inference.PAPER_WEIGHTS
     assert inference.choose_weights("my.safetensors", "cpu")[0] == Path("my.safetensors")
 
+
+
+def test_shipped_slim_network_is_the_paper_architecture_at_half_width():
+    from iimdepth.models.inference import SLIM_WEIGHTS, load_weights
+
+    net = load_weights(SLIM_WEIGHTS)
+    assert isinstance(net, CNN3D2D) and net.width == 0.5 and net.weights_info["model"] == "cnn3d2d"
+    assert net.weights_info["distilled_from"] == "cnn3d2d.safetensors"

@@ -464,7 +464,8 @@ def test_the_network_runs_in_the_pipeline(tmp_path, monkeypatch):
     assert r.exit_code == 0, r.output
     line = next(x for x in r.output.splitlines() if x.startswith("  network on "))
     assert f"cpu, {compute['precision']}, ISA {compute['isa']}" in line
-    assert ("occlusion-cv needs no network" in line) == (compute["precision"] == "fp32")
+    wline = next(x for x in r.output.splitlines() if x.startswith("  network ") and "width" in x)
+    assert Path(weights).name in wline and compute["weights"]["file"] == Path(weights).name
     assert res.disparity_raw.shape == lf.size and np.isfinite(res.disparity_raw).all()
     assert is_finished(tmp_path / "out")
     _, info = choose_method("cnn3d2d", {"weights": str(weights)})

@@ -317,6 +317,9 @@ def evaluate(
         "scenes": {n: (str(s) if not isinstance(s, LightField) else s.meta.get("source", "in memory"))
                    for n, s in items},
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
+        # which network weights each method ran (the shipped default depends on the CPU: choose_weights)
+        "networks": {getattr(m, "name", type(m).__name__): m.compute["weights"] for m in objs
+                     if isinstance(getattr(m, "compute", None), dict) and "weights" in m.compute},
     }
     return Evaluation(rows=rows, scenes=loaded, settings=settings)
 
@@ -521,6 +524,8 @@ def write_results(
         "ground-truth row: with the first method's star). BadPix 0.07, 80 % most confident: of the pixels "
         "whose confidence is in the top 80 % (methods that give one).\n"
     )
+    for name, w in (ev.settings.get("networks") or {}).items():
+        md += f"\nNetwork of {name}: {w['file']} (width {w['width']:g}; {w['choice']}).\n"
     md += _rank_section(ev.rows)
     with atomic_dir(out, overwrite=True, manifest=True) as tmp:
         written["markdown"] = write_text_atomic(tmp / "results.md", md)

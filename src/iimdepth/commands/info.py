@@ -136,6 +136,10 @@ def describe_compute() -> list[str]:
              f"cpu: {path['cpu']} ({path['machine']}), flags: {', '.join(path['cpu_flags']) or 'none of note'}"]
     if path["precision"] != "bf16":
         lines.append(f"bf16: not used ({why_not_bf16(torch.device(path['device']))})")
+    from iimdepth.models.inference import choose_weights
+
+    weights, why = choose_weights("auto", path["device"])
+    lines.append(f"network weights: {weights.name} ({why})")
     return lines
 
 

@@ -15,8 +15,9 @@ import click
 @click.command("predict")
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output folder.")
-@click.option("--weights", type=click.Path(path_type=Path), default=None,
-              help="A .safetensors weights file (default: the shipped cnn3d2d weights).")
+@click.option("--weights", default="auto", show_default=True,
+              help="auto, paper, slim or a .safetensors file. auto: the paper's network where it runs fast "
+                   "(GPU, CPU with fast bf16), the distilled slim one (1/4 of the work) on CPUs that run it in fp32.")
 @click.option("--interval", type=int, default=None, help="Star view interval (default: the largest that fits).")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
 @click.option("--tile", type=int, default=512, show_default=True, help="Output tile side (bounds memory).")
@@ -25,7 +26,7 @@ import click
 @click.option("--tta", is_flag=True, default=False,
               help="Average the 8 rotations/transposes of the light field (8x the time; its scores: "
                    "docs/model_card_cnn3d2d.md).")
-def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int | None, precision: str, tile: int,
+def command(input_path: Path, out_dir: Path, weights: str, interval: int | None, precision: str, tile: int,
             device: str, pattern: str | None, tta: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""
     from iimdepth.errors import InputError, naming
@@ -59,7 +60,8 @@ def command(input_path: Path, out_dir: Path, weights: Path | None, interval: int
     dt = time.perf_counter() - t0
     with atomic_dir(out_dir, overwrite=True, manifest=True) as tmp:  # the folder is the result, whole
         paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(d, tmp).items()}
-    click.echo(f"{method.name}: disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
+    w = method.compute["weights"]
+    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
                f"{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
     if lf.disparity is not None:

@@ -115,9 +115,10 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     if compute.get("network"):
         from iimdepth.compute import describe
 
-        slow = compute["device"] == "cpu" and compute["precision"] == "fp32"
-        hint = "; no fast bf16 on this CPU: --method occlusion-cv needs no network" if slow else ""
-        click.echo(f"  network on {describe(compute)}{hint}")
+        w = compute.get("weights") or {}
+        if w:
+            click.echo(f"  network {w['file']} (width {w['width']:g}; {w['choice']})")
+        click.echo(f"  network on {describe(compute)}")
     d = m["depth"]
     click.echo(f"  depth {d.get('min', float('nan')):.4g} .. {d.get('max', float('nan')):.4g} {d['unit']}; "
                f"{m['point_cloud']['points']} points, {m['point_cloud']['dense_points']} dense")

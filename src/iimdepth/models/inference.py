@@ -30,7 +30,18 @@ from iimdepth.errors import InputError
 from iimdepth.lightfield import N_DIHEDRAL, LightField, dihedral, dihedral_inverse_map
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = WEIGHTS_DIR / "cnn3d2d.safetensors"
+#: The paper's network at its widths (the reference: docs/model_card_cnn3d2d.md).
+PAPER_WEIGHTS = WEIGHTS_DIR / "cnn3d2d.safetensors"
+#: The same architecture at half the feature maps, distilled from it: 1/4 of the arithmetic, for CPUs
+#: without fast bf16 (docs/model_card_cnn3d2d_slim.md).
+SLIM_WEIGHTS = WEIGHTS_DIR / "cnn3d2d_slim.safetensors"
+DEFAULT_WEIGHTS = PAPER_WEIGHTS
+#: Names that ``--weights`` / ``weights=`` accept besides a file path.
+NAMED_WEIGHTS = {"paper": PAPER_WEIGHTS, "slim": SLIM_WEIGHTS}
+#: Whether ``"auto"`` takes the slim network where networks run in fp32 on a CPU. Off while the slim
+#: network is outside issue 17's tolerance of the paper's on antinous (MSE x100 + 0.1, BadPix(0.07)
+#: + 1 point); where it stands: docs/model_card_cnn3d2d_slim.md.
+SLIM_FOR_FP32_CPUS = False
 #: Inner tile of the fast CPU path: 128 px was the fastest of 96-256 (docs/performance.md).
 FAST_CPU_TILE = 128
 
@@ -116,7 +127,7 @@ def load_weights(path: str | os.PathLike | None = None, *, device: str | None = 
 
     path = Path(DEFAULT_WEIGHTS if path is None else path)
     if not path.is_file():
-        hint = " (the installed package is incomplete: reinstall iimdepth)" if path == DEFAULT_WEIGHTS else ""
+        hint = " (the installed package is incomplete: reinstall iimdepth)" if path in NAMED_WEIGHTS.values() else ""
         raise InputError(f"{path}: weights file not found{hint}")
     info = read_weights_info(path)
     state = read_weights_state(path)
@@ -125,7 +136,7 @@ def load_weights(path: str | os.PathLike | None = None, *, device: str | None = 
                                    f"{info.get('options', {})}")
     model.load_state_dict(state)
     model.eval()
-    model.weights_info = info
+    model.weights_info = {**info, "file": path.name}
     dev = resolve_device(device)
     model = model.to(dev)
     if dev.type == "cpu":
@@ -213,6 +224,28 @@ def predict_star(
     return out
 
 
+def choose_weights(weights: str | os.PathLike | None, device) -> tuple[Path, str]:
+    """``(path, why)`` of the weights a `CNNMethod` loads.
+
+    ``None`` / ``"auto"``: the paper's network, except where it would run in fp32 on a CPU
+    (``IIMDEPTH_FP32=1`` included, so that the AVX2 emulation chooses as an AVX2 CPU does) and
+    `SLIM_FOR_FP32_CPUS` is set: then the distilled slim one. ``"paper"`` / ``"slim"``: that one; else a
+    path.
+    """
+    if weights is None or (isinstance(weights, str) and weights == "auto"):
+        dev = resolve_device(device)
+        slow = dev.type == "cpu" and resolve_precision("auto", dev) == "fp32"
+        if slow and SLIM_FOR_FP32_CPUS:
+            return SLIM_WEIGHTS, "auto: the slim network, as this CPU runs networks in fp32 (--weights paper: the paper's)"
+        if slow:
+            return PAPER_WEIGHTS, ("auto: the paper's network; in fp32 here, --weights slim does 1/4 of the work, "
+                                   "less accurate: docs/model_card_cnn3d2d_slim.md")
+        return PAPER_WEIGHTS, "auto: the paper's network"
+    if isinstance(weights, str) and weights in NAMED_WEIGHTS:
+        return NAMED_WEIGHTS[weights], f"--weights {weights}"
+    return Path(weights), "weights file"
+
+
 def _match_channels(views: np.ndarray, channels: int) -> np.ndarray:
     c = views.shape[-1]
     if c == channels:
@@ -232,8 +265,9 @@ class CNNMethod:
     name : str or None, default "cnn3d2d"
         The registered network the weights must hold; a weights file recorded for another network is
         refused (it would run that network under this name). ``None``: any network, named by its weights.
-    weights : path, optional
-        A ``.safetensors`` file with its ``.json`` (default: the shipped cnn3d2d weights).
+    weights : path or {"auto", "paper", "slim"}, optional
+        A ``.safetensors`` file with its ``.json``, or a shipped network by name; default ``"auto"``
+        (`choose_weights`: the slim network on CPUs that run networks in fp32, the paper's elsewhere).
     precision : {"auto", "bf16", "fp32"}, default "auto"
     tile : int, default 512
     device : str, default "auto" (CUDA when present)
@@ -247,8 +281,9 @@ class CNNMethod:
                  precision: str = "auto", tile: int = 512, device: str = "auto", progress: bool = False,
                  tta: bool = False, model: Any = None) -> None:
         self.device = resolve_device(device)
+        self.weights_choice = "model given"
         if model is None:
-            path = Path(DEFAULT_WEIGHTS if weights is None else weights)
+            path, self.weights_choice = choose_weights(weights, self.device)
             model = load_weights(path, device=str(self.device))  # builds the model its metadata records
             recorded = model.weights_info["model"]
             if name is not None and recorded != name:
@@ -265,7 +300,11 @@ class CNNMethod:
         """The compute path of this network (`iimdepth.compute.compute_path`): device, precision, ISA."""
         from iimdepth.compute import compute_path
 
-        return compute_path(str(self.device), self.precision)
+        info = getattr(self.model, "weights_info", {}) or {}
+        return {**compute_path(str(self.device), self.precision),
+                "weights": {"file": info.get("file", ""), "model": info.get("model", self.name),
+                            "width": float(info.get("options", {}).get("width", getattr(self.model, "width", 1.0))),
+                            "choice": self.weights_choice}}
 
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity in pixels per step of `lf`'s view grid (HCI convention)."""

@@ -578,5 +578,8 @@ def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which
             "world_size": st.get("world_size", 1), "last_log": last,
         }
     }
+    teacher = (st.get("config") or {}).get("data", {}).get("teacher")
+    if teacher:  # a distilled network names the network it reproduces
+        meta["distilled_from"] = Path(teacher).name
     meta.update(extra or {})
     return save_weights(model, dest, meta=meta)
