@@ -307,8 +307,11 @@ def main(argv: list[str] | None = None) -> int:
                 runs = [("auto", weights, args.repeat)]
                 if compute_line["precision"] == "bf16":
                     runs.append(("fp32", weights, 1))
-                elif weights == "auto":  # the slim network is the default here: the paper's for comparison
-                    runs.append(("paper", "paper", 1))
+                elif weights == "auto":  # fp32 here: the other shipped network beside the one auto takes
+                    from iimdepth.models.inference import SLIM_WEIGHTS, choose_weights
+
+                    other = "paper" if choose_weights("auto", "cpu")[0] == SLIM_WEIGHTS else "slim"
+                    runs.append((other, other, 1))
                 for key, w, rep in runs:
                     prec = "fp32" if key == "fp32" else "auto"
                     r = bench_predict(args.scene, w, tmp, rep, prec)
