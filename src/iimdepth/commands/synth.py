@@ -5,13 +5,22 @@ the views, ``parameters.cfg``, ``gt_disp_lowres.pfm``, ``gt_depth_lowres.pfm``, 
 scene description), ``mask_visible.png`` (centre pixels unoccluded in every view) and
 ``contact_sheet.png``. With ``--eia`` also ``<family>_<seed>_eia/``: the integral-imaging capture (EIA,
 white and dark frames, ``capture.json`` with the true lens lattice) from `iimdepth.iim.simulate`.
+
+With ``--preset real-traits`` every scene becomes only a capture with the traits of real microscope
+captures (`iimdepth.synth.captures`: pitch, usable views, view size, rotation, the lens image, vignetting,
+a mismatched white frame, low light, the lens's blur, all drawn from the seed), written as
+``<family>_<seed>_eia/`` with its ground truth (``gt_disp_lowres.pfm``: the decoded centre view's);
+``iimdepth evaluate`` and ``iimdepth run`` score it.
 """
 
 from __future__ import annotations
 
 import click
 
-_FAMILIES = ("benchmark", "specimen", "mixed")
+_FAMILIES = ("benchmark", "specimen", "fluorescent", "mixed")
+_PRESETS = ("real-traits",)
+#: Options a preset draws per scene itself (giving one with --preset is refused).
+_PRESET_DRAWS = ("size", "views", "disparity_range", "noise_sigma", "supersample", "bits", "eia_jitter")
 
 
 def _forward_model():
@@ -36,7 +45,8 @@ def _forward_model():
 @click.option("--size", type=int, default=512, show_default=True, help="View size in pixels (square).")
 @click.option("--views", type=int, default=9, show_default=True, help="Views per side of the grid (odd).")
 @click.option("--family", type=click.Choice(_FAMILIES), default="benchmark", show_default=True,
-              help="benchmark: mixed HCI-like scenes; specimen: microscope-like reliefs; mixed: alternate.")
+              help="benchmark: mixed HCI-like scenes; specimen: microscope-like opaque reliefs; fluorescent: "
+                   "translucent emitters on a dark background; mixed: benchmark and specimen alternately.")
 @click.option("--disparity-range", nargs=2, type=float, default=(-3.0, 3.0), show_default=True,
               metavar="MIN MAX", help="Disparity range of the scenes (px per view step).")
 @click.option("--noise", "noise_sigma", type=float, default=None,
@@ -46,9 +56,14 @@ def _forward_model():
 @click.option("--eia", is_flag=True, help="Also simulate an integral-imaging capture of every scene.")
 @click.option("--eia-jitter", is_flag=True,
               help="With --eia: non-integer lens pitch, a small lattice rotation and offset drawn per scene.")
+@click.option("--preset", type=click.Choice(_PRESETS), default=None,
+              help="real-traits: only simulated IIM captures with real capture traits drawn per scene "
+                   "(pitch 15-28 px, 9-17 usable views, 70-130 px views, ...) and their ground truth; "
+                   "--family fluorescent or specimen, default: alternate by seed.")
 @click.option("--overwrite", is_flag=True, help="Replace existing scene folders.")
-def command(out_dir, n_scenes, seed, size, views, family, disparity_range, noise_sigma, supersample, bits, eia,
-            eia_jitter, overwrite):
+@click.pass_context
+def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, noise_sigma, supersample, bits, eia,
+            eia_jitter, preset, overwrite):
     """Render synthetic light fields with exact ground truth into OUT_DIR (HCI folders)."""
     from pathlib import Path
 
@@ -67,6 +82,15 @@ def command(out_dir, n_scenes, seed, size, views, family, disparity_range, noise
         raise InputError(f"--scenes must be at least 1, got {n_scenes}")
     if seed < 0:
         raise InputError(f"--seed must be non-negative, got {seed}")
+    if preset is not None:
+        from click.core import ParameterSource
+
+        given = [f"--{k.replace('_', '-')}" for k in _PRESET_DRAWS
+                 if ctx.get_parameter_source(k) == ParameterSource.COMMANDLINE]
+        if given:
+            raise InputError(f"--preset {preset} draws {', '.join(given)} per scene itself; leave them out")
+        fam = family if ctx.get_parameter_source("family") == ParameterSource.COMMANDLINE else None
+        return _write_preset_captures(out_dir, n_scenes, seed, fam, overwrite)
     if eia_jitter and not eia:
         raise InputError("--eia-jitter only applies with --eia")
     if noise_sigma is not None and not 0 <= noise_sigma <= 0.5:
@@ -114,3 +138,33 @@ def command(out_dir, n_scenes, seed, size, views, family, disparity_range, noise
             cap.meta["synth"] = to_jsonable({"scene": name, "params": meta["params"], "hci_folder": name})
             cfolder = write_capture(cap, out / f"{name}_eia", overwrite=overwrite)
             click.echo(f"wrote {cfolder}  (EIA {cap.shape[1]}x{cap.shape[0]} px)")
+
+
+def _write_preset_captures(out_dir, n_scenes: int, seed: int, family: str | None, overwrite: bool) -> None:
+    """``--preset real-traits``: scene ``seed + i`` as a capture with drawn real traits and its GT."""
+    import numpy as np
+    from tqdm import tqdm
+
+    from iimdepth.errors import InputError
+    from iimdepth.io.atomic import check_output_dir
+    from iimdepth.synth.captures import CAPTURE_FAMILIES, draw_traits, simulate_real_capture
+
+    if family is not None and family not in CAPTURE_FAMILIES:
+        raise InputError(f"--preset real-traits shows {' or '.join(CAPTURE_FAMILIES)} scenes, not --family {family}")
+    _, write_capture = _forward_model()
+    out = check_output_dir(out_dir, what="output folder")
+    jobs = []
+    for s in range(seed, seed + n_scenes):
+        traits = draw_traits(s, family)
+        target = out / f"{traits.family}_{s:06d}_eia"
+        if target.exists() and not overwrite:
+            raise InputError(f"{target}: already exists (pass --overwrite to replace it)")
+        jobs.append((traits, target))
+    for traits, target in tqdm(jobs, desc="synth captures", unit="capture", disable=n_scenes == 1):
+        cap, _ = simulate_real_capture(traits, progress=n_scenes == 1)
+        write_capture(cap, target, overwrite=overwrite)
+        sim, gt = traits.simulate, cap.disparity
+        click.echo(f"wrote {target}  (EIA {cap.shape[1]}x{cap.shape[0]} px, pitch {sim['pitch'][0]:.2f} px, "
+                   f"{traits.usable_views} of {traits.views_per_lens} views usable, views {traits.size[1]}x"
+                   f"{traits.size[0]} px, GT {np.nanmin(gt):+.2f}..{np.nanmax(gt):+.2f} px on "
+                   f"{100 * np.isfinite(gt).mean():.0f} % of the pixels)")

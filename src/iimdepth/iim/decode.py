@@ -209,7 +209,8 @@ def decode(
     Returns
     -------
     LightField
-        All ``n_v x n_u`` views (float32 [0, 1]); ``meta`` holds ``lattice`` (dict), ``views_per_lens``,
+        All ``n_v x n_u`` views (float32 [0, 1]), the capture's ground truth as ``disparity`` where it
+        has one (simulated captures); ``meta`` holds ``lattice`` (dict), ``views_per_lens``,
         ``exact`` (reshape path), ``view_levels`` (V x U relative white level), ``roi_views``,
         ``star_interval``, ``scale``, ``saturation``.
 
@@ -286,7 +287,11 @@ def decode(
     for key in ("optics", "lattice_truth"):
         if key in capture.meta:
             meta[key] = capture.meta[key]
-    return LightField(views=views, meta=meta)
+    gt = capture.disparity
+    if gt is not None and gt.shape != views.shape[2:4]:
+        raise InputError(f"{eia_name}: the ground truth is {gt.shape[1]}x{gt.shape[0]} but the decoded views are "
+                         f"{views.shape[3]}x{views.shape[2]} px (one per lens of the fitted lattice)")
+    return LightField(views=views, disparity=gt, meta=meta)
 
 
 def _fit_or_check_lattice(capture, lattice, pitch, eia_name: str, white_name: str):

@@ -14,11 +14,17 @@ HCI camera displaced to the right (larger u) records. The image inside each lens
 pixel offsets are mirrored relative to the *viewing* direction), the camera position is not.
 `tests/test_iim_decode.py` checks this with an independent pinhole ray model.
 
-The sensor adds: per-lens vignetting (falls off to ``1 - vignetting`` at the cell corners), field
-vignetting (``1 - field_vignetting`` at the sensor corners), a dark offset, Poisson shot noise and
-Gaussian read noise, and 8- or 16-bit quantisation. The white frame is the same model applied to a
-uniform light field of radiance 1 (an average of `white_frames` exposures); the dark frame is the bias
-(an average of `white_frames` read-noise frames).
+The optics and the sensor add: the lens image (`aperture`: the objective's pupil imaged by each lens,
+a disc with a soft edge that leaves the outer views dark, as on real captures), per-lens vignetting
+(falls off to ``1 - vignetting`` at the cell corners), the lens's blur on the sensor (`psf_sigma`: a
+Gaussian PSF, which mixes neighbouring pixels under a lens, i.e. neighbouring views: a symmetric
+defocus blur of about ``|d| * psf_sigma`` px in every view that leaves the centre view's disparity
+unchanged), field vignetting (``1 - field_vignetting`` at the sensor corners), a dark offset, Poisson
+shot noise and Gaussian read noise, and 8- or 16-bit quantisation. The white frame is the same model
+applied to a uniform light field of radiance 1 (an average of `white_frames` exposures, at
+`white_exposure`), times a flat-field residual (`flat_residual`: a smooth gain field and a per-lens gain
+that the specimen exposure does not share, as when the radiometry slide is imaged on another day); the
+dark frame is the bias (an average of `white_frames` read-noise frames).
 """
 
 from __future__ import annotations
@@ -57,6 +63,10 @@ def simulate_capture(
     white_frames: int = 16,
     bits: int = 16,
     supersample: int = 1,
+    aperture: float | None = None,
+    psf_sigma: float = 0.0,
+    flat_residual: float = 0.0,
+    white_exposure: float | None = None,
     seed: int = 0,
 ) -> "Capture":
     """Render the EIA, white and dark frames of a light field seen through a lens lattice.
@@ -90,6 +100,20 @@ def simulate_capture(
         Quantisation of the sensor.
     supersample : int
         Sub-pixel samples per axis (pixels on a lens border integrate both lenses).
+    aperture : float, optional
+        Radius of each lens's image (the objective's pupil) in units of half the pitch: 1 touches the
+        cell's sides, ``sqrt(2)`` covers its corners; an edge about 1/25 of the pitch wide. Views outside
+        it receive no light, so about ``aperture * n / sqrt(2)`` of the ``n`` views per axis stay usable
+        (`iimdepth.iim.decode.usable_views`). None: the whole cell.
+    psf_sigma : float
+        Standard deviation in px of the lens's Gaussian blur on the sensor (EIA and white frame).
+    flat_residual : float
+        Relative RMS gain of the white frame that the EIA does not share: half a smooth field over the
+        sensor, half a gain per lens (independent of the noise seed's stream). 0: the white frame
+        matches exactly.
+    white_exposure : float, optional
+        Exposure of the white frame (default: `exposure`); a dim specimen is exposed lower than the bright
+        radiometry slide.
     seed : int
         Noise seed (deterministic).
 
@@ -110,22 +134,28 @@ def simulate_capture(
     if px < 3 or py < 3:
         raise InputError(f"pitch must be at least 3 px, got {px}x{py}")
     ox, oy = _pair(offset, "offset")
+    white_exposure = exposure if white_exposure is None else white_exposure
     _check_sensor(vignetting, field_vignetting, exposure, supersample)
+    _check_optics(aperture, psf_sigma, flat_residual, white_exposure)
     basis, origin, (h, w) = _place_lattice(px, py, rotation_deg, (ox, oy), margin, n_r, n_c)
     full = float(2**bits - 1)
     rng = np.random.default_rng(seed)
 
-    radiance, lens_gain = _integrate_lenses(lf.views, np.linalg.inv(basis), origin, (h, w), vignetting,
-                                            int(supersample))
+    inv = np.linalg.inv(basis)
+    radiance, lens_gain = _integrate_lenses(lf.views, inv, origin, (h, w), vignetting, int(supersample), aperture)
+    if psf_sigma > 0:  # the lens's blur on the sensor: the lens images (and the white frame's) alike
+        radiance, lens_gain = _blur(radiance, psf_sigma), _blur(lens_gain, psf_sigma)
     field = _field_vignetting((h, w), field_vignetting)
-    gain = (lens_gain * field)[..., None]  # white frame: vignetting only
+    gain = lens_gain * field  # white frame: vignetting only
+    if flat_residual > 0:
+        gain = gain * _flat_residual(inv, origin, (h, w), (n_r, n_c), flat_residual, seed)
 
     def expose(signal_fs: np.ndarray, frames: int) -> np.ndarray:
         return _expose(signal_fs, frames, rng, full=full, shot_noise=shot_noise, read_noise=read_noise,
                        dark_level=dark_level)
 
     eia = expose(exposure * radiance * field[..., None], 1)  # radiance already holds the lens vignetting
-    white = expose(exposure * np.broadcast_to(gain, (h, w, n_ch)).astype(np.float32), white_frames)
+    white = expose(white_exposure * np.broadcast_to(gain[..., None], (h, w, n_ch)).astype(np.float32), white_frames)
     dark = expose(np.zeros((h, w, n_ch), np.float32), white_frames)
     if n_ch == 1:
         eia, white, dark = eia[..., 0], white[..., 0], dark[..., 0]
@@ -137,9 +167,10 @@ def simulate_capture(
         "white_level": full,
         "lattice": lattice.to_dict(),
         "views": [n_v, n_u],
-        "sensor": {"exposure": exposure, "dark_level": dark_level, "shot_noise": shot_noise,
-                   "read_noise": read_noise, "vignetting": vignetting, "field_vignetting": field_vignetting,
-                   "supersample": int(supersample), "seed": seed},
+        "sensor": {"exposure": exposure, "white_exposure": white_exposure, "dark_level": dark_level,
+                   "shot_noise": shot_noise, "read_noise": read_noise, "vignetting": vignetting,
+                   "field_vignetting": field_vignetting, "aperture": aperture, "psf_sigma": psf_sigma,
+                   "flat_residual": flat_residual, "supersample": int(supersample), "seed": seed},
     }
     if lf.disparity is not None:
         meta["disparity_range"] = [float(lf.disparity.min()), float(lf.disparity.max())]
@@ -155,6 +186,50 @@ def _check_sensor(vignetting, field_vignetting, exposure, supersample) -> None:
         raise InputError(f"exposure must be in (0, 1], got {exposure}")
     if supersample < 1 or int(supersample) != supersample:
         raise InputError(f"supersample must be a positive integer, got {supersample}")
+
+
+def _check_optics(aperture, psf_sigma, flat_residual, white_exposure) -> None:
+    """`InputError` for lens and white-frame options outside their ranges."""
+    if aperture is not None and not 0.2 <= aperture <= 1.5:
+        raise InputError(f"aperture must be in [0.2, 1.5] (half pitches) or None, got {aperture}")
+    if not 0 <= psf_sigma <= 5:
+        raise InputError(f"psf_sigma must be in [0, 5] px, got {psf_sigma}")
+    if not 0 <= flat_residual < 0.5:
+        raise InputError(f"flat_residual must be in [0, 0.5), got {flat_residual}")
+    if not 0 < white_exposure <= 1:
+        raise InputError(f"white_exposure must be in (0, 1], got {white_exposure}")
+
+
+#: Width of the lens image's edge (`simulate_capture`'s aperture), in lattice units (pitches).
+APERTURE_EDGE = 0.04
+
+
+def _blur(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of an (h, w) or (h, w, C) float32 image, per channel (edges reflected)."""
+    import cv2
+
+    k = 2 * int(math.ceil(3 * sigma)) + 1
+    out = cv2.GaussianBlur(np.ascontiguousarray(a, np.float32), (k, k), sigma, borderType=cv2.BORDER_REFLECT)
+    return out.reshape(a.shape)
+
+
+def _flat_residual(inv, origin, shape, n_lenses, amplitude, seed) -> np.ndarray:
+    """``(h, w)`` float32 gain ``1 + r``: r has RMS `amplitude`, half from a smooth field (a 4 x 4 grid of
+    random values, bicubic), half from a random gain per lens; its own random stream (`seed`)."""
+    import cv2
+
+    h, w = shape
+    n_r, n_c = n_lenses
+    rng = np.random.default_rng([int(seed), 0xF1A7])
+    smooth = cv2.resize(rng.standard_normal((4, 4)).astype(np.float32), (w, h), interpolation=cv2.INTER_CUBIC)
+    smooth /= max(float(smooth.std()), 1e-6)
+    per_lens = rng.standard_normal(n_r * n_c).astype(np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    dx, dy = xx - origin[0], yy - origin[1]
+    c = np.clip(np.floor(inv[0, 0] * dx + inv[0, 1] * dy + 0.5).astype(np.int64), 0, n_c - 1)
+    r = np.clip(np.floor(inv[1, 0] * dx + inv[1, 1] * dy + 0.5).astype(np.int64), 0, n_r - 1)
+    part = np.float32(amplitude / math.sqrt(2.0))
+    return (1.0 + part * smooth + part * per_lens[r * n_c + c]).astype(np.float32)
 
 
 def _place_lattice(px, py, rotation_deg, offset, margin, n_r, n_c):
@@ -173,10 +248,10 @@ def _place_lattice(px, py, rotation_deg, offset, margin, n_r, n_c):
     return basis, origin, (h, w)
 
 
-def _integrate_lenses(views, inv, origin, shape, vignetting, s):
+def _integrate_lenses(views, inv, origin, shape, vignetting, s, aperture=None):
     """``(radiance (h, w, C), lens_gain (h, w))``: every sensor pixel's view sample (bilinear between
-    views) times the lens vignetting, and that vignetting alone, averaged over ``s x s`` sub-samples;
-    processed in chunks of rows of about 1 M pixels."""
+    views) times the lens vignetting (and `aperture`'s lens image), and that gain alone, averaged over
+    ``s x s`` sub-samples; processed in chunks of rows of about 1 M pixels."""
     n_v, n_u, n_r, n_c, n_ch = views.shape
     h, w = shape
     # flat (V*U*R*C, C) table: one np.take per bilinear corner is much faster than 4-D fancy indexing
@@ -193,7 +268,7 @@ def _integrate_lenses(views, inv, origin, shape, vignetting, s):
         for sy in sub:
             for sx in sub:
                 val, g = _sample_views(flat, views.shape, inv, (ys + sy - origin[1])[:, None],
-                                       (xs + sx - origin[0])[None, :], vignetting)
+                                       (xs + sx - origin[0])[None, :], vignetting, aperture)
                 acc += val * g[:, None]
                 gacc += g
         sl = slice(y0, y0 + len(ys))
@@ -202,10 +277,10 @@ def _integrate_lenses(views, inv, origin, shape, vignetting, s):
     return radiance, lens_gain
 
 
-def _sample_views(flat, shape, inv, dy, dx, vignetting):
+def _sample_views(flat, shape, inv, dy, dx, vignetting, aperture=None):
     """``(value (N, C), gain (N,))`` at the sensor points ``(dx, dy)`` px from lens (0, 0): the lens
     holding each point, the view its offset under the lens selects (bilinear between views), and the
-    lens vignetting (0 outside the lattice)."""
+    lens vignetting times the lens image's disc (`aperture`; 0 outside the lattice)."""
     n_v, n_u, n_r, n_c, _ = shape
     plane = n_r * n_c
     cf = (inv[0, 0] * dx + inv[0, 1] * dy).ravel()
@@ -232,6 +307,9 @@ def _sample_views(flat, shape, inv, dy, dx, vignetting):
 
     val = (1 - fv) * ((1 - fu) * at(v0, u0) + fu * at(v0, u1)) + fv * ((1 - fu) * at(v1, u0) + fu * at(v1, u1))
     g = (1.0 - vignetting * 2.0 * (du**2 + dv**2)) * inside
+    if aperture is not None:  # the disc of radius aperture / 2 pitches, a linear edge APERTURE_EDGE wide
+        rho = np.sqrt(du**2 + dv**2)
+        g = g * np.clip((0.5 * aperture - rho) / APERTURE_EDGE + 0.5, 0.0, 1.0)
     return val, g
 
 

@@ -7,6 +7,8 @@ A capture on disk is either one image file (white and dark given separately), or
     eia.png          8- or 16-bit (or float32 eia.tif)
     white.png        optional white / radiometry frame
     dark.png         optional dark frame (sensor bias)
+    gt_disp_lowres.pfm  optional ground truth of the decoded centre view (simulated captures:
+                     ``"gt_disparity"`` in capture.json; one value per lens, px per view step)
 
 Arrays are kept in raw sensor units (float32 of the stored integers, no dark subtraction, no scaling):
 ``meta['white_level']`` is the full-scale value (255 or 65535 for 8/16-bit files).
@@ -29,6 +31,8 @@ if TYPE_CHECKING:
     from iimdepth.io.napari_lf import LFMetadata
 
 CAPTURE_JSON = "capture.json"
+#: File of a capture folder's ground truth (the HCI benchmark's name for the centre view's disparity).
+GT_NAME = "gt_disp_lowres.pfm"
 
 #: Words of a file name (its stem split at anything but letters and digits, case-insensitive) that mark a
 #: folder's white (radiometry / flat-field) and dark (bias) frames, as microscope software saves them
@@ -155,12 +159,17 @@ class Capture:
     meta : dict
         ``white_level`` (full scale), ``bits``, ``source`` paths, optics, and for simulated captures the
         true ``lattice`` (`iimdepth.iim.grid.Lattice.to_dict`).
+    disparity : ndarray (rows, cols), optional
+        Ground truth of the decoded centre view (simulated captures): one value per lens of the lattice,
+        px per view step of the decoded grid, HCI sign; NaN where there is none. `iimdepth.iim.decode.decode`
+        hands it on as the light field's ``disparity``, so `run` and `evaluate` score against it.
     """
 
     eia: np.ndarray
     white: np.ndarray | None = None
     dark: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
+    disparity: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         eia = _as_frame(self.eia, "eia")
@@ -182,6 +191,11 @@ class Capture:
         meta = dict(self.meta)
         meta.setdefault("white_level", _guess_level(eia))
         object.__setattr__(self, "meta", meta)
+        if self.disparity is not None:
+            d = np.asarray(self.disparity)
+            if d.ndim != 2 or d.size == 0 or not np.issubdtype(d.dtype, np.floating):
+                raise InputError(f"the ground-truth disparity must be a 2-D float map, got {_describe_map(d)}")
+            object.__setattr__(self, "disparity", d.astype(np.float32))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -190,6 +204,10 @@ class Capture:
     @property
     def white_level(self) -> float:
         return float(self.meta["white_level"])
+
+
+def _describe_map(d: np.ndarray) -> str:
+    return f"shape {d.shape}, dtype {d.dtype}"
 
 
 def _guess_level(eia: np.ndarray) -> float:
@@ -258,6 +276,7 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     if not p.exists():
         raise InputError(f"{p}: no such file or folder")
     meta: dict = {}
+    gt = None
     if p.is_dir():
         j = p / CAPTURE_JSON
         if not j.is_file():
@@ -285,6 +304,13 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         if not isinstance(desc, dict) or "eia" not in desc:
             raise InputError(f"{j}: must be an object with an 'eia' file name")
         meta = dict(desc.get("meta", {}))
+        if desc.get("gt_disparity"):
+            from iimdepth.io.pfm import read_pfm
+
+            gt_path = p / desc["gt_disparity"]
+            if not gt_path.is_file():
+                raise InputError(f"{j}: names the ground truth {desc['gt_disparity']!r}, which is missing")
+            gt = read_pfm(gt_path)
         eia, eia_src, bits = _load(desc["eia"], "eia", p)
         if white is None and desc.get("white"):
             white = p / desc["white"]
@@ -307,7 +333,7 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     meta.setdefault("source", {})
     meta["source"] = {**meta.get("source", {}), "eia": eia_src or str(p), "white": wh_src, "dark": dk_src}
     try:
-        return Capture(eia=eia, white=wh, dark=dk, meta=meta)
+        return Capture(eia=eia, white=wh, dark=dk, meta=meta, disparity=gt)
     except InputError as exc:
         raise InputError(f"{p}: {exc}") from None
 
@@ -351,6 +377,10 @@ def write_capture(
     meta.pop("source", None)
     desc = {"eia": f"eia{ext}", "white": None, "dark": None, "meta": to_jsonable(meta)}
     with atomic_dir(target, overwrite=overwrite) as tmp:
+        if capture.disparity is not None:
+            from iimdepth.io.pfm import write_pfm
+
+            desc["gt_disparity"] = write_pfm(tmp / GT_NAME, capture.disparity).name
         write_image(tmp / f"eia{ext}", store(capture.eia), bits=bits)
         for name in ("white", "dark"):
             a = getattr(capture, name)

@@ -22,7 +22,7 @@ import numpy as np
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 
-FAMILIES = ("benchmark", "specimen")
+FAMILIES = ("benchmark", "specimen", "fluorescent")
 
 __all__ = ["generate", "FAMILIES", "add_sensor_noise", "noise_level", "contact_sheet"]
 
@@ -87,9 +87,11 @@ def generate(
     disparity_range : (float, float)
         ``(d_min, d_max)`` in pixels per view step; every surface lies inside it and the scene spans most
         of it (the far background near ``d_min``, the nearest object near ``d_max``).
-    family : {"benchmark", "specimen"}
-        ``"benchmark"``: mixed HCI-like scenes. ``"specimen"``: microscope-like textured reliefs (a gear,
-        a chip with pads and bond wires, a seed pod) over a slide, under a narrow depth range.
+    family : {"benchmark", "specimen", "fluorescent"}
+        ``"benchmark"``: mixed HCI-like scenes. ``"specimen"``: microscope-like opaque textured reliefs (a
+        gear, a chip with pads and bond wires, a seed pod) over a slide, under a narrow depth range.
+        ``"fluorescent"``: translucent self-luminous cells, filaments and puncta over a dark background
+        (`iimdepth.synth.fluorescent`; GT NaN on the background).
     noise_sigma : float, optional
         Sensor noise standard deviation at full white (in [0, 1] units); the variance is
         ``noise_sigma**2 * (0.2 + 0.8 * I)`` (read plus shot noise), independent per view. ``None`` draws

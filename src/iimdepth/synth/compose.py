@@ -6,11 +6,11 @@ import numpy as np
 
 from iimdepth.lightfield import LightField
 from iimdepth.synth.camera import make_rig
-from iimdepth.synth.render import cast, render_view
+from iimdepth.synth.render import cast, dominant, render_view
 from iimdepth.synth.scenes import SceneBuilder, benchmark_scene
 
 #: depth_spread of `make_rig` per family (large: narrow depth range)
-_SPREAD = {"benchmark": 3.0, "specimen": 25.0}
+_SPREAD = {"benchmark": 3.0, "specimen": 25.0, "fluorescent": 25.0}
 
 
 def build_scene(seed, size, grid, d_range, family, supersample):
@@ -22,6 +22,10 @@ def build_scene(seed, size, grid, d_range, family, supersample):
     b = SceneBuilder(rig, rng, d_range, supersample)
     if family == "benchmark":
         benchmark_scene(b)
+    elif family == "fluorescent":
+        from iimdepth.synth.fluorescent import fluorescent_scene
+
+        fluorescent_scene(b)
     else:
         from iimdepth.synth.specimens import specimen_scene
 
@@ -79,13 +83,22 @@ def render_scene(seed, size, grid, d_range, family, noise_sigma, supersample, *,
         from tqdm import tqdm
 
         it = tqdm(offsets, desc=f"render scene {seed}", unit="view")
+    composite = "additive" if b.additive else "nearest"
     for v, u, dv, du in it:
-        views[v, u] = render_view(b.surfaces, rig, du, dv, supersample=supersample)
+        views[v, u] = render_view(b.surfaces, rig, du, dv, supersample=supersample, composite=composite)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    disp, ids = cast(b.surfaces, xx, yy, 0, 0, with_ids=True)
-    if not np.isfinite(disp).all():  # pragma: no cover - every family has a full background
-        raise RuntimeError("synthetic scene leaves centre pixels without a surface")
-    vis = visibility(b.surfaces, rig, disp)
+    if b.additive:  # translucent: the dominant emitter's disparity, none on the background glow
+        from iimdepth.synth.fluorescent import DOMINANT_SHARE
+
+        disp, ids, share = dominant(b.surfaces, xx, yy)
+        background = np.isin(ids, [k for k, s in enumerate(b.surfaces) if s.info.get("background")] + [-1])
+        disp = np.where(background, np.nan, disp).astype(np.float32)
+        vis = ~background & (share >= DOMINANT_SHARE)
+    else:
+        disp, ids = cast(b.surfaces, xx, yy, 0, 0, with_ids=True)
+        if not np.isfinite(disp).all():  # pragma: no cover - every family has a full background
+            raise RuntimeError("synthetic scene leaves centre pixels without a surface")
+        vis = visibility(b.surfaces, rig, disp)
     depth = rig.depth(disp).astype(np.float32)
 
     sigma = noise_level(seed, noise_sigma)
@@ -96,10 +109,10 @@ def render_scene(seed, size, grid, d_range, family, noise_sigma, supersample, *,
         "family": family, "seed": int(seed), "noise_sigma": sigma, "supersample": int(supersample),
         "disparity_range": [float(d_range[0]), float(d_range[1])],
         "light": list(b.light), "ambient": b.ambient, "surfaces": b.items,
-        "visible_fraction": float(vis.mean()),
+        "visible_fraction": float(vis.mean()), "gt_fraction": float(np.isfinite(disp).mean()),
     }
     params = rig.params(
-        scene=f"synth_{family}_{seed:06d}", disp_min=float(disp.min()), disp_max=float(disp.max()),
+        scene=f"synth_{family}_{seed:06d}", disp_min=float(np.nanmin(disp)), disp_max=float(np.nanmax(disp)),
         frustum_disp_min=float(d_range[0]), frustum_disp_max=float(d_range[1]), seed=int(seed), family=family,
     )
     meta = {"source": f"iimdepth.synth.generate(seed={seed}, family={family!r})", "format": "synthetic",

@@ -21,6 +21,10 @@ Surfaces
 Radiance is a function of the surface point only (albedo times Lambertian shading under a fixed
 directional light), so every view sees the same colour at the same point: brightness constancy holds
 exactly and the GT disparity warps every view onto the centre view.
+
+Translucent, self-luminous scenes (`iimdepth.synth.fluorescent`) are rendered with
+``composite="additive"``: every surface a ray meets adds its radiance, none hides another; `dominant`
+gives their ground truth (the surface that contributes most at each pixel).
 """
 
 from __future__ import annotations
@@ -283,9 +287,37 @@ def cast(surfaces: list[Surface], x: np.ndarray, y: np.ndarray, du: float, dv: f
     return (best, ids) if with_ids else best
 
 
+def dominant(surfaces: list[Surface], x: np.ndarray, y: np.ndarray, du: float = 0.0, dv: float = 0.0
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For additive (translucent) scenes: per ray of view (du, dv), the disparity of the surface that
+    contributes the most radiance (grey level), its index (-1: no surface), and its share of the ray's
+    total radiance (0..1). `x`, `y`: view-pixel coordinates, any 2-D shape."""
+    best = np.full(x.shape, _NEG, np.float32)
+    top = np.zeros(x.shape, np.float32)
+    total = np.zeros(x.shape, np.float32)
+    ids = np.full(x.shape, -1, np.int16)
+    for k, s in enumerate(surfaces):
+        d = s.hit(x, y, du, dv)
+        hit = np.isfinite(d)
+        if not hit.any():
+            continue
+        lum = np.zeros(x.shape, np.float32)
+        xs, ys, ds = x[hit], y[hit], d[hit]
+        lum[hit] = s.radiance(xs[:, None], ys[:, None], du, dv, ds[:, None])[:, 0].mean(axis=-1)
+        total += lum
+        win = hit & (lum > top)
+        top[win], best[win], ids[win] = lum[win], d[win], k
+    share = np.where(total > 0, top / np.maximum(total, 1e-12), 0.0).astype(np.float32)
+    return best, ids, share
+
+
 def render_view(surfaces: list[Surface], rig: Rig, du: float, dv: float, *, supersample: int = 2,
-                background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> np.ndarray:
-    """Render view (du, dv) as (H, W, 3) float32: per-sample nearest surface, box-filtered."""
+                background: tuple[float, float, float] = (0.0, 0.0, 0.0), composite: str = "nearest") -> np.ndarray:
+    """Render view (du, dv) as (H, W, 3) float32, box-filtered: per sample the nearest surface
+    (``composite="nearest"``), or the sum of every surface's radiance (``"additive"``: translucent,
+    self-luminous scenes)."""
+    if composite not in ("nearest", "additive"):
+        raise ValueError(f"composite must be 'nearest' or 'additive', got {composite!r}")
     ss = int(supersample)
     hs, ws = rig.height * ss, rig.width * ss
     xs = (np.arange(ws, dtype=np.float32) + np.float32(0.5)) / np.float32(ss) - np.float32(0.5)
@@ -299,6 +331,11 @@ def render_view(surfaces: list[Surface], rig: Rig, du: float, dv: float, *, supe
             continue
         x, y = np.meshgrid(xs[sl[1]], ys[sl[0]])
         d = s.hit(x, y, du, dv)
+        if composite == "additive":
+            hit = np.isfinite(d)
+            if hit.any():
+                img[sl][hit] += s.radiance(x[hit][:, None], y[hit][:, None], du, dv, d[hit][:, None])[:, 0]
+            continue
         b = best[sl]
         upd = d > b
         frac = np.count_nonzero(upd) / upd.size

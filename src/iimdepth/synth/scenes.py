@@ -38,6 +38,10 @@ class SceneBuilder:
         self.dmin, self.dmax = float(d_range[0]), float(d_range[1])
         self.surfaces: list[Surface] = []
         self.items: list[dict] = []
+        #: emissive: radiance is the albedo itself (no shading); additive: rays add every surface they meet
+        #: (translucent scenes, `iimdepth.synth.fluorescent`) instead of keeping the nearest
+        self.emissive = False
+        self.additive = False
         az = rng.uniform(0, 2 * np.pi)
         el = rng.uniform(np.radians(35), np.radians(75))  # elevation above the image plane, towards the camera
         self.light = (float(np.cos(el) * np.cos(az)), float(np.cos(el) * np.sin(az)), float(-np.sin(el)))
@@ -86,9 +90,9 @@ class SceneBuilder:
         return x0, y0, ox, oy
 
     def _shading(self, x0, y0, d) -> np.ndarray:
-        """Lambertian factor of the surface ``d(x0, y0)`` sampled on a canvas grid."""
+        """Lambertian factor of the surface ``d(x0, y0)`` sampled on a canvas grid (1 when emissive)."""
         p = self.rig.world(x0, y0, d)
-        if p.shape[0] < 2 or p.shape[1] < 2:
+        if self.emissive or p.shape[0] < 2 or p.shape[1] < 2:
             return np.ones(x0.shape, np.float32)
         px = np.gradient(p, axis=1)
         py = np.gradient(p, axis=0)
