@@ -3,6 +3,9 @@
 The building blocks are plain functions so that the pipeline and the comparison networks reuse them:
 
 * `load_scene` reads a scene folder (HCI benchmark format or a generic view folder) into a `LightField`;
+  a raw integral-imaging capture is decoded by the pipeline's own load stage (`iimdepth.pipeline.load_input`)
+  and then runs through the pipeline's method choice, estimate and filter stages, as ``iimdepth run``
+  runs it (its ground truth, where it has one, is the decoded centre view's: simulated captures);
 * `run_method` times one method (any `iimdepth.methods.DepthMethod`) on one light field;
 * `refine_wmf` applies the paper's weighted median filter guided by the centre view;
 * `score` computes every metric of `iimdepth.metrics` for one map (GT metrics only where GT exists);
@@ -125,6 +128,66 @@ def load_scene(path: str | os.PathLike) -> LightField:
     return read_lightfield(p)
 
 
+def is_capture(path: str | os.PathLike) -> bool:
+    """True when `path` is a raw integral-imaging capture (an EIA image or capture folder), which
+    `evaluate` decodes and runs as ``iimdepth run`` does."""
+    from iimdepth.io.inputs import detect_input
+
+    return Path(path).exists() and detect_input(path) == "capture"
+
+
+class _CapturePath:
+    """How `evaluate` runs a raw capture: the pipeline's stages with the settings of ``iimdepth run``
+    (decode, ROI and balance; each method built as `run` builds it for captures, e.g. the IIM disparity
+    range; the star interval `run` picks; the WMF at `run`'s radius unless one is given), and the
+    held-out-view score on the pixels that carry signal (`run`'s dark-field rule) inside the border."""
+
+    def __init__(self, methods, options: dict | None, interval: int | None, wmf_options: dict) -> None:
+        from iimdepth.pipeline import RunSettings
+
+        self.names = methods
+        self.options = options or {}
+        self.settings = RunSettings(interval=interval, wmf_radius=wmf_options.get("radius"),
+                                    wmf_sigma=wmf_options.get("sigma", 25.5), progress=False)
+        self._objs: list | None = None
+
+    def load(self, path) -> LightField:
+        from iimdepth.pipeline import load_input
+
+        return load_input(path, self.settings).lightfield
+
+    def methods(self, given: list) -> list:
+        """The method objects for captures: names built by `iimdepth.pipeline.choose_method` for a
+        capture, objects as given."""
+        from iimdepth.pipeline import choose_method
+
+        if self._objs is None:
+            self._objs = [choose_method(m, self.options.get(m, {}), kind="capture")[0] if isinstance(m, str) else o
+                          for m, o in zip(self.names, given)]
+        return self._objs
+
+    def estimate(self, method, lf: LightField, source: str):
+        """(disparity, seconds, confidence, interval) through `iimdepth.pipeline.estimate`."""
+        from iimdepth.pipeline import estimate
+
+        t0 = time.perf_counter()
+        d, interval, conf = estimate(method, lf, self.settings, source=source)
+        return d, time.perf_counter() - t0, conf, interval
+
+    def refine(self, d: np.ndarray, lf: LightField) -> tuple[np.ndarray, float]:
+        from iimdepth.pipeline import refine
+
+        t0 = time.perf_counter()
+        out, _ = refine(d, lf, self.settings)
+        return out, time.perf_counter() - t0
+
+    @staticmethod
+    def signal(lf: LightField) -> np.ndarray | None:
+        from iimdepth.pipeline import signal_mask
+
+        return signal_mask(lf.centre_view.mean(axis=2), None)[0]
+
+
 # -- stages --------------------------------------------------------------------------------------------
 def run_method(method, lf: LightField, *, interval: int | None = None
                ) -> tuple[np.ndarray, float, np.ndarray | None]:
@@ -138,15 +201,17 @@ def run_method(method, lf: LightField, *, interval: int | None = None
 
 
 def heldout_score(lf: LightField, disparity: np.ndarray, method, *, interval: int | None = None,
-                  border: int = M.HCI_BORDER) -> float | None:
+                  border: int = M.HCI_BORDER, signal: np.ndarray | None = None) -> float | None:
     """`iimdepth.consistency` ``heldout_views_mae`` of `disparity` on the views `method` did not read
-    (inside the metrics' border; None where no view is held out)."""
+    (inside the metrics' border and, where given, on the `signal` pixels; None where no view is held out)."""
     from iimdepth.consistency import heldout_consistency
     from iimdepth.methods import views_read
 
     h, w = disparity.shape
     b = border if 2 * border < min(h, w) else 0
     mask = M.evaluation_mask((h, w), border=b)
+    if signal is not None:
+        mask = mask & signal
     try:
         read = views_read(method, lf, interval=interval)
     except InputError:  # the method's star does not fit: the method itself says so, naming the scene
@@ -218,12 +283,15 @@ def evaluate(
     Parameters
     ----------
     scenes : iterable of paths, or of (name, LightField) pairs
+        Scene folders (HCI or views), or raw integral-imaging captures (`is_capture`), which run through
+        the pipeline's stages as ``iimdepth run`` runs them (`_CapturePath`).
     methods : sequence of registry names (`iimdepth.methods.available`) or `DepthMethod` objects
     wmf : bool
         Also score each method's map after the weighted median filter (rows with ``wmf=True``; their
         runtime includes the method's).
     wmf_options : dict, optional
-        Keyword options of `iimdepth.refine.weighted_median` (radius, sigma, weight).
+        Keyword options of `iimdepth.refine.weighted_median` (radius, sigma, weight); without a radius,
+        7 on view folders and `run`'s (`iimdepth.refine.default_radius`) on captures.
     method_options : dict, optional
         ``{method name: {option: value}}`` passed to the registry factories.
     interval : int, optional
@@ -255,17 +323,27 @@ def evaluate(
         raise InputError("no scene given")
     for n, src in items:  # fail before any work on a missing scene
         if not isinstance(src, LightField) and not Path(src).is_dir():
-            raise InputError(f"{src}: no such scene folder" if not Path(src).exists() else f"{src}: not a folder")
+            if not Path(src).exists():
+                raise InputError(f"{src}: no such scene folder or capture")
+            if not is_capture(src):
+                raise InputError(f"{src}: neither a scene folder nor a raw capture image")
     names = [n for n, _ in items]
     if len(set(names)) != len(names):
         raise InputError(f"two scenes share a name: {', '.join(names)}")
 
     rows: list[Row] = []
     loaded: dict[str, LightField] = {}
+    kinds: dict[str, str] = {}
+    captures = _CapturePath(list(methods), method_options, interval, wopts)
     bar = tqdm(total=len(items) * len(objs), desc="evaluate", unit="run", disable=not progress)
     try:
         for name, src in items:
-            lf = src if isinstance(src, LightField) else load_scene(src)
+            capture = not isinstance(src, LightField) and is_capture(src)
+            kinds[name] = "capture" if capture else "views"
+            if capture:
+                lf = captures.load(src)
+            else:
+                lf = src if isinstance(src, LightField) else load_scene(src)
             if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
                 M.check_ground_truth(lf.disparity, border=border, source=str(src if not isinstance(src, LightField)
                                                                               else name))
@@ -273,10 +351,12 @@ def evaluate(
             loaded[name] = LightField(lf.views[vc : vc + 1, uc : uc + 1].copy(), disparity=lf.disparity,
                                       meta=lf.meta)
             gt = lf.disparity
+            signal = captures.signal(lf) if capture else None
+            scene_objs = captures.methods(objs) if capture else objs
 
-            def scored(d, m, conf, truth=gt):
+            def scored(d, m, conf, truth=gt, used=interval):
                 out = score(d, truth, border=border)
-                out["heldout_mae"] = heldout_score(lf, d, m, interval=interval, border=border)
+                out["heldout_mae"] = heldout_score(lf, d, m, interval=used, border=border, signal=signal)
                 curve = None
                 if conf is not None and gt is not None:
                     curve = M.sparsification(d, gt, conf, border=border)
@@ -284,24 +364,29 @@ def evaluate(
                 return out, curve
 
             if gt is not None:  # the GT's own held-out score: the floor set by noise and occlusions
-                rows.append(Row(name, GT_ROW, False, None, scored(gt, objs[0], None, None)[0], gt if keep_maps else None))
-            for m in objs:
+                rows.append(Row(name, GT_ROW, False, None, scored(gt, scene_objs[0], None, None)[0],
+                                gt if keep_maps else None))
+            for m in scene_objs:
                 mname = getattr(m, "name", type(m).__name__)
                 bar.set_postfix_str(f"{name}: {mname}")
                 c0 = time.process_time()
+                used = interval
                 try:
-                    d, dt, conf = run_method(m, lf, interval=interval)
+                    if capture:
+                        d, dt, conf, used = captures.estimate(m, lf, str(src))
+                    else:
+                        d, dt, conf = run_method(m, lf, interval=interval)
                 except InputError as exc:  # name the scene it failed on
                     raise naming(src if not isinstance(src, LightField) else name, exc) from None
                 c1 = time.process_time()
-                metrics, curve = scored(d, m, conf)
+                metrics, curve = scored(d, m, conf, used=used)
                 rows.append(Row(name, mname, False, dt, metrics, d if keep_maps else None, cpu_s=c1 - c0,
                                 sparsification=curve))
                 if wmf:
                     c2 = time.process_time()
-                    f, ft = refine_wmf(d, lf, **wopts)
+                    f, ft = captures.refine(d, lf) if capture else refine_wmf(d, lf, **{"radius": 7, **wopts})
                     c3 = time.process_time()
-                    metrics, curve = scored(f, m, conf)
+                    metrics, curve = scored(f, m, conf, used=used)
                     rows.append(Row(name, mname, True, dt + ft, metrics, f if keep_maps else None,
                                     cpu_s=(c1 - c0) + (c3 - c2), sparsification=curve))
                 bar.update(1)
@@ -316,6 +401,7 @@ def evaluate(
         "border": border,
         "scenes": {n: (str(s) if not isinstance(s, LightField) else s.meta.get("source", "in memory"))
                    for n, s in items},
+        "scene_kinds": kinds,
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         # which network weights each method ran (the shipped default depends on the CPU: choose_weights)
         "networks": {getattr(m, "name", type(m).__name__): m.compute["weights"] for m in objs

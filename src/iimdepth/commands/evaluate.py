@@ -1,4 +1,9 @@
-"""`iimdepth evaluate SCENE... --methods m1,m2 [--wmf/--no-wmf] --out DIR`: metrics, tables, figures."""
+"""`iimdepth evaluate SCENE... --methods m1,m2 [--wmf/--no-wmf] --out DIR`: metrics, tables, figures.
+
+A SCENE may also be a raw integral-imaging capture (an EIA image or capture folder): it is decoded and
+run through the stages of ``iimdepth run`` (`iimdepth.evaluate._CapturePath`) and scored on its ground
+truth where it has one (simulated captures: ``iimdepth synth --preset real-traits``).
+"""
 
 from __future__ import annotations
 
@@ -35,7 +40,8 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
               help="Comma-separated method names: " + ", ".join(available()) + ".")
 @click.option("--wmf/--no-wmf", default=True, show_default=True,
               help="Also score every map after the weighted median filter.")
-@click.option("--wmf-radius", type=int, default=7, show_default=True, help="WMF window radius (px).")
+@click.option("--wmf-radius", type=int, default=None,
+              help="WMF window radius (px); default 7 on view folders, run's (views' side // 16, 2..7) on captures.")
 @click.option("--wmf-sigma", type=float, default=25.5, show_default=True, help="WMF guide sigma (8-bit levels).")
 @click.option("--interval", type=int, default=None, help="Star interval (default: each method's choice).")
 @click.option("--border", type=int, default=15, show_default=True, help="Pixels ignored on each side.")
@@ -45,7 +51,7 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.option("--no-figures", is_flag=True, help="Skip the figure grids.")
 @click.option("--dpi", type=click.IntRange(20, 300), default=80, show_default=True, help="Figure resolution.")
 def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, no_figures, dpi):
-    """Score depth methods on scene folders (HCI format or view folders).
+    """Score depth methods on scene folders (HCI format or view folders) and raw IIM captures.
 
     Per scene and method: MSE x100, RMSE, BadPix(0.07/0.03/0.01) where the scene has ground truth, the
     discrete entropy and PSD of the 8-bit depth image, the held-out-view score (no GT needed) and the
@@ -68,11 +74,12 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     stray = sorted(set(opts) - set(names))
     if stray:
         raise InputError(f"--option given for method(s) not in --methods: {', '.join(stray)}")
-    if wmf_radius < 1:
+    if wmf_radius is not None and wmf_radius < 1:
         raise InputError(f"--wmf-radius must be >= 1, got {wmf_radius}")
     check_result_dir(out_dir, what="--out folder")
     ev = evaluate(
-        scenes, names, wmf=wmf, wmf_options={"radius": wmf_radius, "sigma": wmf_sigma},
+        scenes, names, wmf=wmf,
+        wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
         method_options=opts, interval=interval, border=border,
     )
     written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)

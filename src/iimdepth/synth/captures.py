@@ -40,7 +40,7 @@ REAL_TRAITS: dict[str, tuple[float, float]] = {
     "vignetting": (0.1, 0.4),
     "field_vignetting": (0.05, 0.3),
     "psf_sigma_px": (0.4, 1.2),
-    "flat_residual": (0.01, 0.04),
+    "flat_residual": (0.005, 0.03),
     "exposure": (0.08, 0.3),
     "white_exposure": (0.6, 0.85),
     "full_well_e": (8000.0, 30000.0),
