@@ -209,7 +209,7 @@ def test_capture_ground_truth_round_trip_and_decode(tmp_path):
         read_capture(folder)
 
 
-@pytest.mark.parametrize("family", ["specimen", "fluorescent"])
+@pytest.mark.parametrize("family", ["specimen", pytest.param("fluorescent", marks=pytest.mark.slow)])
 def test_the_gt_is_the_decoded_centre_views(family, tmp_path):
     """The held-out views warped with the GT match the centre view better than with any disturbed map:
     the GT's scale (px per decoded view step) and sign are the decoded light field's."""
@@ -291,3 +291,21 @@ def test_evaluate_refuses_a_file_that_is_no_capture(tmp_path):
     (tmp_path / "notes.txt").write_text("x")
     with pytest.raises(InputError, match="not an image"):
         evaluate([tmp_path / "notes.txt"], ["cost-volume"], progress=False)
+
+
+def test_a_fluorescent_view_folder_with_nan_gt_writes_and_scores(tmp_path):
+    from iimdepth.evaluate import evaluate, write_results
+    from iimdepth.io.hci import read_hci
+
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "synth", str(tmp_path / "s"), "--family", "fluorescent",
+                        "--size", "48", "--views", "9", "--seed", "9200", "--disparity-range", "-1", "1"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    folder = tmp_path / "s" / "fluorescent_009200"
+    lf = read_hci(folder)
+    assert np.isnan(lf.disparity).any() and np.isfinite(lf.disparity).any()
+    ev = evaluate([folder], ["cost-volume"], border=4, progress=False)
+    row = next(r for r in ev.rows if r.method == "cost-volume" and not r.wmf)
+    assert np.isfinite(row.metrics["mse_x100"]) and row.metrics["heldout_mae"] is not None
+    write_results(ev, tmp_path / "ev")
+    assert (tmp_path / "ev" / "figure_fluorescent_009200.png").is_file()
