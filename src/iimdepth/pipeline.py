@@ -90,7 +90,9 @@ DEFAULT_METHODS = ("cnn3d2d-cv", "occlusion-cv", "cost-volume", "epi-st")
 #: Defaults for raw IIM captures: the cost volume within the IIM disparity range (`IIM_DISPARITY_RANGE`).
 #: The network has seen no real microscope views (synthetic training data only) and on a real capture
 #: leaves the +-1 px per view step the optics allow; the range-limited cost volume stays inside it
-#: (docs/decisions.md). `--method cnn3d2d-cv` still runs it.
+#: (docs/decisions.md), and on the fixed set of simulated captures with real traits neither cnn3d2d-cv
+#: nor occlusion-cv meets issue 19's rule for a switch (docs/evaluation.md). `--method cnn3d2d-cv`
+#: still runs it.
 DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
 
 METRICS_NAME = "metrics.json"
