@@ -57,6 +57,7 @@ def test_drawn_traits_lie_in_the_real_ranges():
         lo, hi = REAL_TRAITS["exposure"]
         assert lo <= t.simulate["exposure"] <= hi < t.simulate["white_exposure"]  # dim specimen, bright slide
         assert t.simulate["flat_residual"] > 0 and t.simulate["psf_sigma"] > 0
+        assert 0.05 <= t.simulate["aperture_edge"] <= 0.16
         assert -1 <= t.disparity_range[0] < 0 < t.disparity_range[1] <= 1
         assert t.family == ("fluorescent", "specimen")[seed % 2]
 
@@ -79,6 +80,8 @@ def test_the_lens_image_leaves_the_drawn_number_of_usable_views():
         assert lf.meta["roi_views"] == t.usable_views
         levels = lf.meta["view_levels"]
         assert levels[0, 0] < 0.05  # the corner views lie outside the lens image
+    with pytest.raises(InputError, match="aperture_edge"):
+        simulate_capture(_flat_lf(9), aperture=1.0, aperture_edge=0.0)
 
 
 # -- the forward model's traits --------------------------------------------------------------------------

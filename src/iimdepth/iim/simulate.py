@@ -64,6 +64,7 @@ def simulate_capture(
     bits: int = 16,
     supersample: int = 1,
     aperture: float | None = None,
+    aperture_edge: float = 0.04,
     psf_sigma: float = 0.0,
     flat_residual: float = 0.0,
     white_exposure: float | None = None,
@@ -102,9 +103,12 @@ def simulate_capture(
         Sub-pixel samples per axis (pixels on a lens border integrate both lenses).
     aperture : float, optional
         Radius of each lens's image (the objective's pupil) in units of half the pitch: 1 touches the
-        cell's sides, ``sqrt(2)`` covers its corners; an edge about 1/25 of the pitch wide. Views outside
-        it receive no light, so about ``aperture * n / sqrt(2)`` of the ``n`` views per axis stay usable
+        cell's sides, ``sqrt(2)`` covers its corners. Views outside it receive no light, so about
+        ``aperture * n / sqrt(2)`` of the ``n`` views per axis stay usable
         (`iimdepth.iim.decode.usable_views`). None: the whole cell.
+    aperture_edge : float
+        Width of the lens image's edge in pitches (a linear ramp centred on the radius; real lens images
+        have soft edges: about 0.15 on antleg).
     psf_sigma : float
         Standard deviation in px of the lens's Gaussian blur on the sensor (EIA and white frame).
     flat_residual : float
@@ -136,13 +140,14 @@ def simulate_capture(
     ox, oy = _pair(offset, "offset")
     white_exposure = exposure if white_exposure is None else white_exposure
     _check_sensor(vignetting, field_vignetting, exposure, supersample)
-    _check_optics(aperture, psf_sigma, flat_residual, white_exposure)
+    _check_optics(aperture, aperture_edge, psf_sigma, flat_residual, white_exposure)
     basis, origin, (h, w) = _place_lattice(px, py, rotation_deg, (ox, oy), margin, n_r, n_c)
     full = float(2**bits - 1)
     rng = np.random.default_rng(seed)
 
     inv = np.linalg.inv(basis)
-    radiance, lens_gain = _integrate_lenses(lf.views, inv, origin, (h, w), vignetting, int(supersample), aperture)
+    lens_image = None if aperture is None else (aperture, aperture_edge)
+    radiance, lens_gain = _integrate_lenses(lf.views, inv, origin, (h, w), vignetting, int(supersample), lens_image)
     if psf_sigma > 0:  # the lens's blur on the sensor: the lens images (and the white frame's) alike
         radiance, lens_gain = _blur(radiance, psf_sigma), _blur(lens_gain, psf_sigma)
     field = _field_vignetting((h, w), field_vignetting)
@@ -169,7 +174,7 @@ def simulate_capture(
         "views": [n_v, n_u],
         "sensor": {"exposure": exposure, "white_exposure": white_exposure, "dark_level": dark_level,
                    "shot_noise": shot_noise, "read_noise": read_noise, "vignetting": vignetting,
-                   "field_vignetting": field_vignetting, "aperture": aperture, "psf_sigma": psf_sigma,
+                   "field_vignetting": field_vignetting, "aperture": aperture, "aperture_edge": aperture_edge, "psf_sigma": psf_sigma,
                    "flat_residual": flat_residual, "supersample": int(supersample), "seed": seed},
     }
     if lf.disparity is not None:
@@ -188,20 +193,18 @@ def _check_sensor(vignetting, field_vignetting, exposure, supersample) -> None:
         raise InputError(f"supersample must be a positive integer, got {supersample}")
 
 
-def _check_optics(aperture, psf_sigma, flat_residual, white_exposure) -> None:
+def _check_optics(aperture, aperture_edge, psf_sigma, flat_residual, white_exposure) -> None:
     """`InputError` for lens and white-frame options outside their ranges."""
     if aperture is not None and not 0.2 <= aperture <= 1.5:
         raise InputError(f"aperture must be in [0.2, 1.5] (half pitches) or None, got {aperture}")
+    if not 0 < aperture_edge <= 0.5:
+        raise InputError(f"aperture_edge must be in (0, 0.5] pitches, got {aperture_edge}")
     if not 0 <= psf_sigma <= 5:
         raise InputError(f"psf_sigma must be in [0, 5] px, got {psf_sigma}")
     if not 0 <= flat_residual < 0.5:
         raise InputError(f"flat_residual must be in [0, 0.5), got {flat_residual}")
     if not 0 < white_exposure <= 1:
         raise InputError(f"white_exposure must be in (0, 1], got {white_exposure}")
-
-
-#: Width of the lens image's edge (`simulate_capture`'s aperture), in lattice units (pitches).
-APERTURE_EDGE = 0.04
 
 
 def _blur(a: np.ndarray, sigma: float) -> np.ndarray:
@@ -225,11 +228,18 @@ def _flat_residual(inv, origin, shape, n_lenses, amplitude, seed) -> np.ndarray:
     smooth /= max(float(smooth.std()), 1e-6)
     per_lens = rng.standard_normal(n_r * n_c).astype(np.float32)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-    dx, dy = xx - origin[0], yy - origin[1]
-    c = np.clip(np.floor(inv[0, 0] * dx + inv[0, 1] * dy + 0.5).astype(np.int64), 0, n_c - 1)
-    r = np.clip(np.floor(inv[1, 0] * dx + inv[1, 1] * dy + 0.5).astype(np.int64), 0, n_r - 1)
+    _, _, c, r = _lens_of(inv, xx - origin[0], yy - origin[1])
+    lens = np.clip(r.astype(np.int64), 0, n_r - 1) * n_c + np.clip(c.astype(np.int64), 0, n_c - 1)
     part = np.float32(amplitude / math.sqrt(2.0))
-    return (1.0 + part * smooth + part * per_lens[r * n_c + c]).astype(np.float32)
+    return (1.0 + part * smooth + part * per_lens[lens].reshape(h, w)).astype(np.float32)
+
+
+def _lens_of(inv, dx, dy):
+    """``(cf, rf, c, r)`` (flat float64): the lattice coordinates of the sensor points ``(dx, dy)`` px
+    from lens (0, 0) and the column and row of the lens holding each (unclipped)."""
+    cf = (inv[0, 0] * dx + inv[0, 1] * dy).ravel()
+    rf = (inv[1, 0] * dx + inv[1, 1] * dy).ravel()
+    return cf, rf, np.floor(cf + 0.5), np.floor(rf + 0.5)
 
 
 def _place_lattice(px, py, rotation_deg, offset, margin, n_r, n_c):
@@ -248,10 +258,10 @@ def _place_lattice(px, py, rotation_deg, offset, margin, n_r, n_c):
     return basis, origin, (h, w)
 
 
-def _integrate_lenses(views, inv, origin, shape, vignetting, s, aperture=None):
+def _integrate_lenses(views, inv, origin, shape, vignetting, s, lens_image=None):
     """``(radiance (h, w, C), lens_gain (h, w))``: every sensor pixel's view sample (bilinear between
-    views) times the lens vignetting (and `aperture`'s lens image), and that gain alone, averaged over
-    ``s x s`` sub-samples; processed in chunks of rows of about 1 M pixels."""
+    views) times the lens vignetting (and the lens image, ``(aperture, edge)``), and that gain alone,
+    averaged over ``s x s`` sub-samples; processed in chunks of rows of about 1 M pixels."""
     n_v, n_u, n_r, n_c, n_ch = views.shape
     h, w = shape
     # flat (V*U*R*C, C) table: one np.take per bilinear corner is much faster than 4-D fancy indexing
@@ -268,7 +278,7 @@ def _integrate_lenses(views, inv, origin, shape, vignetting, s, aperture=None):
         for sy in sub:
             for sx in sub:
                 val, g = _sample_views(flat, views.shape, inv, (ys + sy - origin[1])[:, None],
-                                       (xs + sx - origin[0])[None, :], vignetting, aperture)
+                                       (xs + sx - origin[0])[None, :], vignetting, lens_image)
                 acc += val * g[:, None]
                 gacc += g
         sl = slice(y0, y0 + len(ys))
@@ -277,16 +287,14 @@ def _integrate_lenses(views, inv, origin, shape, vignetting, s, aperture=None):
     return radiance, lens_gain
 
 
-def _sample_views(flat, shape, inv, dy, dx, vignetting, aperture=None):
+def _sample_views(flat, shape, inv, dy, dx, vignetting, lens_image=None):
     """``(value (N, C), gain (N,))`` at the sensor points ``(dx, dy)`` px from lens (0, 0): the lens
     holding each point, the view its offset under the lens selects (bilinear between views), and the
-    lens vignetting times the lens image's disc (`aperture`; 0 outside the lattice)."""
+    lens vignetting times the lens image's disc (`lens_image`: ``(aperture, edge)``; 0 outside the
+    lattice)."""
     n_v, n_u, n_r, n_c, _ = shape
     plane = n_r * n_c
-    cf = (inv[0, 0] * dx + inv[0, 1] * dy).ravel()
-    rf = (inv[1, 0] * dx + inv[1, 1] * dy).ravel()
-    c = np.floor(cf + 0.5)
-    r = np.floor(rf + 0.5)
+    cf, rf, c, r = _lens_of(inv, dx, dy)
     du = (cf - c).astype(np.float32)
     dv = (rf - r).astype(np.float32)
     c = c.astype(np.int64)
@@ -307,9 +315,10 @@ def _sample_views(flat, shape, inv, dy, dx, vignetting, aperture=None):
 
     val = (1 - fv) * ((1 - fu) * at(v0, u0) + fu * at(v0, u1)) + fv * ((1 - fu) * at(v1, u0) + fu * at(v1, u1))
     g = (1.0 - vignetting * 2.0 * (du**2 + dv**2)) * inside
-    if aperture is not None:  # the disc of radius aperture / 2 pitches, a linear edge APERTURE_EDGE wide
+    if lens_image is not None:  # the disc of radius aperture / 2 pitches, a linear edge `edge` pitches wide
+        aperture, edge = lens_image
         rho = np.sqrt(du**2 + dv**2)
-        g = g * np.clip((0.5 * aperture - rho) / APERTURE_EDGE + 0.5, 0.0, 1.0)
+        g = g * np.clip((0.5 * aperture - rho) / edge + 0.5, 0.0, 1.0)
     return val, g
 
 

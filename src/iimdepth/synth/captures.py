@@ -37,6 +37,7 @@ REAL_TRAITS: dict[str, tuple[float, float]] = {
     "view_size_px": (70, 130),
     "rotation_deg": (-1.0, 1.0),
     "offset_px": (0.0, 1.0),
+    "aperture_edge": (0.05, 0.16),
     "vignetting": (0.1, 0.4),
     "field_vignetting": (0.05, 0.3),
     "psf_sigma_px": (0.4, 1.2),
@@ -113,6 +114,7 @@ def draw_traits(seed: int, family: str | None = None) -> CaptureTraits:
         "shot_noise": u("full_well_e"),
         "read_noise": u("read_noise_e"),
         "dark_level": u("dark_level"),
+        "aperture_edge": u("aperture_edge"),  # drawn last: the draws above stay those of earlier versions
         "bits": 16,
         "seed": int(seed),
     }
