@@ -1,6 +1,8 @@
 """Evaluation of depth methods on light-field scenes: metrics, tables (Markdown, CSV, JSON), figures.
 
-The building blocks are plain functions so that the pipeline and the comparison networks reuse them:
+The building blocks are plain functions so that the comparison networks and the benchmarks reuse them;
+this module sits above `iimdepth.pipeline` (it runs captures through the pipeline's stages, the
+pipeline imports nothing from here):
 
 * `load_scene` reads a scene folder (HCI benchmark format or a generic view folder) into a `LightField`;
   a raw integral-imaging capture is decoded by the pipeline's own load stage (`iimdepth.pipeline.load_input`)

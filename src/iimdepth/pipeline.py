@@ -51,7 +51,6 @@ import numpy as np
 from iimdepth import __version__
 from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError, naming
-from iimdepth.evaluate import refine_wmf, run_method
 from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi
 from iimdepth.io.atomic import (atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
@@ -66,10 +65,11 @@ from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
 from iimdepth.methods import accepts, available, get_method, star_views
+from iimdepth.methods import estimate as method_estimate
 from iimdepth.metrics import check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density
 from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
-from iimdepth.refine import default_radius
+from iimdepth.refine import default_radius, weighted_median
 from iimdepth.report import write_report
 
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
@@ -502,7 +502,7 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
         interval = lf.star_interval(settings.n_views, settings.interval)
         if lf.disparity is not None:  # a GT that scores nothing: refused before the work, not after it
             check_ground_truth(lf.disparity, source=source)
-        raw, _, confidence = run_method(method, lf, interval=interval)
+        raw, confidence = method_estimate(method, lf, interval=interval)
     except InputError as exc:
         raise naming(source, exc) from None
     return raw, interval, confidence
@@ -514,7 +514,7 @@ def refine(raw: np.ndarray, lf: LightField, settings: RunSettings) -> tuple[np.n
     radius = settings.wmf_radius or default_radius(lf.size)
     if not settings.wmf:
         return raw.copy(), radius
-    disp, _ = refine_wmf(raw, lf, radius=radius, sigma=settings.wmf_sigma)
+    disp = weighted_median(raw, lf.centre_view, radius=radius, sigma=settings.wmf_sigma)
     return disp, radius
 
 
