@@ -207,6 +207,9 @@ def test_capture_ground_truth_round_trip_and_decode(tmp_path):
         _decode(replace(cap, disparity=np.zeros((5, 5), np.float32)))
     with pytest.raises(InputError, match="2-D float map"):
         Capture(eia=cap.eia, disparity=np.zeros((3, 3), np.int32))
+    from iimdepth.commands.info import _describe_capture
+
+    assert any(line.startswith("ground truth: decoded centre view, 12 x 12") for line in _describe_capture(folder))
     (folder / "gt_disp_lowres.pfm").unlink()
     with pytest.raises(InputError, match="which is missing"):
         read_capture(folder)

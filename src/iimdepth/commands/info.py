@@ -89,7 +89,23 @@ def _describe_capture(path: Path) -> list[str]:
     return [f"kind: raw capture (EIA), {w} x {h} px, {c} channel(s), full scale {cap.white_level:g}",
             f"EIA: {src.get('eia')}", f"white frame: {src.get('white') or 'none'}",
             f"dark frame: {src.get('dark') or 'none'}", f"EIA values: {_range(cap.eia)}",
-            f"optics: {_optics_line(optics)}" + (f" (from {optics_file})" if optics_file else "")]
+            f"optics: {_optics_line(optics)}" + (f" (from {optics_file})" if optics_file else "")] + _capture_gt(cap)
+
+
+def _capture_gt(cap) -> list[str]:
+    """The line on a simulated capture's ground truth and traits (none for a real capture)."""
+    if cap.disparity is None:
+        return []
+    import numpy as np
+
+    gt = cap.disparity  # NaN where there is none (dark backgrounds)
+    line = (f"ground truth: decoded centre view, {gt.shape[1]} x {gt.shape[0]}, {_range(gt)} px "
+            f"per view step on {100 * np.isfinite(gt).mean():.0f} % of the pixels")
+    t = cap.meta.get("traits")
+    if t:
+        line += (f"; traits of seed {t['seed']}: {t['family']}, {t['usable_views']} of {t['views_per_lens']} views "
+                 f"usable, pitch {t['simulate']['pitch'][0]:.2f} px")
+    return [line]
 
 
 def _optics_line(optics) -> str:
