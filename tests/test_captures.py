@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from iimdepth.errors import InputError
-from iimdepth.iim.decode import decode, roi
+from iimdepth.iim.decode import decode
 from iimdepth.iim.simulate import simulate_capture
 from iimdepth.io.capture import Capture, read_capture, write_capture
 from iimdepth.lightfield import LightField
