@@ -315,3 +315,21 @@ def test_a_fluorescent_view_folder_with_nan_gt_writes_and_scores(tmp_path):
     assert np.isfinite(row.metrics["mse_x100"]) and row.metrics["heldout_mae"] is not None
     write_results(ev, tmp_path / "ev")
     assert (tmp_path / "ev" / "figure_fluorescent_009200.png").is_file()
+
+
+def test_against_baseline_counts_the_issue_19_rule():
+    from iimdepth.evaluate import Row, _baseline_section, against_baseline
+
+    def row(scene, method, mse, bp, ho, wmf=False):
+        metrics = {"heldout_mae": ho} if mse is None else {"mse_x100": mse, "badpix_0.07": bp, "heldout_mae": ho}
+        return Row(scene, method, wmf, 1.0, metrics)
+
+    rows = [row("a", "ground truth", None, None, 0.01),
+            row("a", "base", 2.0, 20.0, 0.03), row("a", "new", 1.0, 10.0, 0.04),   # both lower
+            row("b", "base", 2.0, 20.0, 0.03), row("b", "new", 1.0, 25.0, 0.02),   # MSE only: no
+            row("real", "base", None, None, 0.030), row("real", "new", None, None, 0.029)]
+    got = against_baseline(rows)["new"]
+    assert got["baseline"] == "base" and got["gt_scenes"] == 2 and got["lower_mse_and_badpix_0.07"] == ["a"]
+    assert got["scenes_without_gt"] == 1 and got["lower_heldout_mae"] == ["real"]
+    assert against_baseline(rows, wmf=True) == {}
+    assert "| new | no | 1 of 2: a | 1 of 1: real |" in _baseline_section(rows)

@@ -449,8 +449,60 @@ def json_text(ev: Evaluation) -> str:
             return None
         return v
 
-    data = {"settings": ev.settings, "rows": [{k: clean(v) for k, v in r.as_dict().items()} for r in ev.rows]}
+    data = {"settings": ev.settings, "rows": [{k: clean(v) for k, v in r.as_dict().items()} for r in ev.rows],
+            "against_baseline": {"raw": against_baseline(ev.rows, wmf=False), "wmf": against_baseline(ev.rows, wmf=True)}}
     return json.dumps(data, indent=2, default=str) + "\n"
+
+
+# -- methods against the first one ----------------------------------------------------------------------
+def against_baseline(rows: Sequence[Row], *, wmf: bool = False) -> dict[str, dict[str, Any]]:
+    """Each method against the first method of the rows (the baseline, e.g. today's default): the scenes
+    with GT where it has both the lower MSE x100 and the lower BadPix(0.07), and the scenes without GT
+    where it has the lower held-out MAE (`heldout_mae`), on the raw (``wmf=False``) or filtered maps.
+
+    Issue 19's rule for a new default on captures reads off it: both lower on at least 5 of 6 simulated
+    captures, and the lower held-out MAE on the real one."""
+    sel = [r for r in rows if r.method != GT_ROW and r.wmf == wmf]
+    methods = list(dict.fromkeys(r.method for r in sel))
+    if len(methods) < 2:
+        return {}
+    base, by = methods[0], {(r.scene, r.method): r.metrics for r in sel}
+    scenes = list(dict.fromkeys(r.scene for r in sel))
+    out: dict[str, dict[str, Any]] = {}
+    for m in methods[1:]:
+        gt_scenes, both, no_gt, lower = [], [], [], []
+        for sc in scenes:
+            a, b = by.get((sc, m)), by.get((sc, base))
+            if a is None or b is None:
+                continue
+            if a.get("mse_x100") is not None and b.get("mse_x100") is not None:
+                gt_scenes.append(sc)
+                if a["mse_x100"] < b["mse_x100"] and a["badpix_0.07"] < b["badpix_0.07"]:
+                    both.append(sc)
+            elif a.get("heldout_mae") is not None and b.get("heldout_mae") is not None:
+                no_gt.append(sc)
+                if a["heldout_mae"] < b["heldout_mae"]:
+                    lower.append(sc)
+        out[m] = {"baseline": base, "gt_scenes": len(gt_scenes), "lower_mse_and_badpix_0.07": both,
+                  "scenes_without_gt": len(no_gt), "lower_heldout_mae": lower}
+    return out
+
+
+def _baseline_section(rows: Sequence[Row]) -> str:
+    lines = []
+    for wmf in (False, True):
+        for m, e in against_baseline(rows, wmf=wmf).items():
+            if not lines:
+                lines = [f"\n## Against the first method ({e['baseline']})\n",
+                         "Scenes with ground truth where a method has both the lower MSE x100 and the lower BadPix "
+                         "0.07, and scenes without it where it has the lower held-out MAE.\n",
+                         "| method | WMF | lower MSE x100 and BadPix 0.07 | lower held-out MAE (no GT) |",
+                         "|---|---|---|---|"]
+            both, low = e["lower_mse_and_badpix_0.07"], e["lower_heldout_mae"]
+            lines.append(f"| {m} | {'yes' if wmf else 'no'} | {len(both)} of {e['gt_scenes']}"
+                         f"{': ' + ', '.join(both) if both else ''} | {len(low)} of {e['scenes_without_gt']}"
+                         f"{': ' + ', '.join(low) if low else ''} |")
+    return "\n".join(lines) + "\n" if lines else ""
 
 
 # -- the no-GT score against the truth ------------------------------------------------------------------
@@ -614,6 +666,7 @@ def write_results(
     )
     for name, w in (ev.settings.get("networks") or {}).items():
         md += f"\nNetwork of {name}: {w['file']} (width {w['width']:g}; {w['choice']}).\n"
+    md += _baseline_section(ev.rows)
     md += _rank_section(ev.rows)
     with atomic_dir(out, overwrite=True, manifest=True) as tmp:
         written["markdown"] = write_text_atomic(tmp / "results.md", md)
