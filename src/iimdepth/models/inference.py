@@ -238,8 +238,9 @@ def choose_weights(weights: str | os.PathLike | None, device) -> tuple[Path, str
         if slow and SLIM_FOR_FP32_CPUS:
             return SLIM_WEIGHTS, "auto: the slim network, as this CPU runs networks in fp32 (--weights paper: the paper's)"
         if slow:
-            return PAPER_WEIGHTS, ("auto: the paper's network; in fp32 here, --weights slim does 1/4 of the work, "
-                                   "less accurate: docs/model_card_cnn3d2d_slim.md")
+            return PAPER_WEIGHTS, ("auto: the paper's network; in fp32 here the slim one does 1/4 of the work, less "
+                                   "accurately (predict --weights slim, run -o weights=slim; "
+                                   "docs/model_card_cnn3d2d_slim.md)")
         return PAPER_WEIGHTS, "auto: the paper's network"
     if isinstance(weights, str) and weights in NAMED_WEIGHTS:
         return NAMED_WEIGHTS[weights], f"--weights {weights}"
@@ -267,7 +268,8 @@ class CNNMethod:
         refused (it would run that network under this name). ``None``: any network, named by its weights.
     weights : path or {"auto", "paper", "slim"}, optional
         A ``.safetensors`` file with its ``.json``, or a shipped network by name; default ``"auto"``
-        (`choose_weights`: the slim network on CPUs that run networks in fp32, the paper's elsewhere).
+        (`choose_weights`: the paper's network; the slim one on CPUs that run networks in fp32 once
+        `SLIM_FOR_FP32_CPUS` is set).
     precision : {"auto", "bf16", "fp32"}, default "auto"
     tile : int, default 512
     device : str, default "auto" (CUDA when present)
