@@ -69,19 +69,19 @@ def test_teacher_targets_replace_the_ground_truth_and_are_cached(tmp_path, monke
     write_hci(generate(5, size=32, views=9), tmp_path / "scene")
     scene = hci_scene(tmp_path / "scene", cache=tmp_path / "cache")
     teacher = _teacher(tmp_path)
-    [got] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", n_views=9, interval=1,
+    [got] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", interval=1,
                                          progress=False)
-    want = distill.teacher_map(load_weights(teacher), scene.views, n_views=9, interval=1)
+    want = distill.teacher_map(load_weights(teacher), scene.views, interval=1)
     assert got.mask is None and np.array_equal(got.disparity, want)
     assert not np.allclose(got.disparity, scene.disparity, atol=0.5)  # an untrained teacher is no GT
     # the second time the cached map is read; the teacher is not run again
     monkeypatch.setattr("iimdepth.models.inference.load_weights",
                         lambda *a, **k: (_ for _ in ()).throw(AssertionError("teacher run twice")))
-    [again] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", n_views=9, interval=1,
+    [again] = distill.with_teacher_targets([scene], teacher, cache=tmp_path / "cache", interval=1,
                                            progress=False)
     assert np.array_equal(again.disparity, want)
     with pytest.raises(InputError, match="teacher weights not found"):
-        distill.with_teacher_targets([scene], tmp_path / "none.safetensors", cache=tmp_path / "cache", n_views=9,
+        distill.with_teacher_targets([scene], tmp_path / "none.safetensors", cache=tmp_path / "cache",
                                      interval=1, progress=False)
 
 

@@ -406,8 +406,8 @@ def evaluate(
         "scene_kinds": kinds,
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         # which network weights each method ran (the shipped default depends on the CPU: choose_weights)
-        "networks": {getattr(m, "name", type(m).__name__): m.compute["weights"] for m in objs
-                     if isinstance(getattr(m, "compute", None), dict) and "weights" in m.compute},
+        "networks": {getattr(m, "name", type(m).__name__): c["weights"] for m in objs
+                     if isinstance(c := getattr(m, "compute", None), dict) and "weights" in c},
     }
     return Evaluation(rows=rows, scenes=loaded, settings=settings)
 

@@ -16,8 +16,9 @@ import click
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output folder.")
 @click.option("--weights", default="auto", show_default=True,
-              help="auto, paper, slim or a .safetensors file. auto: the paper's network where it runs fast "
-                   "(GPU, CPU with fast bf16), the distilled slim one (1/4 of the work) on CPUs that run it in fp32.")
+              help="auto, paper, slim or a .safetensors file. auto: the paper's network (the slim one on CPUs "
+                   "that run it in fp32 once it is as accurate); slim: the distilled half-width network, 1/4 of "
+                   "the work, less accurate so far (docs/model_card_cnn3d2d_slim.md).")
 @click.option("--interval", type=int, default=None, help="Star view interval (default: the largest that fits).")
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
 @click.option("--tile", type=int, default=512, show_default=True, help="Output tile side (bounds memory).")
@@ -61,8 +62,8 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
     with atomic_dir(out_dir, overwrite=True, manifest=True) as tmp:  # the folder is the result, whole
         paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(d, tmp).items()}
     w = method.compute["weights"]
-    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity {d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}"
-               f"{', 8-fold TTA' if tta else ''}); wrote "
+    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
+               f"{d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
     if lf.disparity is not None:
         from iimdepth.metrics import error_metrics

@@ -6,6 +6,7 @@ NCCL on CUDA). ``--export PATH`` writes the run's best (or latest) weights as sa
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import click
@@ -41,7 +42,7 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
     if out_dir is not None:
         overrides["train.out"] = str(out_dir.resolve())
     if prepare:  # render in parallel processes (a setting that does not change the scenes)
-        overrides["data.workers"] = max(2, __import__("os").cpu_count() or 1)
+        overrides["data.workers"] = max(2, os.cpu_count() or 1)
     cfg = load_config(config_path, overrides=overrides)
     if export_path is not None:
         from iimdepth.train.loop import export_weights
@@ -65,7 +66,7 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
     from iimdepth.train.loop import train
 
     summary = train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
-    if summary.get("world_size", 1) == 1 or int(__import__("os").environ.get("RANK", "0")) == 0:
+    if summary.get("world_size", 1) == 1 or int(os.environ.get("RANK", "0")) == 0:
         click.echo(
             f"stopped ({summary['reason']}) at epoch {summary['epoch']}, step {summary['global_step']}, "
             f"{summary['wall_s'] / 60:.1f} min of training; run folder {summary['out']}"

@@ -137,10 +137,11 @@ def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike, require_gt: 
         lf = read_hci(path)
         if lf.disparity is None and require_gt:
             raise InputError(f"{path}: a training scene needs gt_disp_lowres.pfm (or [data] teacher)")
+        mask = _lf_mask(lf)  # before the rebuild below, which leaves the metadata behind
         if lf.disparity is None or not lf.views_present.all():
             lf = LightField(np.nan_to_num(lf.views, nan=0.0),
                             disparity=np.full(lf.size, np.nan, np.float32) if lf.disparity is None else lf.disparity)
-        _save_scene(folder, lf, _lf_mask(lf), {"source": str(path)})
+        _save_scene(folder, lf, mask, {"source": str(path)})
     return _load_scene(folder, f"hci-{path.name}")
 
 
@@ -199,8 +200,8 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
     if data_cfg.teacher:
         from iimdepth.train.distill import with_teacher_targets
 
-        scenes = with_teacher_targets(scenes, data_cfg.teacher, cache=data_cfg.cache, n_views=data_cfg.n_views,
-                                      interval=data_cfg.interval, progress=progress)
+        scenes = with_teacher_targets(scenes, data_cfg.teacher, cache=data_cfg.cache, interval=data_cfg.interval,
+                                      progress=progress)
     return scenes
 
 

@@ -37,22 +37,20 @@ def weights_hash(path: str | os.PathLike) -> str:
     return h.hexdigest()[:10]
 
 
-def teacher_map(model, views: np.ndarray, *, n_views: int, interval: int) -> np.ndarray:
+def teacher_map(model, views: np.ndarray, *, interval: int) -> np.ndarray:
     """The teacher's disparity ``(H, W)`` (px per view step, as the ground truth) of a scene's views
-    ``(V, U, H, W, C)`` (uint8 or float in 0..1)."""
-    from iimdepth.epi import star_tensor
+    ``(V, U, H, W, C)`` (uint8 or float in 0..1): `CNNMethod.estimate` (the teacher's own star) on the fp32
+    reference path."""
     from iimdepth.lightfield import LightField
-    from iimdepth.models.inference import _match_channels, predict_star
+    from iimdepth.models.inference import CNNMethod
 
     scale = 255.0 if views.dtype == np.uint8 else 1.0
     lf = LightField(np.asarray(views, np.float32) / np.float32(scale))
-    star = lf.star(n_views=n_views, interval=interval)
-    t = star_tensor(_match_channels(star.views, model.channels))
-    return predict_star(model, t, precision="fp32") / np.float32(star.interval)
+    return CNNMethod(name=None, model=model, precision="fp32", device="cpu").estimate(lf, interval=interval)
 
 
-def with_teacher_targets(scenes: list, teacher: str | os.PathLike, *, cache: str | os.PathLike, n_views: int,
-                         interval: int, progress: bool = True) -> list:
+def with_teacher_targets(scenes: list, teacher: str | os.PathLike, *, cache: str | os.PathLike, interval: int,
+                         progress: bool = True) -> list:
     """`scenes` with the teacher's maps as their disparity (every pixel counts: no mask)."""
     from tqdm import tqdm
 
@@ -71,7 +69,7 @@ def with_teacher_targets(scenes: list, teacher: str | os.PathLike, *, cache: str
         if not path.exists():
             if model is None:
                 model = load_weights(teacher)
-            d = teacher_map(model, s.views, n_views=n_views, interval=interval)
+            d = teacher_map(model, s.views, interval=interval)
             with atomic_path(path) as tmp:
                 with open(tmp, "wb") as f:
                     np.save(f, d.astype(np.float32))
