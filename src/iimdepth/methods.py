@@ -46,6 +46,7 @@ _REGISTRY: dict[str, str] = {
     "epi-st": "iimdepth.classical.structure_tensor:EPIStructureTensor",
     "cost-volume": "iimdepth.classical.cost_volume:StarCostVolume",
     "occlusion-cv": "iimdepth.classical.occlusion:OcclusionCostVolume",  # half-grid occlusion-aware sweep over all views
+    "refined-cv": "iimdepth.models.refiner:RefinedCostVolume",  # the cost volume corrected by a small learned refiner
     "cnn3d2d": "iimdepth.models.inference:cnn3d2d_method",
     "cnn3d2d-cv": "iimdepth.hybrid:NetworkCostVolume",  # the network refined by the star cost volume around it (beyond the paper)
     "epinet": "iimdepth.models.epinet:method",

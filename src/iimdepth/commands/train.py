@@ -31,7 +31,8 @@ import click
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes: float | None, out_dir: Path | None,
             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
-    """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png)."""
+    """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png); a
+    config with ``[model] name = "refiner"`` trains the refiner of ``refined-cv`` (`iimdepth.train.refiner`)."""
     from iimdepth.errors import InputError
     from iimdepth.io.atomic import check_output_dir, check_output_file
     from iimdepth.train.config import load_config
@@ -43,6 +44,12 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         overrides["train.out"] = str(out_dir.resolve())
     if prepare:  # render in parallel processes (a setting that does not change the scenes)
         overrides["data.workers"] = max(2, os.cpu_count() or 1)
+    from iimdepth.io.tomlfile import read_toml
+    from iimdepth.train.refiner import is_refiner_config
+
+    if is_refiner_config(read_toml(config_path, what="config file")):
+        _refiner(config_path, overrides, resume, max_steps, export_path, export_from, prepare, quiet)
+        return
     cfg = load_config(config_path, overrides=overrides)
     if export_path is not None:
         from iimdepth.train.loop import export_weights
@@ -71,3 +78,36 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
             f"stopped ({summary['reason']}) at epoch {summary['epoch']}, step {summary['global_step']}, "
             f"{summary['wall_s'] / 60:.1f} min of training; run folder {summary['out']}"
         )
+
+
+def _refiner(config_path: Path, overrides: dict, resume: bool, max_steps: int | None, export_path: Path | None,
+             export_from: str, prepare: bool, quiet: bool) -> None:
+    """`command` for a refiner config: the same options, one process (the refiner is small)."""
+    from iimdepth.errors import InputError
+    from iimdepth.io.atomic import check_output_dir, check_output_file
+    from iimdepth.io.tomlfile import read_toml
+    from iimdepth.train import refiner
+    from iimdepth.train.config import _base_dir
+
+    overrides = {k: v for k, v in overrides.items() if k != "data.workers"}
+    cfg = refiner.refiner_config(read_toml(config_path, what="config file"), where=str(config_path),
+                                 base=_base_dir(config_path), overrides=overrides)
+    if export_path is not None:
+        if export_path.suffix != ".safetensors":
+            raise InputError(f"--export {export_path}: the file name must end in .safetensors")
+        check_output_file(export_path, what="--export file")
+        p = refiner.export(cfg, export_path, which=export_from)
+        click.echo(f"wrote {p} and {p.with_suffix('.json')}")
+        return
+    if prepare:
+        paths = refiner.scene_paths(cfg.data.train + cfg.data.validation)
+        refiner.prepare(paths, cfg.data.cache, cfg.data.method, refiner.model_offsets(cfg.model),
+                        base=cfg.data.base, progress=not quiet)
+        click.echo(f"{len(paths)} scene(s) ready in {cfg.data.cache}")
+        return
+    if max_steps is not None and max_steps < 1:
+        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
+    check_output_dir(cfg.train.out, what="run folder ([train] out / --out)")
+    s = refiner.train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
+    click.echo(f"stopped ({s['reason']}) at step {s['global_step']}, {s['wall_s'] / 60:.1f} min of training; "
+               f"run folder {s['out']}")

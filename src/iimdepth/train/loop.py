@@ -121,18 +121,20 @@ def plot_curves(log_path: Path, png_path: Path, *, title: str = "") -> None:
     plt.close(fig)
 
 
-def _write_log(path: Path, rows: list[dict]) -> None:
+def write_log(path: Path, rows: list[dict], fields: tuple[str, ...] = LOG_FIELDS) -> None:
+    """``log.csv`` of a run (atomically): one row per epoch, the columns `fields` (blank where a row has none)."""
     from iimdepth.io.atomic import atomic_path
 
     with atomic_path(path) as tmp:
         with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=LOG_FIELDS)
+            w = csv.DictWriter(f, fieldnames=fields)
             w.writeheader()
             for r in rows:
-                w.writerow({k: r.get(k, "") for k in LOG_FIELDS})
+                w.writerow({k: r.get(k, "") for k in fields})
 
 
-def _save(path: Path, state: dict) -> None:
+def save_state(path: Path, state: dict) -> None:
+    """A checkpoint (``torch.save``), written atomically."""
     import torch
 
     from iimdepth.io.atomic import atomic_path
@@ -243,7 +245,7 @@ class _Session:
         }
 
     def save_checkpoint(self, p: _Progress) -> None:
-        _save(self.checkpoint_path, self.snapshot(p))
+        save_state(self.checkpoint_path, self.snapshot(p))
         self.last_ckpt = time.time()
 
 
@@ -301,7 +303,7 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
         reason = stop.reason
     except KeyboardInterrupt:
         if is_main:
-            _save(s.checkpoint_path, s.snapshot(prog))
+            save_state(s.checkpoint_path, s.snapshot(prog))
         raise
     finally:
         signal.signal(signal.SIGTERM, old_term)
@@ -547,13 +549,13 @@ def _end_epoch(s: _Session, p: _Progress, *, progress: bool) -> None:
         p.log.append(row)
         if metrics["mse_x100"] < p.best:
             p.best = metrics["mse_x100"]
-            _save(s.out / "best.pt", s.snapshot(p))
+            save_state(s.out / "best.pt", s.snapshot(p))
         if progress:
             tqdm.write(f"epoch {p.epoch}: train MAE {row['train_mae']:.4f}, val MSE x100 "
                        f"{metrics['mse_x100']:.3f}, BadPix(0.07) {metrics['badpix_0.07']:.2f} %")
     else:
         p.log.append(row)
-    _write_log(s.out / "log.csv", p.log)
+    write_log(s.out / "log.csv", p.log)
     plot_curves(s.out / "log.csv", s.out / "curves.png", title=f"{cfg.model.name} ({Path(cfg.path).name})")
     s.save_checkpoint(p)
 
