@@ -141,3 +141,34 @@ def test_wrong_weights_are_refused(tmp_path):
 
     with pytest.raises(InputError, match="not the refiner"):
         RefinedCostVolume(weights=PAPER_WEIGHTS)
+
+
+@pytest.mark.parametrize("seed", [9401, 9403])
+def test_shipped_capture_refiner_beats_the_cost_volume_on_a_simulated_capture(seed, tmp_path):
+    """A small simulated opaque specimen with real capture traits (a seed in neither the training
+    captures, 9300-9359, nor the fixed evaluation set, 9200-9205), decoded by run's load stage: the
+    shipped refiner lowers both MSE x100 and BadPix(0.07) of the cost volume it refines."""
+    import math
+    import warnings
+    from dataclasses import replace
+
+    from iimdepth.io.capture import write_capture
+    from iimdepth.metrics import badpix, mse_x100
+    from iimdepth.pipeline import RunSettings, choose_method, load_input
+    from iimdepth.synth.captures import draw_traits, simulate_real_capture
+
+    t = draw_traits(seed, "specimen")
+    t = replace(t, size=(64, 72), views_per_lens=15, usable_views=9,
+                simulate=dict(t.simulate, pitch=(15.4, 15.6), aperture=math.sqrt(2) * 9 / 15))
+    cap, _ = simulate_real_capture(t)
+    folder = write_capture(cap, tmp_path / "cap")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        lf = load_input(folder, RunSettings(progress=False)).lightfield
+    gt = lf.disparity
+    refined, info = choose_method("refined-cv", kind="capture")
+    assert info["defaults_for_captures"] == {"disparity_range": [-1.0, 1.0]}
+    plain, _ = choose_method("cost-volume", kind="capture")
+    d_ref, d_cv = refined.estimate(lf, interval=1), plain.estimate(lf, interval=1)
+    assert mse_x100(d_ref, gt, border=8) < mse_x100(d_cv, gt, border=8)
+    assert badpix(d_ref, gt, 0.07, border=8) < badpix(d_cv, gt, 0.07, border=8)
