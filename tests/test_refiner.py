@@ -172,3 +172,26 @@ def test_shipped_capture_refiner_beats_the_cost_volume_on_a_simulated_capture(se
     d_ref, d_cv = refined.estimate(lf, interval=1), plain.estimate(lf, interval=1)
     assert mse_x100(d_ref, gt, border=8) < mse_x100(d_cv, gt, border=8)
     assert badpix(d_ref, gt, 0.07, border=8) < badpix(d_cv, gt, 0.07, border=8)
+
+
+def test_a_refiner_of_another_method_refines_that_method(scenes, tmp_path):
+    """``[data] base``: the features are built around that method's estimate, the export records it and
+    the method built from the weights starts from it."""
+    from iimdepth.train.refiner import export, refiner_config, train
+
+    raw = {"model": {"name": "refiner", "width": 8, "dilations": [1]},
+           "data": {"train": [str(scenes / "train")], "cache": str(tmp_path / "cache"), "base": "epi-st"},
+           "train": {"steps": 4, "batch_size": 2, "crop": 32, "validate_every": 4, "out": str(tmp_path / "run")}}
+    cfg = refiner_config(raw, where="t.toml", base=tmp_path)
+    train(cfg, progress=False)
+    path = export(cfg, tmp_path / "r.safetensors")
+    from iimdepth.methods import get_method
+    from iimdepth.synth import generate
+
+    m = get_method("refined-cv", weights=path)
+    assert m.base == "epi-st" and m.base_method.name == "epi-st"
+    lf = generate(23, size=48, views=9, disparity_range=(-1.0, 1.0))
+    d = m.estimate(lf)
+    assert np.abs(d - m.base_method.estimate(lf)).max() <= max(OFFSETS) + 1e-5
+    with pytest.raises(InputError, match="not a method"):
+        refiner_config({**raw, "data": {**raw["data"], "base": "sgm"}}, where="t.toml", base=tmp_path)

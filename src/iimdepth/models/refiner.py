@@ -44,6 +44,8 @@ STRUCTURE_SIGMA = 2.0
 EXTRA_CHANNELS = 3
 #: The shipped refiner of microscope captures.
 CAPTURE_WEIGHTS = Path(__file__).resolve().parent / "weights" / "refiner_capture.safetensors"
+#: Names that ``weights=`` accepts besides a file path.
+NAMED_WEIGHTS = {"capture": CAPTURE_WEIGHTS}
 
 
 def features(cost: np.ndarray, base: np.ndarray, grey: np.ndarray, truncation: float) -> np.ndarray:
@@ -135,7 +137,7 @@ def load_refiner(path: str | os.PathLike):
 
     path = Path(path)
     if not path.is_file():
-        hint = " (the installed package is incomplete: reinstall iimdepth)" if path == CAPTURE_WEIGHTS else ""
+        hint = " (the installed package is incomplete: reinstall iimdepth)" if path in NAMED_WEIGHTS.values() else ""
         raise InputError(f"{path}: refiner weights not found{hint}")
     info = read_weights_info(path)
     if info.get("model") != "refiner":
@@ -161,11 +163,11 @@ class RefinedCostVolume:
 
     Parameters
     ----------
-    weights : path, optional
-        The refiner's ``.safetensors`` (default: the shipped capture refiner, `CAPTURE_WEIGHTS`).
-    base : str, default "cost-volume"
-        The registered method whose estimate is refined; the weights record the one they were trained
-        on, and another is refused (the refiner learns its base's errors).
+    weights : {"capture", "views"} or path, optional
+        The refiner's ``.safetensors``: a shipped one by name (`NAMED_WEIGHTS`; default "capture", the
+        refiner of microscope captures) or a file. The weights record the method whose estimates they
+        were trained to correct (``training.base`` in their JSON, default ``cost-volume``): that
+        method gives the first estimate (a refiner learns its base's errors).
     n_views, disparity_range, n_labels, truncation, radius, eps, occlusion_aware, arm_radius
         Options of the base `StarCostVolume` (the ``cost-volume`` method's; its residual volume uses
         the same).
@@ -173,7 +175,7 @@ class RefinedCostVolume:
 
     name = "refined-cv"
 
-    def __init__(self, *, weights: str | os.PathLike | None = None, base: str = "cost-volume", n_views: int = 9,
+    def __init__(self, *, weights: str | os.PathLike | None = None, n_views: int = 9,
                  disparity_range: tuple[float, float] = (-3.5, 3.5), n_labels: int = 71, truncation: float = 0.1,
                  radius: int = 4, eps: float = 1e-4, occlusion_aware: bool = True, arm_radius: int = 3) -> None:
         from iimdepth.classical.cost_volume import StarCostVolume
@@ -182,20 +184,18 @@ class RefinedCostVolume:
         self.cv = StarCostVolume(n_views=n_views, disparity_range=disparity_range, n_labels=n_labels,
                                  truncation=truncation, radius=radius, eps=eps, occlusion_aware=occlusion_aware,
                                  arm_radius=arm_radius)
-        self.weights = Path(CAPTURE_WEIGHTS if weights is None else weights)
-        self.weights_choice = "the shipped capture refiner" if weights is None else "weights file"
+        named = weights is None or (isinstance(weights, str) and weights in NAMED_WEIGHTS)
+        self.weights = NAMED_WEIGHTS[weights or "capture"] if named else Path(weights)
+        self.weights_choice = f"the shipped {weights or 'capture'} refiner" if named else "weights file"
         self.net = load_refiner(self.weights)
         self.offsets = np.asarray(self.net.options["offsets"], np.float64)
         self.n_views = self.cv.n_views
-        trained_on = (self.net.weights_info.get("training") or {}).get("base", "cost-volume")
-        if base != trained_on:
-            raise InputError(f"refined-cv: {self.weights.name} refines {trained_on!r} estimates, not {base!r}")
-        self.base = base
+        self.base = (self.net.weights_info.get("training") or {}).get("base", "cost-volume")
         self.base_method = None
-        if base != "cost-volume":
+        if self.base != "cost-volume":
             from iimdepth.methods import get_method
 
-            self.base_method = get_method(base)
+            self.base_method = get_method(self.base)
 
     @property
     def compute(self) -> dict:

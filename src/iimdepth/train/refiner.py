@@ -168,9 +168,11 @@ def model_offsets(m: RefinerModelConfig) -> tuple[float, ...]:
     return tuple(float(v) for v in m.offsets) or OFFSETS
 
 
-def scene_features(path: Path, method_options: dict, offsets, base: str = "cost-volume") -> dict[str, np.ndarray]:
+def scene_features(path: Path, method_options: dict, offsets, base: str = "cost-volume", *,
+                   built: dict | None = None) -> dict[str, np.ndarray]:
     """``{"features", "base", "gt"}`` of one scene, computed as ``iimdepth run`` would (load stage, the
-    star interval it picks, the capture defaults of the cost volume)."""
+    star interval it picks, the capture defaults of the cost volume). `built` keeps the base method
+    between calls (a network is loaded once)."""
     from iimdepth.classical.cost_volume import StarCostVolume
     from iimdepth.evaluate import is_capture
     from iimdepth.models.refiner import base_and_features
@@ -189,7 +191,11 @@ def scene_features(path: Path, method_options: dict, offsets, base: str = "cost-
     if base != "cost-volume":
         from iimdepth.pipeline import choose_method
 
-        base_method = choose_method(base, kind="capture" if is_capture(path) else None)[0]
+        kind = "capture" if is_capture(path) else None
+        built = {} if built is None else built
+        if kind not in built:
+            built[kind] = choose_method(base, kind=kind)[0]
+        base_method = built[kind]
     d0, feats = base_and_features(cv, lf, offsets, interval=interval, base_method=base_method)
     return {"features": feats.astype(np.float16), "base": d0, "gt": lf.disparity.astype(np.float32)}
 
@@ -209,11 +215,11 @@ def prepare(paths: list[Path], cache: str | os.PathLike, method_options: dict, o
 
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
-    out = []
+    out, built = [], {}
     for p in tqdm(paths, desc="refiner data", unit="scene", disable=not progress):
         f = cache / f"{_cache_key(p, method_options, offsets, base)}.npz"
         if not f.is_file():
-            item = scene_features(p, method_options, offsets, base)
+            item = scene_features(p, method_options, offsets, base, built=built)
             with atomic_path(f) as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, **item)
