@@ -27,7 +27,7 @@ def scenes(tmp_path_factory):
 def _config(root, out, **train):
     from iimdepth.train.refiner import refiner_config
 
-    raw = {"model": {"name": "refiner", "width": 8, "dilations": [1, 2]},
+    raw = {"model": {"name": "refiner", "width": 8, "dilations": [1, 2], "gate": True},
            "data": {"train": [str(root / "train")], "validation": [str(root / "val")], "cache": str(out / "cache"),
                     "method": {"disparity_range": [-1.5, 1.5], "n_labels": 31}},
            "train": {"steps": 24, "batch_size": 4, "crop": 32, "validate_every": 8, "seed": 3, "out": str(out / "run"),
@@ -48,16 +48,18 @@ def test_features_are_relative_to_the_minimum_and_blind_to_the_disparity_level(r
         features(cost, base[:5], grey, 0.1)
 
 
-def test_untrained_refiner_is_the_soft_minimum_of_the_cost_curve():
-    """At initialisation the refiner returns (near) the minimum of each pixel's residual cost curve."""
-    net = build_refiner(width=8).eval()
+@pytest.mark.parametrize("gate", [False, True])
+def test_untrained_refiner_is_the_soft_minimum_of_the_cost_curve(gate):
+    """At initialisation the refiner returns (near) the minimum of each pixel's residual cost curve (with
+    the gate: 95 % of it, sigmoid(3))."""
+    net = build_refiner(width=8, gate=gate).eval()
     offs = np.asarray(OFFSETS)
     truth = np.array([-0.4, 0.0, 0.25])
     cost = (0.02 + 0.5 * (offs[:, None] - truth[None]) ** 2).astype(np.float32)[:, None, :] * np.ones((1, 4, 1), np.float32)
     f = features(np.minimum(cost, 0.1), np.zeros((4, 3), np.float32), np.zeros((4, 3), np.float32), 0.1)
     off, p = run_refiner(net, f)
     assert np.allclose(p.sum(axis=0), 1, atol=1e-5)
-    assert np.abs(off - truth[None]).max() < 0.06
+    assert np.abs(off - truth[None]).max() < (0.08 if gate else 0.06)
 
 
 def test_refiner_options_are_checked():
@@ -67,6 +69,8 @@ def test_refiner_options_are_checked():
         build_refiner(width=2)
     with pytest.raises(InputError, match="bad options"):
         build_refiner(colour=True)
+    with pytest.raises(InputError, match="gate"):
+        build_refiner(gate="yes")
 
 
 def test_config_keys_are_checked(scenes, tmp_path):

@@ -7,7 +7,8 @@ centre view and the structure of the map around the pixel. A small 2D network re
 picks the disparity, so it can be trained in minutes on a CPU (issue 21's "learned refinement";
 on microscope captures it is issue 19's learned path):
 
-1. ``base`` = the star cost volume's winner-takes-all map (the ``cost-volume`` method, same options);
+1. ``base`` = the star cost volume's winner-takes-all map (the ``cost-volume`` method, same options),
+   or the map of the method the weights were trained on (``training.base`` in their JSON);
 2. a *residual* volume around it, ``base + offsets`` with `OFFSETS` (+-0.6 px, 0.1 px apart), from
    `StarCostVolume.cost_volume(base=...)`;
 3. `features`: per pixel the residual costs relative to their minimum, the minimum itself, ``base``
@@ -16,7 +17,9 @@ on microscope captures it is issue 19's learned path):
    augmentations and the refiner does not depend on the scene's disparity range;
 4. `RefinerNet`: dilated 3x3 convolutions (receptive field 37 px) -> a logit per offset, added to
    ``-beta`` times the relative cost (at initialisation: the soft minimum of the cost curve) -> the
-   softmax-weighted mean offset; the result is ``base + offset``.
+   softmax-weighted mean offset, with ``gate`` times a learned share in 0..1 (so that it can keep a
+   base that is already right to better than the 0.1 px between offsets); the result is
+   ``base + offset``.
 
 About 54 k multiply-adds per pixel (14 GMAC for a 512x512 map, ~0.3 s on two AVX2 cores): the cost
 volume is most of the time. Weights: ``models/weights/refiner_capture.safetensors`` (trained on
@@ -86,7 +89,7 @@ class RefinerNet(nn.Module):
 
     registry_name = "refiner"
 
-    def __init__(self, *, offsets=OFFSETS, width: int = 32, dilations=(1, 2, 4, 8, 1)) -> None:
+    def __init__(self, *, offsets=OFFSETS, width: int = 32, dilations=(1, 2, 4, 8, 1), gate: bool = False) -> None:
         super().__init__()
         offsets = tuple(float(v) for v in offsets)
         if len(offsets) < 3 or any(b <= a for a, b in zip(offsets, offsets[1:])):
@@ -95,7 +98,9 @@ class RefinerNet(nn.Module):
             raise InputError(f"refiner: width must be an integer >= 4, got {width!r}")
         if not all(isinstance(d, int) and d >= 1 for d in dilations):
             raise InputError(f"refiner: dilations must be positive integers, got {dilations!r}")
-        self.options = {"offsets": list(offsets), "width": width, "dilations": list(dilations)}
+        if not isinstance(gate, bool):
+            raise InputError(f"refiner: gate must be true or false, got {gate!r}")
+        self.options = {"offsets": list(offsets), "width": width, "dilations": list(dilations), "gate": gate}
         k = len(offsets)
         self.register_buffer("offsets", torch.tensor(offsets, dtype=torch.float32), persistent=False)
         layers: list[nn.Module] = [nn.Conv2d(k + EXTRA_CHANNELS, width, 3, padding=1, padding_mode="replicate"),
@@ -103,10 +108,13 @@ class RefinerNet(nn.Module):
         for d in dilations:
             layers += [nn.Conv2d(width, width, 3, padding=d, dilation=d, padding_mode="replicate"),
                        nn.ReLU(inplace=True)]
-        layers.append(nn.Conv2d(width, k, 3, padding=1, padding_mode="replicate"))
+        layers.append(nn.Conv2d(width, k + int(gate), 3, padding=1, padding_mode="replicate"))
         self.body = nn.Sequential(*layers)
         nn.init.zeros_(self.body[-1].weight)  # start as the soft minimum of the cost curve
         nn.init.zeros_(self.body[-1].bias)
+        if gate:  # the share of the offset applied: starts near 1, learns to keep a base that is right
+            with torch.no_grad():
+                self.body[-1].bias[k] = 3.0
         # sharpness of that soft minimum: relative costs are in truncation units (0..1)
         self.log_beta = nn.Parameter(torch.tensor(float(np.log(20.0))))
 
@@ -117,9 +125,13 @@ class RefinerNet(nn.Module):
 
     def forward(self, x):
         k = self.offsets.numel()
-        logits = self.body(x) - self.log_beta.exp() * x[:, :k]
+        out = self.body(x)
+        logits = out[:, :k] - self.log_beta.exp() * x[:, :k]
         p = torch.softmax(logits, dim=1)
-        return (p * self.offsets.view(1, k, 1, 1)).sum(dim=1), p
+        offset = (p * self.offsets.view(1, k, 1, 1)).sum(dim=1)
+        if self.options["gate"]:
+            offset = offset * torch.sigmoid(out[:, k])
+        return offset, p
 
 
 def build_refiner(**options: Any):

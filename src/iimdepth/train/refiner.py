@@ -10,16 +10,18 @@ machine's threads: the network is ~54 k multiply-adds per pixel.
 
 Config sections (every key checked; paths relative to the repository root for ``configs/*.toml``):
 
-* ``[model]``: ``name = "refiner"``, ``width``, ``dilations``, ``offsets`` (`iimdepth.models.refiner.RefinerNet`);
+* ``[model]``: ``name = "refiner"``, ``width``, ``dilations``, ``offsets``, ``gate`` (`iimdepth.models.refiner.RefinerNet`);
 * ``[data]``: ``train`` and ``validation`` (lists of capture folders, HCI folders or folders holding
   them), ``cache``, ``base`` (the method whose estimates are refined, default ``cost-volume``),
   ``method`` (options of the ``StarCostVolume`` of the residual volume, and of the base where it is
   the cost volume; captures get run's IIM disparity range unless given);
-* ``[train]``: ``steps``, ``batch_size``, ``crop``, ``lr`` (cosine decay to ``lr_min``), ``seed``,
+* ``[train]``: ``steps``, ``batch_size``, ``crop``, ``lr`` (cosine decay to ``lr_min``), ``loss``
+  (``l1`` or ``log``) and ``loss_scale``, ``seed``,
   ``validate_every``, ``checkpoint_minutes``, ``max_minutes``, ``out``, ``threads``.
 
 The run folder holds ``checkpoint.pt`` (every ``checkpoint_minutes`` and at the end: ``--resume``
-continues the same random stream), ``best.pt`` (lowest validation MAE), ``log.csv`` and ``curves.png``.
+continues the same random stream), ``best.pt`` (lowest validation ``select``, default the MAE), ``log.csv``
+and ``curves.png``.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ class RefinerModelConfig:
     width: int = 32
     dilations: tuple = (1, 2, 4, 8, 1)
     offsets: tuple = ()  # () = iimdepth.models.refiner.OFFSETS
+    gate: bool = False
 
 
 @dataclass(frozen=True)
@@ -68,6 +71,11 @@ class RefinerTrainConfig:
     lr: float = 1e-3
     lr_min: float = 2e-5
     weight_decay: float = 0.0
+    # "l1": the mean absolute error; "log": log(1 + |e| / loss_scale), which weighs a pixel's last
+    # hundredths of a pixel as much as a gross error's removal (BadPix counts pixels, not pixels' errors)
+    loss: str = "l1"
+    loss_scale: float = 0.05
+    select: str = "val_mae"  # the validation figure whose lowest value picks best.pt (a LOG_FIELDS column)
     seed: int = 0
     validate_every: int = 250
     checkpoint_minutes: float = 3.0
@@ -128,6 +136,12 @@ def refiner_config(raw: dict, *, where: str, base: Path, overrides: dict | None 
                         ("validate_every", train.validate_every, 1)):
         if v < lo:
             raise InputError(f"{where} [train]: {name} must be >= {lo}, got {v}")
+    if train.select not in ("val_mae", "val_mse_x100", "val_badpix_0.07", "val_badpix_0.03"):
+        raise InputError(f"{where} [train]: select must be val_mae, val_mse_x100, val_badpix_0.07 or "
+                         f"val_badpix_0.03, got {train.select!r}")
+    if train.loss not in ("l1", "log") or not train.loss_scale > 0:
+        raise InputError(f"{where} [train]: loss must be 'l1' or 'log' with loss_scale > 0, got "
+                         f"{train.loss!r}, {train.loss_scale!r}")
     if not train.lr > 0 or not 0 <= train.lr_min <= train.lr:
         raise InputError(f"{where} [train]: need lr > 0 and 0 <= lr_min <= lr, got {train.lr}, {train.lr_min}")
     build_net(model)  # bad model options -> InputError now
@@ -137,7 +151,7 @@ def refiner_config(raw: dict, *, where: str, base: Path, overrides: dict | None 
 def build_net(m: RefinerModelConfig):
     from iimdepth.models.refiner import build_refiner
 
-    return build_refiner(offsets=model_offsets(m), width=m.width, dilations=tuple(m.dilations))
+    return build_refiner(offsets=model_offsets(m), width=m.width, dilations=tuple(m.dilations), gate=m.gate)
 
 
 # -- data -------------------------------------------------------------------------------------------
@@ -356,12 +370,13 @@ def train(cfg: RefinerConfig, *, resume: bool = False, progress: bool = True, ma
             for grp in opt.param_groups:
                 grp["lr"] = lr
             off, _ = net(torch.from_numpy(x))
-            loss = (off - torch.nan_to_num(target))[mask].abs().mean()
+            err = (off - torch.nan_to_num(target))[mask].abs()
+            loss = err.mean() if t.loss == "l1" else torch.log1p(err / t.loss_scale).mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             step += 1
-            acc, n_acc = acc + loss.item(), n_acc + 1
+            acc, n_acc = acc + err.mean().item(), n_acc + 1  # the log: MAE whatever the loss
             bar.update(1)
             if step % t.validate_every == 0 or step == t.steps:
                 net.eval()
@@ -370,8 +385,8 @@ def train(cfg: RefinerConfig, *, resume: bool = False, progress: bool = True, ma
                 acc, n_acc = 0.0, 0
                 if val_scenes:
                     row.update({k: round(v, 5) for k, v in validate(net, val_scenes).items()})
-                    if row["val_mae"] < best:
-                        best = row["val_mae"]
+                    if row[t.select] < best:
+                        best = row[t.select]
                         save_state(out / "best.pt", {"model": net.state_dict(), "step": step, "val": row})
                 rows.append(row)
                 write_log(out / "log.csv", rows, LOG_FIELDS)
