@@ -84,6 +84,13 @@ def test_config_keys_are_checked(scenes, tmp_path):
                        where="c.toml", base=tmp_path)
     with pytest.raises(InputError, match="lists no scenes"):
         refiner_config({"model": {"name": "refiner"}}, where="c.toml", base=tmp_path)
+    ok = {"model": {"name": "refiner"}, "data": {"train": ["x"]}}
+    with pytest.raises(InputError, match="loss must be"):
+        refiner_config({**ok, "train": {"loss": "l2"}}, where="c.toml", base=tmp_path)
+    with pytest.raises(InputError, match="select must be"):
+        refiner_config({**ok, "train": {"select": "train_mae"}}, where="c.toml", base=tmp_path)
+    assert refiner_config({**ok, "train": {"loss": "log", "select": "val_badpix_0.07"}}, where="c.toml",
+                          base=tmp_path).train.loss == "log"
 
 
 def test_training_lowers_the_error_resumes_exactly_and_exports(scenes, tmp_path):
@@ -130,7 +137,7 @@ def test_training_beats_the_cost_volume_it_refines(scenes, tmp_path):
     from iimdepth.train.refiner import train
 
     torch.set_num_threads(2)
-    cfg = _config(scenes, tmp_path, steps=150, validate_every=150, lr=3e-3, batch_size=8)
+    cfg = _config(scenes, tmp_path, steps=150, validate_every=150, lr=3e-3, batch_size=8, loss="log")
     train(cfg, progress=False)
     import csv
 
