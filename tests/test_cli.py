@@ -119,6 +119,10 @@ def test_info_on_weights_prints_the_parameter_count(tmp_path):
     (tmp_path / "bad.safetensors").write_bytes(b"not weights")
     r = run_cli("info", tmp_path / "bad.safetensors")
     assert r.returncode == 2 and "safetensors" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("info", weights / "refiner_capture.safetensors")  # not a star network: the refiner of refined-cv
+    assert r.returncode == 0, r.stderr
+    assert "model 'refiner'" in r.stdout and "trainable parameters: 54,638" in r.stdout
+    assert "refines: cost-volume estimates" in r.stdout and "validation (8 scenes)" in r.stdout
 
 
 def test_info_without_path_prints_the_compute_path():

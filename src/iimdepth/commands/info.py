@@ -124,10 +124,24 @@ def _describe_weights(path: Path) -> list[str]:
     from iimdepth.models.inference import load_weights, read_weights_info
 
     info = read_weights_info(path)
-    model = load_weights(path)  # checks that the tensors fit the recorded model
+    if info.get("model") == "refiner":  # not a star network: the refiner of refined-cv
+        from iimdepth.models.refiner import load_refiner
+
+        model = load_refiner(path)
+    else:
+        model = load_weights(path)  # checks that the tensors fit the recorded model
     opts = ", ".join(f"{k}={v}" for k, v in sorted(info.get("options", {}).items())) or "defaults"
     lines = [f"kind: network weights ({info.get('dtype', 'float32')}), model {info['model']!r} ({opts})",
              f"trainable parameters: {count_parameters(model):,}"]
+    ref = info.get("training") or {}
+    if info.get("model") == "refiner" and ref:
+        val = ref.get("validation") or {}
+        lines.append(f"refines: {ref.get('base', 'cost-volume')} estimates (method refined-cv); trained: config "
+                     f"{ref.get('config')}, step {ref.get('step')}, {len(ref.get('train_scenes', []))} scenes")
+        if val.get("val_mse_x100") is not None:
+            lines.append(f"validation ({len(ref.get('validation_scenes', []))} scenes): MSE x100 {val['val_mse_x100']:.3f} "
+                         f"(base {val.get('base_val_mse_x100', float('nan')):.3f}), BadPix(0.07) "
+                         f"{val.get('val_badpix_0.07', float('nan')):.2f} % (base {val.get('base_val_badpix_0.07', float('nan')):.2f} %)")
     tr = info.get("trained") or {}
     if tr:
         lines.append(f"trained: config {tr.get('config')} (digest {tr.get('config_digest')}), epoch {tr.get('epoch')}, "
