@@ -289,6 +289,17 @@ def test_evaluate_runs_a_capture_through_the_run_stages(tmp_path):
     assert raw.metrics["mse_x100"] < 10  # the IIM range of run, not the +-3.5 px of view folders
     assert np.abs(raw.disparity).max() <= 1.0 + 1e-6
     assert raw.metrics["heldout_mae"] is not None and rows[("ground truth", False)].metrics["heldout_mae"] is not None
+    # captures only: each method is built once, as run builds it for a capture (a network loads once)
+    from iimdepth import methods, pipeline
+
+    built = []
+    real = methods.get_method
+    with warnings.catch_warnings(), pytest.MonkeyPatch.context() as mp:
+        warnings.simplefilter("ignore")
+        for module in (methods, pipeline):
+            mp.setattr(module, "get_method", lambda name, **o: built.append(name) or real(name, **o))
+        evaluate([folder], ["cost-volume", "refined-cv"], progress=False, keep_maps=False)
+    assert built == ["cost-volume", "refined-cv"]
 
 
 def test_evaluate_refuses_a_file_that_is_no_capture(tmp_path):

@@ -262,6 +262,11 @@ def _method_objects(methods: Sequence[Any], options: dict[str, dict] | None):
             objs.append(m)
         else:
             raise InputError(f"methods must be registry names or DepthMethod objects, got {m!r}")
+    return _unique(objs)
+
+
+def _unique(objs: list) -> list:
+    """`objs`, or an `InputError` when two methods share a name."""
     names = [getattr(m, "name", type(m).__name__) for m in objs]
     if len(set(names)) != len(names):
         raise InputError(f"methods listed twice: {', '.join(names)}")
@@ -309,9 +314,11 @@ def evaluate(
     """
     from tqdm import tqdm
 
-    objs = _method_objects(methods, method_options)
-    if not objs:
+    if not methods:
         raise InputError("no method given")
+    for m in methods:
+        if not isinstance(m, str) and not hasattr(m, "estimate"):
+            raise InputError(f"methods must be registry names or DepthMethod objects, got {m!r}")
     wopts = dict(wmf_options or {})
     items: list[tuple[str, LightField | str]] = []
     folders = [s for s in scenes if not isinstance(s, tuple)]
@@ -337,6 +344,12 @@ def evaluate(
     loaded: dict[str, LightField] = {}
     kinds: dict[str, str] = {}
     captures = _CapturePath(list(methods), method_options, interval, wopts)
+    # built before any work (a bad option fails now); only captures: only as run builds them for captures
+    # (the view-folder objects would load every network a second time)
+    if all(not isinstance(src, LightField) and is_capture(src) for _, src in items):
+        objs = _unique(captures.methods(list(methods)))
+    else:
+        objs = _method_objects(methods, method_options)
     bar = tqdm(total=len(items) * len(objs), desc="evaluate", unit="run", disable=not progress)
     try:
         for name, src in items:
