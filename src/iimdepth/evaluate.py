@@ -254,14 +254,7 @@ def score(
 def _method_objects(methods: Sequence[Any], options: dict[str, dict] | None):
     from iimdepth.methods import get_method
 
-    objs = []
-    for m in methods:
-        if isinstance(m, str):
-            objs.append(get_method(m, **(options or {}).get(m, {})))
-        elif hasattr(m, "estimate"):
-            objs.append(m)
-        else:
-            raise InputError(f"methods must be registry names or DepthMethod objects, got {m!r}")
+    objs = [get_method(m, **(options or {}).get(m, {})) if isinstance(m, str) else m for m in methods]
     return _unique(objs)
 
 
@@ -346,14 +339,15 @@ def evaluate(
     captures = _CapturePath(list(methods), method_options, interval, wopts)
     # built before any work (a bad option fails now); only captures: only as run builds them for captures
     # (the view-folder objects would load every network a second time)
-    if all(not isinstance(src, LightField) and is_capture(src) for _, src in items):
+    is_cap = {name: not isinstance(src, LightField) and is_capture(src) for name, src in items}
+    if all(is_cap.values()):
         objs = _unique(captures.methods(list(methods)))
     else:
         objs = _method_objects(methods, method_options)
     bar = tqdm(total=len(items) * len(objs), desc="evaluate", unit="run", disable=not progress)
     try:
         for name, src in items:
-            capture = not isinstance(src, LightField) and is_capture(src)
+            capture = is_cap[name]
             kinds[name] = "capture" if capture else "views"
             if capture:
                 lf = captures.load(src)

@@ -33,32 +33,26 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
     """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png); a
     config with ``[model] name = "refiner"`` trains the refiner of ``refined-cv`` (`iimdepth.train.refiner`)."""
-    from iimdepth.errors import InputError
-    from iimdepth.io.atomic import check_output_dir, check_output_file
+    from iimdepth.io.tomlfile import read_toml
     from iimdepth.train.config import load_config
+    from iimdepth.train.refiner import is_refiner_config
 
     overrides = {}
     if max_minutes is not None:
         overrides["train.max_minutes"] = max_minutes
     if out_dir is not None:
         overrides["train.out"] = str(out_dir.resolve())
+    raw = read_toml(config_path, what="config file")
+    if is_refiner_config(raw):
+        _refiner(raw, config_path, overrides, resume, max_steps, export_path, export_from, prepare, quiet)
+        return
     if prepare:  # render in parallel processes (a setting that does not change the scenes)
         overrides["data.workers"] = max(2, os.cpu_count() or 1)
-    from iimdepth.io.tomlfile import read_toml
-    from iimdepth.train.refiner import is_refiner_config
-
-    if is_refiner_config(read_toml(config_path, what="config file")):
-        _refiner(config_path, overrides, resume, max_steps, export_path, export_from, prepare, quiet)
-        return
-    cfg = load_config(config_path, overrides=overrides)
+    cfg = load_config(config_path, overrides=overrides, raw=raw)
     if export_path is not None:
         from iimdepth.train.loop import export_weights
 
-        if export_path.suffix != ".safetensors":
-            raise InputError(f"--export {export_path}: the file name must end in .safetensors")
-        check_output_file(export_path, what="--export file")
-        p = export_weights(cfg.train.out, export_path, which=export_from)
-        click.echo(f"wrote {p} and {p.with_suffix('.json')}")
+        _export(export_path, lambda: export_weights(cfg.train.out, export_path, which=export_from))
         return
     if prepare:
         from iimdepth.train.data import load_scenes
@@ -67,9 +61,7 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         click.echo(f"{len(scenes)} scene(s) ready in {cfg.data.cache}"
                    + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else ""))
         return
-    if max_steps is not None and max_steps < 1:
-        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
-    check_output_dir(cfg.train.out, what="run folder ([train] out / --out)")
+    _check_training(max_steps, cfg.train.out)
     from iimdepth.train.loop import train
 
     summary = train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
@@ -80,24 +72,37 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         )
 
 
-def _refiner(config_path: Path, overrides: dict, resume: bool, max_steps: int | None, export_path: Path | None,
-             export_from: str, prepare: bool, quiet: bool) -> None:
-    """`command` for a refiner config: the same options, one process (the refiner is small)."""
+def _export(export_path: Path, write) -> None:
+    """``--export``: refuse a name that is not ``.safetensors`` or cannot be written, then `write()` it."""
     from iimdepth.errors import InputError
-    from iimdepth.io.atomic import check_output_dir, check_output_file
-    from iimdepth.io.tomlfile import read_toml
+    from iimdepth.io.atomic import check_output_file
+
+    if export_path.suffix != ".safetensors":
+        raise InputError(f"--export {export_path}: the file name must end in .safetensors")
+    check_output_file(export_path, what="--export file")
+    p = write()
+    click.echo(f"wrote {p} and {p.with_suffix('.json')}")
+
+
+def _check_training(max_steps: int | None, out: str) -> None:
+    """Before training: a valid ``--max-steps`` and a run folder that can be written."""
+    from iimdepth.errors import InputError
+    from iimdepth.io.atomic import check_output_dir
+
+    if max_steps is not None and max_steps < 1:
+        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
+    check_output_dir(out, what="run folder ([train] out / --out)")
+
+
+def _refiner(raw: dict, config_path: Path, overrides: dict, resume: bool, max_steps: int | None,
+             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
+    """`command` for a refiner config (`raw`, the parsed TOML): the same options, one process."""
     from iimdepth.train import refiner
     from iimdepth.train.config import _base_dir
 
-    overrides = {k: v for k, v in overrides.items() if k != "data.workers"}
-    cfg = refiner.refiner_config(read_toml(config_path, what="config file"), where=str(config_path),
-                                 base=_base_dir(config_path), overrides=overrides)
+    cfg = refiner.refiner_config(raw, where=str(config_path), base=_base_dir(config_path), overrides=overrides)
     if export_path is not None:
-        if export_path.suffix != ".safetensors":
-            raise InputError(f"--export {export_path}: the file name must end in .safetensors")
-        check_output_file(export_path, what="--export file")
-        p = refiner.export(cfg, export_path, which=export_from)
-        click.echo(f"wrote {p} and {p.with_suffix('.json')}")
+        _export(export_path, lambda: refiner.export(cfg, export_path, which=export_from))
         return
     if prepare:
         paths = refiner.scene_paths(cfg.data.train + cfg.data.validation)
@@ -105,9 +110,7 @@ def _refiner(config_path: Path, overrides: dict, resume: bool, max_steps: int | 
                         base=cfg.data.base, progress=not quiet)
         click.echo(f"{len(paths)} scene(s) ready in {cfg.data.cache}")
         return
-    if max_steps is not None and max_steps < 1:
-        raise InputError(f"--max-steps must be >= 1, got {max_steps}")
-    check_output_dir(cfg.train.out, what="run folder ([train] out / --out)")
+    _check_training(max_steps, cfg.train.out)
     s = refiner.train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
     click.echo(f"stopped ({s['reason']}) at step {s['global_step']}, {s['wall_s'] / 60:.1f} min of training; "
                f"run folder {s['out']}")

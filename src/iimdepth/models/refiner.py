@@ -175,9 +175,9 @@ class RefinedCostVolume:
 
     Parameters
     ----------
-    weights : {"capture", "views"} or path, optional
+    weights : "capture" or path, optional
         The refiner's ``.safetensors``: a shipped one by name (`NAMED_WEIGHTS`; default "capture", the
-        refiner of microscope captures) or a file. The weights record the method whose estimates they
+        refiner of microscope captures, the only one shipped) or a file. The weights record the method whose estimates they
         were trained to correct (``training.base`` in their JSON, default ``cost-volume``): that
         method gives the first estimate (a refiner learns its base's errors).
     n_views, disparity_range, n_labels, truncation, radius, eps, occlusion_aware, arm_radius

@@ -194,14 +194,15 @@ def _resolve(base: Path, p: str) -> str:
     return str(q if q.is_absolute() else (base / q).resolve())
 
 
-def load_config(path: str | os.PathLike, *, overrides: dict | None = None) -> Config:
+def load_config(path: str | os.PathLike, *, overrides: dict | None = None, raw: dict | None = None) -> Config:
     """Read a TOML training config; `InputError` for a missing/invalid file, unknown keys or bad values.
 
     Relative paths (sources, cache, out, validation scenes) are resolved against the config's folder's
     parent when the config lives in a ``configs/`` folder (the repository root), else its own folder.
+    `raw`: the file's parsed content, where the caller has read it already.
     """
     path = Path(path)
-    raw = read_toml(path, what="config file")
+    raw = read_toml(path, what="config file") if raw is None else raw
     return config_from_dict(raw, where=str(path), base=_base_dir(path), overrides=overrides, path=str(path))
 
 

@@ -187,25 +187,19 @@ def scene_features(path: Path, method_options: dict, offsets, base: str = "cost-
     """``{"features", "base", "gt"}`` of one scene, computed as ``iimdepth run`` would (load stage, the
     star interval it picks, the capture defaults of the cost volume). `built` keeps the base method
     between calls (a network is loaded once)."""
-    from iimdepth.classical.cost_volume import StarCostVolume
     from iimdepth.evaluate import is_capture
     from iimdepth.models.refiner import base_and_features
-    from iimdepth.pipeline import IIM_DISPARITY_RANGE, RunSettings, load_input
+    from iimdepth.pipeline import RunSettings, choose_method, load_input
 
     settings = RunSettings(progress=False)
     lf = load_input(path, settings).lightfield
     if lf.disparity is None:
         raise InputError(f"{path}: no ground truth to train the refiner on")
-    opts = dict(method_options)
-    if is_capture(path):
-        opts.setdefault("disparity_range", IIM_DISPARITY_RANGE)
-    cv = StarCostVolume(**opts)
+    kind = "capture" if is_capture(path) else None
+    cv = choose_method("cost-volume", method_options, kind=kind)[0]  # run's rule: captures get the IIM range
     interval = lf.star_interval(cv.n_views, None)
     base_method = None
     if base != "cost-volume":
-        from iimdepth.pipeline import choose_method
-
-        kind = "capture" if is_capture(path) else None
         built = {} if built is None else built
         if kind not in built:
             built[kind] = choose_method(base, kind=kind)[0]
@@ -246,10 +240,11 @@ class CropSampler:
     """Random crops of the cached scenes (weighted by their GT pixels), rotated/flipped at random."""
 
     def __init__(self, scenes: list[dict], crop: int, rng: np.random.Generator) -> None:
-        self.scenes = [s for s in scenes if np.isfinite(s["gt"]).sum() > 0]
+        known = [int(np.isfinite(s["gt"]).sum()) for s in scenes]
+        self.scenes = [s for s, n in zip(scenes, known) if n > 0]
         if not self.scenes:
             raise InputError("refiner training: no scene has ground-truth pixels")
-        w = np.array([np.isfinite(s["gt"]).sum() for s in self.scenes], np.float64)
+        w = np.array([n for n in known if n > 0], np.float64)
         self.p = w / w.sum()
         self.crop = crop
         self.rng = rng
