@@ -50,6 +50,33 @@ def test_shipped_config_loads():
     assert all(s.kind == "synthetic" for s in cfg.data.sources)
 
 
+def test_every_committed_config_loads():
+    """Each configs/*.toml parses as `iimdepth train` reads it (a network or a refiner config), so a
+    config left behind by a change of the option names fails here rather than in a user's training."""
+    from pathlib import Path
+
+    from iimdepth.io.tomlfile import read_toml
+    from iimdepth.train.refiner import is_refiner_config, refiner_config
+
+    root = Path(__file__).resolve().parents[1]
+    paths = sorted((root / "configs").glob("*.toml"))
+    assert len(paths) >= 10
+    kinds, outs = set(), set()
+    for p in paths:
+        raw = read_toml(p, what="config file")
+        if is_refiner_config(raw):
+            cfg, kind = refiner_config(raw, where=str(p), base=root), "refiner"
+        else:
+            cfg = load_config(p, raw=raw)
+            kind = cfg.model.name
+        kinds.add(kind)
+        out = Path(cfg.train.out)
+        # run folders are git-ignored, and no two configs share one (a run would refuse to resume)
+        assert out.parent == root / "runs" and out not in outs, p
+        outs.add(out)
+    assert {"refiner", "cnn3d2d", "epinet"} <= kinds
+
+
 def test_gpu_stage3_config_continues_the_shipped_weights():
     """The prepared GPU config (scripts/device_train.sh) loads, starts from the shipped weights, draws its
     batches in worker processes and validates on antinous, which none of its sources contains."""
