@@ -117,26 +117,40 @@ def check_state_fits(state: dict, model, message: str) -> None:
         raise InputError(f"{message}: missing {missing[:3]}, unexpected {extra[:3]}, wrong shape {bad[:3]}")
 
 
+def load_stored_model(path: str | os.PathLike, build, *, what: str = "weights file"):
+    """The model stored at `path` (safetensors + JSON, as `save_weights` writes them), made by
+    ``build(info)`` from the JSON, loaded and in eval mode, with ``weights_info`` (the JSON and the
+    file's name); `InputError` for a missing file, one that is not safetensors, or tensors that do not
+    fit. One sequence for every kind of stored network (the star networks, the refiner)."""
+    path = Path(path)
+    if not path.is_file():
+        from iimdepth.models.refiner import NAMED_WEIGHTS as refiners
+
+        shipped = path in NAMED_WEIGHTS.values() or path in refiners.values()
+        hint = " (the installed package is incomplete: reinstall iimdepth)" if shipped else ""
+        raise InputError(f"{path}: {what} not found{hint}")
+    info = read_weights_info(path)
+    model = build(info)
+    state = read_weights_state(path)
+    check_state_fits(state, model, f"{path}: tensors do not fit model {info.get('model')!r} with options "
+                                   f"{info.get('options', {})}")
+    model.load_state_dict(state)
+    model.eval()
+    model.weights_info = {**info, "file": path.name}
+    return model
+
+
 def load_weights(path: str | os.PathLike | None = None, *, device: str | None = "cpu"):
-    """Build the network recorded with `path` (default: the shipped cnn3d2d weights) and load it (eval mode).
+    """Build the network recorded with `path` (default: the shipped cnn3d2d weights) and load it (eval
+    mode), on `device` (channels-last on a CPU: the layout oneDNN's kernels want).
 
     Raises `InputError` for a missing file, a file that is not safetensors, or tensors that do not fit
     the recorded model.
     """
     from iimdepth.models import build_model
 
-    path = Path(DEFAULT_WEIGHTS if path is None else path)
-    if not path.is_file():
-        hint = " (the installed package is incomplete: reinstall iimdepth)" if path in NAMED_WEIGHTS.values() else ""
-        raise InputError(f"{path}: weights file not found{hint}")
-    info = read_weights_info(path)
-    state = read_weights_state(path)
-    model = build_model(info["model"], **info.get("options", {}))
-    check_state_fits(state, model, f"{path}: tensors do not fit model {info['model']!r} with options "
-                                   f"{info.get('options', {})}")
-    model.load_state_dict(state)
-    model.eval()
-    model.weights_info = {**info, "file": path.name}
+    model = load_stored_model(DEFAULT_WEIGHTS if path is None else path,
+                              lambda info: build_model(info["model"], **info.get("options", {})))
     dev = resolve_device(device)
     model = model.to(dev)
     if dev.type == "cpu":

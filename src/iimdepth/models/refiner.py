@@ -144,23 +144,16 @@ def build_refiner(**options: Any):
 
 def load_refiner(path: str | os.PathLike):
     """The `RefinerNet` stored at `path` (safetensors + JSON, as `iimdepth.models.inference.save_weights`
-    writes them), in eval mode; `InputError` for a missing, corrupt or mismatched file."""
-    from iimdepth.models.inference import check_state_fits, read_weights_info, read_weights_state
+    writes them), in eval mode on the CPU (it is fed CPU tensors); `InputError` for a missing, corrupt
+    or mismatched file, or weights of another model."""
+    from iimdepth.models.inference import load_stored_model
 
-    path = Path(path)
-    if not path.is_file():
-        hint = " (the installed package is incomplete: reinstall iimdepth)" if path in NAMED_WEIGHTS.values() else ""
-        raise InputError(f"{path}: refiner weights not found{hint}")
-    info = read_weights_info(path)
-    if info.get("model") != "refiner":
-        raise InputError(f"{path}: these weights are for model {info.get('model')!r}, not the refiner")
-    net = build_refiner(**info.get("options", {}))
-    state = read_weights_state(path)
-    check_state_fits(state, net, f"{path}: tensors do not fit the refiner with options {info.get('options', {})}")
-    net.load_state_dict(state)
-    net.eval()
-    net.weights_info = {**info, "file": path.name}
-    return net
+    def build(info: dict):
+        if info.get("model") != "refiner":
+            raise InputError(f"{path}: these weights are for model {info.get('model')!r}, not the refiner")
+        return build_refiner(**info.get("options", {}))
+
+    return load_stored_model(path, build, what="refiner weights")
 
 
 def run_refiner(net, feats: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
