@@ -1,6 +1,6 @@
 """Training of the ``refined-cv`` refiner (`iimdepth.models.refiner`) on scenes with ground truth.
 
-``iimdepth train --config configs/refiner_capture.toml`` dispatches here when ``[model] name =
+``iimdepth train --config configs/refiner_capture_fluo.toml`` dispatches here when ``[model] name =
 "refiner"``. A scene is a raw capture (decoded by ``iimdepth run``'s own load stage, so the refiner sees
 what `run` will give it: simulated captures carry their decoded centre view's GT) or an HCI folder with
 GT. Per scene the cost volume, its residual volume and the refiner's input are computed once and cached
