@@ -71,6 +71,7 @@ from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_f
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
 from iimdepth.refine import default_radius, weighted_median
 from iimdepth.report import write_report
+from iimdepth.threads import ordered_map
 
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
            "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
@@ -592,10 +593,12 @@ def consistency_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, metho
     from iimdepth.methods import views_read
 
     read = views_read(method, lf, interval=interval)
-    filtered = heldout_consistency(lf, disp, read, mask=signal)
+    # the two scores in two threads (the z-buffer kernel, remap and numpy release the GIL): 1.37 -> 0.82 s
+    # on antinous, two cores (docs/performance.md)
+    filtered, raw_score = ordered_map(lambda job: heldout_consistency(lf, job[0], read, mask=signal, keep_map=job[1]),
+                                      [(disp, True), (raw, False)])
     section = filtered.to_dict()
-    section["heldout_views_mae_raw"] = heldout_consistency(lf, raw, read, mask=signal,
-                                                           keep_map=False).heldout_views_mae
+    section["heldout_views_mae_raw"] = raw_score.heldout_views_mae
     section["disparity"] = "filtered" if not np.array_equal(raw, disp) else "raw (no filter)"
     return section, filtered
 

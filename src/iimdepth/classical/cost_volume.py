@@ -21,6 +21,7 @@ References
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,7 @@ from tqdm import tqdm
 from iimdepth.classical import check_lightfield, check_range, shift_image
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
+from iimdepth.threads import ordered_map
 
 
 def parabola_delta(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarray:
@@ -143,9 +145,7 @@ class StarCostVolume:
         h, w = lf.size
         offsets = star.indices - np.array(lf.centre_index)  # (4, N, 2) (dv, du) in original steps
         guide = np.ascontiguousarray(centre if centre.shape[-1] == 3 else centre[..., 0])
-        gf = None
-        if self.radius > 0:
-            gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
+        local = threading.local()  # one guided filter per worker thread (its buffers are not shared)
         labels = np.asarray(labels, np.float64)
         if base is not None:
             base = np.asarray(base, np.float32)
@@ -157,9 +157,9 @@ class StarCostVolume:
         to_mean = np.full((1, n_c), 1.0 / n_c, np.float32)  # channel mean (cv2.transform)
         win = 2 * self.arm_radius + 1
         src = [[np.ascontiguousarray(views[di, i]) for i in range(n)] for di in range(4)]
-        for li, d in enumerate(tqdm(labels, desc="cost volume", unit="label", leave=False, disable=None)):
-            if needed is not None and not needed(li):
-                continue
+
+        def one(li: int) -> np.ndarray:
+            d = labels[li]
             dd = None if base is None else base + np.float32(d)  # per-pixel candidate, once per label
             dir_cost = np.zeros((h, w), np.float32)
             for di in range(4):
@@ -187,7 +187,20 @@ class StarCostVolume:
                 else:
                     cv2.add(dir_cost, 0.5 * (arms[0] + arms[1]), dst=dir_cost)
             c = dir_cost * np.float32(0.25)
-            yield li, (gf.filter(c) if gf is not None else c)
+            if self.radius <= 0:
+                return c
+            if getattr(local, "gf", None) is None:
+                local.gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
+            return local.gf.filter(c)
+
+        todo = [li for li in range(labels.size) if needed is None or needed(li)]
+        # labels are independent and OpenCV releases the GIL: one label per thread, the same slices bit
+        # for bit; on two cores about 20 % faster (antinous, 71 labels: 2.3-2.8 -> 1.8-2.1 s; OpenCV's own
+        # threads inside each call did the rest before; docs/performance.md)
+        slices = ordered_map(one, todo)
+        for li, c in zip(todo, tqdm(slices, total=len(todo), desc="cost volume", unit="label", leave=False,
+                                    disable=None)):
+            yield li, c
 
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""

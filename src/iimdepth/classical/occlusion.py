@@ -37,6 +37,7 @@ Measurements, the alternatives tried and which validation scenes chose each sett
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,7 @@ from iimdepth.classical import check_lightfield, check_range, grey, shift_image
 from iimdepth.classical.cost_volume import subpixel_argmin
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
+from iimdepth.threads import ordered_map
 
 #: normals (dv, du) of the four lines through the centre that split the grid into half-grids
 HALF_GRID_NORMALS = ((0, 1), (1, 0), (1, 1), (1, -1))
@@ -215,7 +217,7 @@ class OcclusionCostVolume:
         views = [pick(lf.views[v, u]) for v, u in index]
         to_mean = np.full((1, 3), 1.0 / 3.0, np.float32)
         guide = np.ascontiguousarray(lf.centre_view) if self.colour_guide and lf.channels == 3 else grey(lf.centre_view)
-        gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps)) if self.radius > 0 else None
+        local = threading.local()  # one guided filter per worker thread
         # views with the same half-grid membership are summed once (a "sector"), then sectors per half-grid
         sectors, sector_of = np.unique(masks.T, axis=0, return_inverse=True)
         sector_of = sector_of.reshape(-1)
@@ -230,8 +232,8 @@ class OcclusionCostVolume:
         cost = np.empty((labels.size, h, w), np.float32)
         subset = np.empty((labels.size, h, w), np.uint8)
         tau = float(self.truncation)
-        for li, d in enumerate(tqdm(labels, desc="occlusion cost", unit="label", leave=False,
-                                    disable=None if self.progress else True)):
+        def one(li: int) -> None:
+            d = labels[li]
             acc = np.zeros((len(sectors), h, w), np.float32)
             dd = None if base is None else base + np.float32(d)
             for m, (ov, ou) in enumerate(offsets):
@@ -247,14 +249,21 @@ class OcclusionCostVolume:
                 cv2.add(a, cv2.min(diff, tau), dst=a)
             best = np.full((h, w), np.inf, np.float32)
             best_s = np.zeros((h, w), np.uint8)
+            if self.radius > 0 and getattr(local, "gf", None) is None:
+                local.gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
             for s in range(len(masks)):
                 c = acc[sectors[:, s]].sum(axis=0) * (1.0 / count[s])
-                if gf is not None:
-                    c = gf.filter(c)
+                if self.radius > 0:
+                    c = local.gf.filter(c)
                 better = c < best
                 best[better] = c[better]
                 best_s[better] = s
             cost[li], subset[li] = best, best_s
+
+        # labels are independent and OpenCV releases the GIL: one label per thread (docs/performance.md)
+        for _ in tqdm(ordered_map(one, range(labels.size)), total=labels.size, desc="occlusion cost", unit="label",
+                      leave=False, disable=None if self.progress else True):
+            pass
         return cost, subset, labels, (offsets, masks, k)
 
     def sweep_around(self, lf: LightField, d: np.ndarray, half: float, n: int, *,

@@ -106,7 +106,7 @@ def _remap(img: np.ndarray, lattice, n_v: int, n_u: int, labels: np.ndarray, pro
     from tqdm.auto import tqdm
 
     from iimdepth.iim import kernels
-    from iimdepth.iim.flatfield import for_row_chunks, thread_budget
+    from iimdepth.threads import for_row_chunks, thread_budget
 
     img = np.ascontiguousarray(img, np.float32)
     rows, cols = lattice.n_lenses

@@ -2,40 +2,16 @@
 
 from __future__ import annotations
 
-import os
 import warnings
 
 import numpy as np
 
 from iimdepth.errors import InputError
+from iimdepth.threads import for_row_chunks
 
 
 class CaptureWarning(UserWarning):
     """A capture is usable but something in it degrades the result (saturation, a weak white frame)."""
-
-
-def thread_budget() -> int:
-    """Threads a numpy/OpenCV stage may use: OpenCV's setting (the batch pool lowers it per process)."""
-    try:
-        import cv2
-
-        return max(1, int(cv2.getNumThreads()))
-    except ImportError:  # pragma: no cover - OpenCV is a dependency
-        return max(1, os.cpu_count() or 1)
-
-
-def for_row_chunks(n_rows: int, fn, *, workers: int | None = None) -> list:
-    """``fn(r0, r1)`` over one consecutive row range per worker, in `workers` threads (default
-    `thread_budget`; the kernels and numpy's ufuncs release the GIL); the results in row order."""
-    workers = thread_budget() if workers is None else max(1, int(workers))
-    step = -(-n_rows // workers)
-    spans = [(r, min(n_rows, r + step)) for r in range(0, n_rows, step)]
-    if len(spans) < 2:
-        return [fn(a, b) for a, b in spans]
-    from concurrent.futures import ThreadPoolExecutor
-
-    with ThreadPoolExecutor(len(spans)) as ex:
-        return list(ex.map(lambda ab: fn(*ab), spans))
 
 
 def sample_rows(n_rows: int, row_elems: int, target: int = 1_000_000) -> slice:

@@ -11,7 +11,7 @@ correction alone runs at the speed of a memory copy (docs/performance.md, "Compi
 
 Inputs are float32 and finite (`iimdepth.io.capture.Capture` converts and checks), which is what
 ``fastmath`` assumes. The kernels are single-threaded and release the GIL: the caller runs one row
-range per thread (`iimdepth.iim.flatfield.for_row_chunks`), so the thread count follows the
+range per thread (`iimdepth.threads.for_row_chunks`), so the thread count follows the
 project's one budget (`thread_budget`) and no second threading runtime is started (numba's OpenMP
 layer is not fork-safe: a process forked after it started, a data-loader worker say, can hang).
 """
