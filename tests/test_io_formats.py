@@ -116,6 +116,33 @@ def test_disparity_outputs_all_written(tmp_path, rng):
     assert not [p for p in (tmp_path / "out").iterdir() if ".part" in p.name]
 
 
+def test_colour_png_shows_the_map_its_bar_and_labels(tmp_path, rng):
+    """The map's pixels are its colour-mapped values (white where it has none), a small map is enlarged
+    by whole pixels, and the bar's ramp and labels are drawn beside it."""
+    from PIL import Image
+
+    from iimdepth.io.disparity import _ticks, colourise
+
+    d = rng.uniform(-1, 2, size=(40, 30)).astype(np.float32)
+    d[3, 4] = np.nan
+    write_colour_png(tmp_path / "c.png", d, value_range=(-1.0, 2.0), label="disparity [px]")
+    img = np.asarray(Image.open(tmp_path / "c.png"))
+    write_colour_png(tmp_path / "t.png", d, value_range=(-1.0, 2.0), title="a title")
+    titled = np.asarray(Image.open(tmp_path / "t.png"))
+    assert titled.shape[0] > img.shape[0] and (titled[:12] != 255).any()  # the title above the map
+    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
+    k = 4  # 40 px high -> 4 x 4 blocks (at least 160 px)
+    ys, xs = np.nonzero((img != 255).any(axis=2))
+    top, left = ys.min(), xs.min()
+    block = img[top:top + 40 * k, left:left + 30 * k]
+    want = np.repeat(np.repeat(colourise(d, value_range=(-1.0, 2.0), missing=(255, 255, 255)), k, 0), k, 1)
+    np.testing.assert_array_equal(block, want)
+    right = img[:, left + 30 * k + 4:]
+    assert (right != 255).any(axis=2).sum() > 500  # the ramp, its frame, ticks and text
+    assert [t for _, t in _ticks(-1.0, 2.0)] == ["-1.0", "-0.5", "0.0", "0.5", "1.0", "1.5", "2.0"]
+    assert [t for _, t in _ticks(-0.0404, 0.0199)] == ["-0.030", "-0.015", "0.000", "0.015"]
+
+
 def test_writers_reject_bad_maps(tmp_path):
     with pytest.raises(InputError, match="2-D"):
         write_colour_png(tmp_path / "c.png", np.zeros((2, 2, 2)))

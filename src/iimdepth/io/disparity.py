@@ -73,46 +73,78 @@ def read_png16(path: str | os.PathLike) -> np.ndarray:
     return out
 
 
-def colourise(a: np.ndarray, *, value_range: tuple[float, float] | None = None, cmap: str = "viridis") -> np.ndarray:
-    """Colour-map a real map to uint8 RGB (H, W, 3); non-finite pixels are black."""
+def colourise(a: np.ndarray, *, value_range: tuple[float, float] | None = None, cmap: str = "viridis",
+              missing: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+    """Colour-map a real map to uint8 RGB (H, W, 3); non-finite pixels get the colour `missing`."""
     from matplotlib import colormaps
 
     a = _check_map(a, "map")
     lo, hi = value_range or finite_range(a)
     t = np.clip((np.nan_to_num(a, nan=lo) - lo) / (hi - lo), 0, 1)
     rgb = (colormaps[cmap](t)[..., :3] * 255 + 0.5).astype(np.uint8)
-    rgb[~np.isfinite(a)] = 0
+    rgb[~np.isfinite(a)] = missing
     return rgb
+
+
+def _ticks(lo: float, hi: float) -> list[tuple[float, str]]:
+    """Round tick values inside [lo, hi] (matplotlib's locator: the colour bar's usual ticks), each with
+    the fewest decimals that write every tick exactly (0.015 steps need three, 0.5 steps one)."""
+    from matplotlib.ticker import MaxNLocator
+
+    values = [float(v) for v in MaxNLocator(nbins=6).tick_values(lo, hi) if lo - 1e-9 <= v <= hi + 1e-9]
+    tol = 1e-9 * max([abs(v) for v in values] + [abs(hi - lo), 1e-30])
+    decimals = next((d for d in range(7) if all(abs(round(v, d) - v) <= tol for v in values)), 6)
+    return [(v, f"{0.0 if round(v, decimals) == 0 else v:.{decimals}f}") for v in values]
 
 
 def write_colour_png(
     path: str | os.PathLike, a: np.ndarray, *, value_range: tuple[float, float] | None = None,
     cmap: str = "viridis", label: str = "disparity [px]", title: str | None = None,
 ) -> Path:
-    """A colour-mapped PNG of the map at its native resolution, with a labelled colour bar."""
-    import matplotlib
+    """A colour-mapped PNG of the map (white where it has no value), with a labelled colour bar and an
+    optional title. Each map pixel is one image pixel, or a k x k block for maps under 160 px high
+    (microscope views), so that the bar and its labels fit.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn with Pillow on the map's own pixels: the matplotlib figure it replaces cost 0.25-0.3 s per
+    PNG (1.2 s for the first, with pyplot's import) against 0.03 s (docs/performance.md)."""
+    from PIL import Image, ImageDraw, ImageFont
 
     a = _check_map(a, "map")
     lo, hi = value_range or finite_range(a)
-    h, w = a.shape
-    dpi = 100
-    fig_w = max(w / dpi + 1.4, 3.0)
-    fig_h = max(h / dpi + (0.5 if title else 0.2), 2.0)
-    fig = plt.figure(figsize=(fig_w, fig_h), dpi=dpi)
-    ax = fig.add_axes([0.02, 0.02, (w / dpi) / fig_w, (h / dpi) / fig_h])
-    im = ax.imshow(np.ma.masked_invalid(a), cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest")
-    ax.set_axis_off()
+    if not hi > lo:
+        hi = lo + 1.0
+    k = int(max(1, min(np.ceil(160 / a.shape[0]), 1600 // a.shape[1])))
+    h, w = a.shape[0] * k, a.shape[1] * k
+    small, font = ImageFont.load_default(size=10), ImageFont.load_default(size=11)
+    ticks = _ticks(lo, hi)
+    tick_w = max(int(small.getlength(t)) for _, t in ticks) if ticks else 0
+    pad, bar_w = 8, 14
+    top = pad + (18 if title else 0)
+    width = pad + w + 2 * pad + bar_w + 4 + tick_w + pad + 16 + pad
+    canvas = Image.new("RGB", (width, top + h + pad), "white")
+    rgb = colourise(a, value_range=(lo, hi), cmap=cmap, missing=(255, 255, 255))
+    canvas.paste(Image.fromarray(np.repeat(np.repeat(rgb, k, axis=0), k, axis=1) if k > 1 else rgb), (pad, top))
+    draw = ImageDraw.Draw(canvas)
     if title:
-        ax.set_title(title, fontsize=9)
-    cax = fig.add_axes([0.04 + (w / dpi) / fig_w, 0.1, 0.25 / fig_w, 0.8])
-    fig.colorbar(im, cax=cax).set_label(label, fontsize=8)
-    cax.tick_params(labelsize=7)
+        draw.text((pad + w / 2, pad + 7), title, fill="black", font=font, anchor="mm")
+    # the bar: 80 % of the map's height, hi at the top
+    bar_h = max(20, int(0.8 * h))
+    y0, x0 = top + (h - bar_h) // 2, pad + w + 2 * pad
+    ramp = np.linspace(hi, lo, bar_h, dtype=np.float64)[:, None].repeat(bar_w, axis=1).astype(np.float32)
+    canvas.paste(Image.fromarray(colourise(ramp, value_range=(lo, hi), cmap=cmap)), (x0, y0))
+    draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline="black")
+    for v, text in ticks:
+        y = y0 + (hi - v) / (hi - lo) * (bar_h - 1)
+        draw.line((x0 + bar_w, y, x0 + bar_w + 3, y), fill="black")
+        draw.text((x0 + bar_w + 5, y), text, fill="black", font=small, anchor="lm")
+    if label:  # the axis label, turned to read bottom to top
+        lw = int(font.getlength(label)) + 2
+        strip = Image.new("RGB", (lw, 14), "white")
+        ImageDraw.Draw(strip).text((1, 7), label, fill="black", font=font, anchor="lm")
+        strip = strip.rotate(90, expand=True)
+        canvas.paste(strip, (x0 + bar_w + 6 + tick_w + pad // 2, y0 + max(0, (bar_h - strip.height) // 2)))
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=dpi, format="png")
-    plt.close(fig)
+        canvas.save(tmp, format="PNG")
     return Path(path)
 
 
