@@ -87,8 +87,16 @@ def test_weights_round_trip_and_errors(tmp_path, net, star):
         assert v.dtype == torch.float32 and torch.equal(v, v.to(torch.bfloat16).float()), k
     with pytest.raises(InputError, match="dtype"):
         save_weights(net, tmp_path / "x.safetensors", dtype="int8")
-    with pytest.raises(InputError, match="not found"):
+    with pytest.raises(InputError, match="not found") as err:
         load_weights(tmp_path / "missing.safetensors")
+    assert "reinstall" not in str(err.value)
+    from iimdepth.models.inference import WEIGHTS_DIR
+    from iimdepth.models.refiner import load_refiner
+
+    # a file of the package's own weights folder that is missing: the installation is incomplete
+    for load in (load_weights, load_refiner):
+        with pytest.raises(InputError, match="not found .*reinstall iimdepth"):
+            load(WEIGHTS_DIR / "no_such_weights.safetensors")
     bad = tmp_path / "bad.safetensors"
     bad.write_bytes(b"\x00garbage" * 10)
     (tmp_path / "bad.json").write_text((tmp_path / "w.json").read_text())

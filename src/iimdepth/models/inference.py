@@ -124,9 +124,7 @@ def load_stored_model(path: str | os.PathLike, build, *, what: str = "weights fi
     fit. One sequence for every kind of stored network (the star networks, the refiner)."""
     path = Path(path)
     if not path.is_file():
-        from iimdepth.models.refiner import NAMED_WEIGHTS as refiners
-
-        shipped = path in NAMED_WEIGHTS.values() or path in refiners.values()
+        shipped = path.resolve().parent == WEIGHTS_DIR  # one of the package's own files is missing
         hint = " (the installed package is incomplete: reinstall iimdepth)" if shipped else ""
         raise InputError(f"{path}: {what} not found{hint}")
     info = read_weights_info(path)
