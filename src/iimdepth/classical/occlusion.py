@@ -232,6 +232,7 @@ class OcclusionCostVolume:
         cost = np.empty((labels.size, h, w), np.float32)
         subset = np.empty((labels.size, h, w), np.uint8)
         tau = float(self.truncation)
+
         def one(li: int) -> None:
             d = labels[li]
             acc = np.zeros((len(sectors), h, w), np.float32)
