@@ -157,6 +157,11 @@ def test_render_views_and_exaggeration():
     assert set(views) == {"top", "oblique", "side"}
     assert all(v.shape == (64, 80, 3) for v in views.values())
     assert not np.array_equal(views["top"], views["side"])
+    from iimdepth.reconstruct import VIEWPOINTS
+
+    for name, (az, el) in VIEWPOINTS.items():  # rendered in threads: each the one-thread render, in order
+        np.testing.assert_array_equal(views[name], render(pc, azimuth_deg=az, elevation_deg=el, size=(64, 80),
+                                                          z_exaggeration=zx))
     flat = PointCloud(np.array([[0, 0, 0], [100, 100, 1e-3]], np.float32), np.zeros((2, 3), np.uint8))
     assert auto_z_exaggeration(flat) >= 1000
     assert auto_z_exaggeration(pc) == 1.0 or auto_z_exaggeration(pc) >= 1.0

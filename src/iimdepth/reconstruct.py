@@ -22,6 +22,7 @@ import numpy as np
 
 from iimdepth.errors import InputError
 from iimdepth.io.ply import PointCloud
+from iimdepth.threads import ordered_map
 
 __all__ = ["PointCloud", "point_cloud", "subdivide", "render", "render_views", "VIEWPOINTS", "grid_normals"]
 
@@ -364,5 +365,8 @@ def render_views(cloud: PointCloud, *, size: tuple[int, int] = (480, 480), z_exa
     """Renders from the three `VIEWPOINTS` (or `viewpoints`); returns ({name: image}, z_exaggeration)."""
     zx = auto_z_exaggeration(cloud) if z_exaggeration is None else float(z_exaggeration)
     vps = VIEWPOINTS if viewpoints is None else viewpoints
-    return {name: render(cloud, azimuth_deg=a, elevation_deg=e, size=size, z_exaggeration=zx, background=background)
-            for name, (a, e) in vps.items()}, zx
+    # one view per thread (numpy's sorts and ufuncs release the GIL): the same images, the three renders
+    # of antinous' dense cloud 1.5-1.9 -> 1.05-1.35 s on two cores (docs/performance.md)
+    images = ordered_map(lambda ae: render(cloud, azimuth_deg=ae[0], elevation_deg=ae[1], size=size, z_exaggeration=zx,
+                                           background=background), vps.values())
+    return dict(zip(vps, images)), zx
