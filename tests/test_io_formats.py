@@ -139,6 +139,9 @@ def test_colour_png_shows_the_map_its_bar_and_labels(tmp_path, rng):
     np.testing.assert_array_equal(block, want)
     right = img[:, left + 30 * k + 4:]
     assert (right != 255).any(axis=2).sum() > 500  # the ramp, its frame, ticks and text
+    # a map only a few pixels high still gets a whole bar (the canvas grows to hold it)
+    write_colour_png(tmp_path / "w.png", rng.uniform(0, 1, size=(3, 2000)).astype(np.float32))
+    assert np.asarray(Image.open(tmp_path / "w.png")).shape[0] >= 40 + 16
     assert [t for _, t in _ticks(-1.0, 2.0)] == ["-1.0", "-0.5", "0.0", "0.5", "1.0", "1.5", "2.0"]
     assert [t for _, t in _ticks(-0.0404, 0.0199)] == ["-0.030", "-0.015", "0.000", "0.015"]
 

@@ -121,15 +121,14 @@ def write_colour_png(
     pad, bar_w = 8, 14
     top = pad + (18 if title else 0)
     width = pad + w + 2 * pad + bar_w + 4 + tick_w + pad + 16 + pad
-    canvas = Image.new("RGB", (width, top + h + pad), "white")
+    bar_h = max(40, int(0.8 * h))  # the bar: 80 % of the map's height (at least 40 px), hi at the top
+    canvas = Image.new("RGB", (width, top + max(h, bar_h) + pad), "white")
     rgb = colourise(a, value_range=(lo, hi), cmap=cmap, missing=(255, 255, 255))
     canvas.paste(Image.fromarray(np.repeat(np.repeat(rgb, k, axis=0), k, axis=1) if k > 1 else rgb), (pad, top))
     draw = ImageDraw.Draw(canvas)
     if title:
         draw.text((pad + w / 2, pad + 7), title, fill="black", font=font, anchor="mm")
-    # the bar: 80 % of the map's height, hi at the top
-    bar_h = max(20, int(0.8 * h))
-    y0, x0 = top + (h - bar_h) // 2, pad + w + 2 * pad
+    y0, x0 = top + max(0, (h - bar_h) // 2), pad + w + 2 * pad
     ramp = np.linspace(hi, lo, bar_h, dtype=np.float64)[:, None].repeat(bar_w, axis=1).astype(np.float32)
     canvas.paste(Image.fromarray(colourise(ramp, value_range=(lo, hi), cmap=cmap)), (x0, y0))
     draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline="black")
