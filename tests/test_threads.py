@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from iimdepth.threads import for_row_chunks, ordered_map
+from iimdepth.threads import for_row_chunks, ordered_map, per_thread
 
 
 def test_ordered_map_keeps_the_order_of_the_items():
@@ -53,6 +53,16 @@ def test_ordered_map_raises_the_workers_error():
 def test_for_row_chunks_covers_every_row_once():
     rows = for_row_chunks(10, lambda a, b: list(range(a, b)), workers=3)
     assert sum(rows, []) == list(range(10))
+
+
+def test_per_thread_makes_one_object_per_thread():
+    made = []
+    get = per_thread(lambda: made.append(object()) or made[-1])
+    mine = get()
+    assert get() is mine  # made once in this thread
+    others = list(ordered_map(lambda _: id(get()), range(8), workers=2))
+    assert len(made) >= 2 and len(made) <= 3  # this thread's and at most two workers'
+    assert id(mine) not in others
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,5 @@
-"""The project's one thread budget and the two ways its numpy/OpenCV stages use it.
+"""The project's one thread budget and how its numpy/OpenCV stages use it: row chunks, an ordered
+thread map, and per-thread copies of an object that must not be shared (an OpenCV filter's buffers).
 
 OpenCV, numpy's ufuncs and the numba kernels release the GIL, so plain threads use every core without
 a second threading runtime; the budget is OpenCV's setting (the batch pool lowers it per process).
@@ -7,6 +8,7 @@ a second threading runtime; the budget is OpenCV's setting (the batch pool lower
 from __future__ import annotations
 
 import os
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
@@ -61,3 +63,17 @@ def ordered_map(fn: Callable[[Any], Any], items: Iterable, *, workers: int | Non
         finally:  # the consumer stopped early, or fn raised: drop what has not started
             for f in pending:
                 f.cancel()
+
+
+def per_thread(make: Callable[[], Any]) -> Callable[[], Any]:
+    """A function that returns this thread's own ``make()`` result, made on the thread's first call
+    (e.g. an OpenCV guided filter, whose buffers two threads must not share)."""
+    local = threading.local()
+
+    def get():
+        obj = getattr(local, "obj", None)
+        if obj is None:
+            obj = local.obj = make()
+        return obj
+
+    return get

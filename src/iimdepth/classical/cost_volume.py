@@ -21,7 +21,6 @@ References
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +29,7 @@ from tqdm import tqdm
 from iimdepth.classical import check_lightfield, check_range, shift_image
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
-from iimdepth.threads import ordered_map
+from iimdepth.threads import ordered_map, per_thread
 
 
 def parabola_delta(cm: np.ndarray, c0: np.ndarray, cp: np.ndarray) -> np.ndarray:
@@ -145,7 +144,9 @@ class StarCostVolume:
         h, w = lf.size
         offsets = star.indices - np.array(lf.centre_index)  # (4, N, 2) (dv, du) in original steps
         guide = np.ascontiguousarray(centre if centre.shape[-1] == 3 else centre[..., 0])
-        local = threading.local()  # one guided filter per worker thread (its buffers are not shared)
+        gf = None  # one guided filter per worker thread (its buffers are not shared)
+        if self.radius > 0:
+            gf = per_thread(lambda: cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps)))
         labels = np.asarray(labels, np.float64)
         if base is not None:
             base = np.asarray(base, np.float32)
@@ -187,11 +188,7 @@ class StarCostVolume:
                 else:
                     cv2.add(dir_cost, 0.5 * (arms[0] + arms[1]), dst=dir_cost)
             c = dir_cost * np.float32(0.25)
-            if self.radius <= 0:
-                return c
-            if getattr(local, "gf", None) is None:
-                local.gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
-            return local.gf.filter(c)
+            return gf().filter(c) if gf is not None else c
 
         todo = [li for li in range(labels.size) if needed is None or needed(li)]
         # labels are independent and OpenCV releases the GIL: one label per thread, the same slices bit

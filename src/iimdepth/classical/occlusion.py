@@ -37,7 +37,6 @@ Measurements, the alternatives tried and which validation scenes chose each sett
 
 from __future__ import annotations
 
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,7 +46,7 @@ from iimdepth.classical import check_lightfield, check_range, grey, shift_image
 from iimdepth.classical.cost_volume import subpixel_argmin
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
-from iimdepth.threads import ordered_map
+from iimdepth.threads import ordered_map, per_thread
 
 #: normals (dv, du) of the four lines through the centre that split the grid into half-grids
 HALF_GRID_NORMALS = ((0, 1), (1, 0), (1, 1), (1, -1))
@@ -217,7 +216,9 @@ class OcclusionCostVolume:
         views = [pick(lf.views[v, u]) for v, u in index]
         to_mean = np.full((1, 3), 1.0 / 3.0, np.float32)
         guide = np.ascontiguousarray(lf.centre_view) if self.colour_guide and lf.channels == 3 else grey(lf.centre_view)
-        local = threading.local()  # one guided filter per worker thread
+        gf = None  # one guided filter per worker thread (its buffers are not shared)
+        if self.radius > 0:
+            gf = per_thread(lambda: cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps)))
         # views with the same half-grid membership are summed once (a "sector"), then sectors per half-grid
         sectors, sector_of = np.unique(masks.T, axis=0, return_inverse=True)
         sector_of = sector_of.reshape(-1)
@@ -250,12 +251,10 @@ class OcclusionCostVolume:
                 cv2.add(a, cv2.min(diff, tau), dst=a)
             best = np.full((h, w), np.inf, np.float32)
             best_s = np.zeros((h, w), np.uint8)
-            if self.radius > 0 and getattr(local, "gf", None) is None:
-                local.gf = cv2.ximgproc.createGuidedFilter(guide, self.radius, float(self.eps))
             for s in range(len(masks)):
                 c = acc[sectors[:, s]].sum(axis=0) * (1.0 / count[s])
-                if self.radius > 0:
-                    c = local.gf.filter(c)
+                if gf is not None:
+                    c = gf().filter(c)
                 better = c < best
                 best[better] = c[better]
                 best_s[better] = s
