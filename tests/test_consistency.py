@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from iimdepth.consistency import heldout_consistency, heldout_views
+from iimdepth.consistency import heldout_consistency, heldout_views, per_view_figure
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 from iimdepth.methods import get_method, views_read
@@ -49,6 +49,27 @@ def test_score_is_zero_for_the_exact_disparity_and_grows_when_disturbed(rng):
     assert exact.map.shape == lf.size and np.nanmax(exact.map) < 1e-6
     d = exact.to_dict()
     assert d["views_read"] == 33 and d["views_held_out"] == 48 and len(d["per_view"]) == 48
+
+
+def test_views_the_folder_lacks_are_neither_read_nor_held_out(rng, tmp_path):
+    """A star-only folder with one extra view (as EPINET's kitchen has: Cam021 at v 2, u 3): that view is
+    the only one held out, the 47 absent ones are not counted as read, and the figure says so."""
+    import dataclasses
+
+    lf = _plane_lightfield(rng)
+    present = np.zeros(lf.grid, bool)
+    present[4, :] = present[:, 4] = True
+    present[np.arange(9), np.arange(9)] = present[np.arange(9), np.arange(9)[::-1]] = True
+    present[2, 3] = True
+    views = np.where(present[:, :, None, None, None], lf.views, np.nan).astype(np.float32)
+    partial = dataclasses.replace(lf, views=views, meta={**lf.meta, "views_present": present})
+    c = heldout_consistency(partial, lf.disparity, views_read(get_method("cost-volume"), partial))
+    d = c.to_dict()
+    assert d["views_read"] == 33 and d["views_held_out"] == 1
+    assert [(e["v"], e["u"]) for e in d["per_view"]] == [(2, 3)] and d["per_view"][0]["mae"] < 1e-6
+    assert c.held_out.sum() == 1 and not (c.read & ~present).any()
+    png = per_view_figure(c, tmp_path / "views.png")
+    assert png.stat().st_size > 1000
 
 
 def test_score_ranks_the_truth_first_on_a_rendered_scene():

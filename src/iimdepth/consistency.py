@@ -27,6 +27,7 @@ how well it ranks methods as the ground truth does is measured in docs/evaluatio
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -78,22 +79,31 @@ class Consistency:
 
     ``heldout_views_mae`` is None (and ``reason`` says why) where no view is held out. ``per_view``
     is (V, U) with NaN on the centre and the views read; ``map`` (H, W) the per-pixel mean over the
-    held-out views (NaN where no held-out view sees the pixel inside its frame).
+    held-out views (NaN where no held-out view sees the pixel inside its frame). ``present`` marks the
+    grid positions the light field holds (a star-only folder: 33 of 81); an absent view is neither
+    read nor held out.
     """
 
     heldout_views_mae: float | None
     per_view: np.ndarray
     map: np.ndarray | None
-    read: np.ndarray  # (V, U) bool: the views the method read (centre included)
+    read: np.ndarray  # (V, U) bool: the views the method read (centre included), all present
     pixels: int
     reason: str | None = None
     extra: dict = field(default_factory=dict)
+    present: np.ndarray | None = None  # (V, U) bool; None: every view of the grid
+
+    @property
+    def held_out(self) -> np.ndarray:
+        """(V, U) bool: the views present in the light field that the method did not read."""
+        present = np.ones_like(self.read) if self.present is None else self.present
+        return present & ~self.read
 
     def to_dict(self, *, per_view: bool = True) -> dict:
         """A JSON-ready summary (``per_view``: also each held-out view's score)."""
         held = np.argwhere(np.isfinite(self.per_view))
         out = {"heldout_views_mae": self.heldout_views_mae, "views_read": int(self.read.sum()),
-               "views_held_out": int((~self.read).sum()), "pixels": self.pixels, "reason": self.reason, **self.extra}
+               "views_held_out": int(self.held_out.sum()), "pixels": self.pixels, "reason": self.reason, **self.extra}
         if per_view:
             out["per_view"] = [{"v": int(v), "u": int(u), "mae": float(self.per_view[v, u])} for v, u in held]
         return out
@@ -152,14 +162,16 @@ def heldout_consistency(lf: LightField, disparity: np.ndarray, read, *, mask: np
         if m.shape != (h, w):
             raise InputError(f"mask has shape {m.shape} but the views are {(h, w)}")
         keep &= m
-    held = heldout_views(lf.grid, read) & lf.views_present  # a star-only folder holds no other views
+    present = lf.views_present
+    held = heldout_views(lf.grid, read) & present  # a star-only folder holds no other views
     per_view = np.full(lf.grid, np.nan)
-    read_mask = ~held
+    read_mask = ~held & present
+    result = functools.partial(Consistency, present=present)
     if not held.any():
-        return Consistency(None, per_view, None, read_mask, int(keep.sum()),
-                           reason="the method read every view the light field holds: none is held out")
+        return result(None, per_view, None, read_mask, int(keep.sum()),
+                      reason="the method read every view the light field holds: none is held out")
     if not keep.any():
-        return Consistency(None, per_view, None, read_mask, 0, reason="no pixel carries signal")
+        return result(None, per_view, None, read_mask, 0, reason="no pixel carries signal")
     centre = lf.centre_view
     vc, uc = lf.centre_index
     d0 = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
@@ -184,19 +196,20 @@ def heldout_consistency(lf: LightField, disparity: np.ndarray, read, *, mask: np
         count[inside] += 1
     scored = np.isfinite(per_view)
     if not scored.any():
-        return Consistency(None, per_view, None, read_mask, 0,
-                           reason="every held-out view sees the scored pixels outside its frame")
+        return result(None, per_view, None, read_mask, 0,
+                      reason="every held-out view sees the scored pixels outside its frame")
     cmap = None
     if keep_map:
         with np.errstate(invalid="ignore", divide="ignore"):
             cmap = np.where(count > 0, total / np.maximum(count, 1), np.nan).astype(np.float32)
-    return Consistency(float(np.mean(per_view[scored])), per_view, cmap, read_mask, int((count > 0).sum()),
-                       extra={"occluded_fraction": n_hidden / max(n_inside, 1)})
+    return result(float(np.mean(per_view[scored])), per_view, cmap, read_mask, int((count > 0).sum()),
+                  extra={"occluded_fraction": n_hidden / max(n_inside, 1)})
 
 
 def per_view_figure(c: Consistency, path, *, title: str | None = None):
     """A PNG of the view grid: each held-out view coloured by its score, the views read (and the centre)
-    grey, so a user sees which views disagree with the map (a tilt, vignetting, a lens defect)."""
+    grey, views the light field does not hold white, so a user sees which views disagree with the map
+    (a tilt, vignetting, a lens defect)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -216,7 +229,8 @@ def per_view_figure(c: Consistency, path, *, title: str | None = None):
     ax.set_xlabel("view column u")
     ax.set_ylabel("view row v")
     score = "none held out" if c.heldout_views_mae is None else f"held-out MAE {c.heldout_views_mae:.4f}"
-    ax.set_title(title or f"views warped to the centre ({score}; grey: read by the method)", fontsize=8)
+    absent = "" if c.present is None or c.present.all() else ", white: not in the folder"
+    ax.set_title(title or f"views warped to the centre ({score}; grey: read by the method{absent})", fontsize=8)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=90, format="png", bbox_inches="tight")
     plt.close(fig)

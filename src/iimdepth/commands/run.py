@@ -127,7 +127,8 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
                f"render {mm['psd_render_top']:.3f}")
     c = m.get("consistency") or {}
     if c.get("heldout_views_mae") is not None:
-        click.echo(f"  held-out views MAE {c['heldout_views_mae']:.5f} ({c['views_held_out']} views the method did "
+        n = c["views_held_out"]
+        click.echo(f"  held-out views MAE {c['heldout_views_mae']:.5f} ({n} view{'s' * (n != 1)} the method did "
                    f"not read; no ground truth needed)")
     elif c.get("reason"):
         click.echo(f"  held-out views MAE: none ({c['reason']})")
