@@ -146,6 +146,40 @@ def test_colour_png_shows_the_map_its_bar_and_labels(tmp_path, rng):
     assert [t for _, t in _ticks(-0.0404, 0.0199)] == ["-0.030", "-0.015", "0.000", "0.015"]
 
 
+def test_grid_png_colours_each_cell(tmp_path):
+    """The per-view figure's grid: a finite cell in its colour-map colour, a shaded one grey, the rest
+    white, each `cell` x `cell` px; a bar right of the grid; a two-line title above it."""
+    from PIL import Image
+
+    from iimdepth.io.disparity import SHADE, colourise, write_grid_png
+
+    v = np.full((9, 9), np.nan, np.float32)
+    v[0, 0], v[8, 8] = 0.0, 0.02
+    shade = np.zeros((9, 9), bool)
+    shade[4, :] = True
+    write_grid_png(tmp_path / "g.png", v, shade=shade, value_range=(0.0, 0.02), label="mae",
+                   title="line one\nline two", xlabel="u", ylabel="v")
+    img = np.asarray(Image.open(tmp_path / "g.png"))
+    cell = 36  # 324 px // 9 views
+    is_grey = (img == SHADE).all(axis=2)
+    rows = np.nonzero(is_grey.sum(axis=1) > 200)[0]  # the grey row of cells (text may hold grey pixels too)
+    top = rows.min() - 4 * cell - 1  # row 4, inside its 1 px border
+    left = np.nonzero(is_grey[rows[0]])[0].min() - 1
+    assert rows.size == cell - 1
+    def centre(i, j):
+        return img[top + i * cell + cell // 2, left + j * cell + cell // 2]
+    want = colourise(np.array([[0.0, 0.02]], np.float32), value_range=(0.0, 0.02), cmap="magma")[0]
+    np.testing.assert_array_equal(centre(0, 0), want[0])
+    np.testing.assert_array_equal(centre(8, 8), want[1])
+    np.testing.assert_array_equal(centre(4, 3), SHADE)
+    np.testing.assert_array_equal(centre(2, 5), [255, 255, 255])
+    assert (img[:top, :] != 255).any(axis=2).sum() > 100  # the title
+    assert (img[:, left + 9 * cell + 4:] != 255).any(axis=2).sum() > 500  # the bar, its ticks and label
+    with pytest.raises(InputError, match="shade"):
+        write_grid_png(tmp_path / "bad.png", v, shade=np.zeros((3, 3), bool))
+    assert not (tmp_path / "bad.png").exists()
+
+
 def test_writers_reject_bad_maps(tmp_path):
     with pytest.raises(InputError, match="2-D"):
         write_colour_png(tmp_path / "c.png", np.zeros((2, 2, 2)))

@@ -210,28 +210,13 @@ def per_view_figure(c: Consistency, path, *, title: str | None = None):
     """A PNG of the view grid: each held-out view coloured by its score, the views read (and the centre)
     grey, views the light field does not hold white, so a user sees which views disagree with the map
     (a tilt, vignetting, a lens defect)."""
-    import matplotlib
+    from iimdepth.io.disparity import write_grid_png
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from iimdepth.io.atomic import atomic_path
-
-    n_v, n_u = c.per_view.shape
-    side = min(6.0, 1.5 + 0.3 * max(n_v, n_u))
-    fig, ax = plt.subplots(figsize=(side + 1.2, side))
-    ax.imshow(np.where(c.read, 1.0, np.nan), cmap="Greys", vmin=0, vmax=3, interpolation="nearest")
     finite = c.per_view[np.isfinite(c.per_view)]
-    if finite.size:
-        im = ax.imshow(np.ma.masked_invalid(c.per_view), cmap="magma", interpolation="nearest",
-                       vmin=0.0, vmax=float(finite.max()))
-        fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04).set_label("mean |view - centre| (0..1)", fontsize=8)
-    ax.set_xlabel("view column u")
-    ax.set_ylabel("view row v")
     score = "none held out" if c.heldout_views_mae is None else f"held-out MAE {c.heldout_views_mae:.4f}"
-    absent = "" if c.present is None or c.present.all() else ", white: not in the folder"
-    ax.set_title(title or f"views warped to the centre ({score}; grey: read by the method{absent})", fontsize=8)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=90, format="png", bbox_inches="tight")
-    plt.close(fig)
-    return Path(path)
+    absent = "" if c.present is None or c.present.all() else "; white: not in the folder"
+    return write_grid_png(path, c.per_view, shade=c.read, cmap="magma",
+                          value_range=(0.0, max(float(finite.max()), 1e-6)) if finite.size else None,
+                          label="mean |view - centre| (0..1)",
+                          title=title or f"views warped to the centre ({score})\ngrey: read by the method{absent}",
+                          xlabel="view column u", ylabel="view row v")

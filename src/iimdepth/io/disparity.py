@@ -97,6 +97,50 @@ def _ticks(lo: float, hi: float) -> list[tuple[float, str]]:
     return [(v, f"{0.0 if round(v, decimals) == 0 else v:.{decimals}f}") for v in values]
 
 
+def _fonts():
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=10), ImageFont.load_default(size=11)
+
+
+def _bar_width(lo: float, hi: float, label: str) -> int:
+    """Width (px) that `_draw_bar` needs right of its left edge: ramp, ticks, tick labels, axis label."""
+    small, _ = _fonts()
+    ticks = _ticks(lo, hi)
+    tick_w = max(int(small.getlength(t)) for _, t in ticks) if ticks else 0
+    return 14 + 4 + tick_w + 8 + (16 if label else 0)
+
+
+def _draw_bar(canvas, x0: int, y0: int, bar_h: int, lo: float, hi: float, cmap: str, label: str) -> None:
+    """A vertical colour bar at (x0, y0), `bar_h` high (`hi` at the top), its ticks and rotated label."""
+    from PIL import Image, ImageDraw
+
+    small, font = _fonts()
+    bar_w = 14
+    ticks = _ticks(lo, hi)
+    tick_w = max(int(small.getlength(t)) for _, t in ticks) if ticks else 0
+    draw = ImageDraw.Draw(canvas)
+    ramp = np.linspace(hi, lo, bar_h, dtype=np.float64)[:, None].repeat(bar_w, axis=1).astype(np.float32)
+    canvas.paste(Image.fromarray(colourise(ramp, value_range=(lo, hi), cmap=cmap)), (x0, y0))
+    draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline="black")
+    for v, text in ticks:
+        y = y0 + (hi - v) / (hi - lo) * (bar_h - 1)
+        draw.line((x0 + bar_w, y, x0 + bar_w + 3, y), fill="black")
+        draw.text((x0 + bar_w + 5, y), text, fill="black", font=small, anchor="lm")
+    if label:  # the axis label, turned to read bottom to top
+        canvas.paste(_rotated_text(label, font), (x0 + bar_w + 6 + tick_w + 4,
+                                                  y0 + max(0, (bar_h - int(font.getlength(label)) - 2) // 2)))
+
+
+def _rotated_text(text: str, font):
+    """`text` in black on white, turned to read bottom to top (an axis label)."""
+    from PIL import Image, ImageDraw
+
+    strip = Image.new("RGB", (int(font.getlength(text)) + 2, 14), "white")
+    ImageDraw.Draw(strip).text((1, 7), text, fill="black", font=font, anchor="lm")
+    return strip.rotate(90, expand=True)
+
+
 def write_colour_png(
     path: str | os.PathLike, a: np.ndarray, *, value_range: tuple[float, float] | None = None,
     cmap: str = "viridis", label: str = "disparity [px]", title: str | None = None,
@@ -107,7 +151,7 @@ def write_colour_png(
 
     Drawn with Pillow on the map's own pixels: the matplotlib figure it replaces cost 0.25-0.3 s per
     PNG (1.2 s for the first, with pyplot's import) against 0.03 s (docs/performance.md)."""
-    from PIL import Image, ImageDraw, ImageFont
+    from PIL import Image, ImageDraw
 
     a = _check_map(a, "map")
     lo, hi = value_range or finite_range(a)
@@ -115,33 +159,83 @@ def write_colour_png(
         hi = lo + 1.0
     k = int(max(1, min(np.ceil(160 / a.shape[0]), 1600 // a.shape[1])))
     h, w = a.shape[0] * k, a.shape[1] * k
-    small, font = ImageFont.load_default(size=10), ImageFont.load_default(size=11)
-    ticks = _ticks(lo, hi)
-    tick_w = max(int(small.getlength(t)) for _, t in ticks) if ticks else 0
-    pad, bar_w = 8, 14
+    _, font = _fonts()
+    pad = 8
     top = pad + (18 if title else 0)
-    width = pad + w + 2 * pad + bar_w + 4 + tick_w + pad + 16 + pad
+    width = pad + w + 2 * pad + _bar_width(lo, hi, label) + pad
     bar_h = max(40, int(0.8 * h))  # the bar: 80 % of the map's height (at least 40 px), hi at the top
     canvas = Image.new("RGB", (width, top + max(h, bar_h) + pad), "white")
     rgb = colourise(a, value_range=(lo, hi), cmap=cmap, missing=(255, 255, 255))
     canvas.paste(Image.fromarray(np.repeat(np.repeat(rgb, k, axis=0), k, axis=1) if k > 1 else rgb), (pad, top))
-    draw = ImageDraw.Draw(canvas)
     if title:
-        draw.text((pad + w / 2, pad + 7), title, fill="black", font=font, anchor="mm")
-    y0, x0 = top + max(0, (h - bar_h) // 2), pad + w + 2 * pad
-    ramp = np.linspace(hi, lo, bar_h, dtype=np.float64)[:, None].repeat(bar_w, axis=1).astype(np.float32)
-    canvas.paste(Image.fromarray(colourise(ramp, value_range=(lo, hi), cmap=cmap)), (x0, y0))
-    draw.rectangle((x0 - 1, y0 - 1, x0 + bar_w, y0 + bar_h), outline="black")
-    for v, text in ticks:
-        y = y0 + (hi - v) / (hi - lo) * (bar_h - 1)
-        draw.line((x0 + bar_w, y, x0 + bar_w + 3, y), fill="black")
-        draw.text((x0 + bar_w + 5, y), text, fill="black", font=small, anchor="lm")
-    if label:  # the axis label, turned to read bottom to top
-        lw = int(font.getlength(label)) + 2
-        strip = Image.new("RGB", (lw, 14), "white")
-        ImageDraw.Draw(strip).text((1, 7), label, fill="black", font=font, anchor="lm")
-        strip = strip.rotate(90, expand=True)
-        canvas.paste(strip, (x0 + bar_w + 6 + tick_w + pad // 2, y0 + max(0, (bar_h - strip.height) // 2)))
+        ImageDraw.Draw(canvas).text((pad + w / 2, pad + 7), title, fill="black", font=font, anchor="mm")
+    _draw_bar(canvas, pad + w + 2 * pad, top + max(0, (h - bar_h) // 2), bar_h, lo, hi, cmap, label)
+    with atomic_path(path) as tmp:
+        canvas.save(tmp, format="PNG")
+    return Path(path)
+
+
+#: the colour of a grid cell that is shaded (`write_grid_png`): light grey
+SHADE = (204, 204, 204)
+
+
+def write_grid_png(
+    path: str | os.PathLike, values: np.ndarray, *, shade: np.ndarray | None = None,
+    value_range: tuple[float, float] | None = None, cmap: str = "magma", label: str = "",
+    title: str = "", xlabel: str = "", ylabel: str = "",
+) -> Path:
+    """A small (rows, cols) grid of values as square cells with their row and column numbers: finite
+    values colour-mapped (with a bar), non-finite cells grey where `shade` is True and white elsewhere.
+    `title` may hold several lines. For the view grids of the report (`iimdepth.consistency`).
+
+    Drawn with Pillow: the matplotlib figure it replaces cost 0.7-1.0 s per run, most of it importing
+    matplotlib's figure and Agg canvas (docs/performance.md)."""
+    from PIL import Image, ImageDraw
+
+    v = _check_map(values, "values")
+    rows, cols = v.shape
+    finite = np.isfinite(v)
+    lo, hi = value_range or (finite_range(v) if finite.any() else (0.0, 1.0))
+    if not hi > lo:
+        hi = lo + 1e-6
+    shade = np.zeros(v.shape, bool) if shade is None else np.asarray(shade, bool)
+    if shade.shape != v.shape:
+        raise InputError(f"shade has shape {shade.shape} but the values are {v.shape}")
+    small, font = _fonts()
+    cell = int(np.clip(324 // max(rows, cols), 8, 36))
+    pad = 8
+    num_w = int(small.getlength(str(rows - 1))) + 4
+    left = pad + (16 if ylabel else 0) + num_w
+    lines = [t for t in title.split("\n") if t]
+    top = pad + 15 * len(lines) + (4 if lines else 0)
+    gw, gh = cols * cell, rows * cell
+    bar = _bar_width(lo, hi, label) if finite.any() else 0
+    width = max(left + gw + 2 * pad + bar + pad, max((int(font.getlength(t)) for t in lines), default=0) + 2 * pad)
+    height = top + gh + 14 + (16 if xlabel else 0) + pad
+    canvas = Image.new("RGB", (width, height), "white")
+    rgb = colourise(v, value_range=(lo, hi), cmap=cmap, missing=(255, 255, 255))
+    rgb[~finite & shade] = SHADE
+    canvas.paste(Image.fromarray(np.repeat(np.repeat(rgb, cell, axis=0), cell, axis=1)), (left, top))
+    draw = ImageDraw.Draw(canvas)
+    for i in range(rows + 1):  # thin cell borders, so each view reads as a square
+        draw.line((left, top + i * cell, left + gw, top + i * cell), fill=(150, 150, 150))
+    for j in range(cols + 1):
+        draw.line((left + j * cell, top, left + j * cell, top + gh), fill=(150, 150, 150))
+    every = max(1, -(-12 // cell))  # numbers at least 12 px apart
+    for i in range(0, rows, every):
+        draw.text((left - 3, top + (i + 0.5) * cell), str(i), fill="black", font=small, anchor="rm")
+    for j in range(0, cols, every):
+        draw.text((left + (j + 0.5) * cell, top + gh + 2), str(j), fill="black", font=small, anchor="mt")
+    for n, text in enumerate(lines):
+        draw.text((width / 2, pad + 7 + 15 * n), text, fill="black", font=font, anchor="mm")
+    if xlabel:
+        draw.text((left + gw / 2, top + gh + 22), xlabel, fill="black", font=font, anchor="mm")
+    if ylabel:
+        strip = _rotated_text(ylabel, font)
+        canvas.paste(strip, (pad, top + max(0, (gh - strip.height) // 2)))
+    if finite.any():
+        bar_h = max(40, int(0.8 * gh))
+        _draw_bar(canvas, left + gw + 2 * pad, top + max(0, (gh - bar_h) // 2), bar_h, lo, hi, cmap, label)
     with atomic_path(path) as tmp:
         canvas.save(tmp, format="PNG")
     return Path(path)
