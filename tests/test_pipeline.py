@@ -221,6 +221,9 @@ def test_capture_run_writes_the_consistency_score_and_the_confidence(tmp_path, o
         oracle["disparity"] = d
         m = run(cap, tmp_path / f"o{k}", RunSettings(method="oracle-test", wmf=False, progress=False)).metrics
         scores.append(m["consistency"]["heldout_views_mae"])
+        # no filter ran: the one map is scored once, and the section says so
+        assert m["consistency"]["disparity"] == "raw (no filter)"
+        assert m["consistency"]["heldout_views_mae_raw"] == scores[-1]
         assert m["confidence"] is None and not (tmp_path / f"o{k}" / "confidence.tif").exists()
     assert scores[0] < 0.8 * scores[1], scores
     with pytest.raises(InputError, match="gives no confidence"):

@@ -593,13 +593,17 @@ def consistency_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, metho
     from iimdepth.methods import views_read
 
     read = views_read(method, lf, interval=interval)
-    # the two scores in two threads (the z-buffer kernel, remap and numpy release the GIL): 1.37 -> 0.82 s
-    # on antinous, two cores (docs/performance.md)
-    filtered, raw_score = ordered_map(lambda job: heldout_consistency(lf, job[0], read, mask=signal, keep_map=job[1]),
-                                      [(disp, True), (raw, False)])
+    unfiltered = np.array_equal(raw, disp, equal_nan=True)
+    if unfiltered:  # no filter ran: one map, one score
+        filtered = raw_score = heldout_consistency(lf, disp, read, mask=signal, keep_map=True)
+    else:
+        # the two scores in two threads (the z-buffer kernel, remap and numpy release the GIL): 1.37 -> 0.82 s
+        # on antinous, two cores (docs/performance.md)
+        filtered, raw_score = ordered_map(
+            lambda job: heldout_consistency(lf, job[0], read, mask=signal, keep_map=job[1]), [(disp, True), (raw, False)])
     section = filtered.to_dict()
     section["heldout_views_mae_raw"] = raw_score.heldout_views_mae
-    section["disparity"] = "filtered" if not np.array_equal(raw, disp) else "raw (no filter)"
+    section["disparity"] = "raw (no filter)" if unfiltered else "filtered"
     return section, filtered
 
 
