@@ -53,6 +53,22 @@ def test_single_image_with_white_and_dark(tmp_path):
     assert read_capture(tmp_path / "eia.png", white_level=4095).white_level == 4095  # 12-bit in 16-bit files
 
 
+def test_capture_json_white_level_is_the_sensors_full_scale(tmp_path):
+    """capture.json's meta.white_level (12-bit data in 16-bit files) is used, not the file's 65535; the
+    --white-level argument still wins; a white frame identical to the capture is refused."""
+    import json
+
+    folder = write_capture(_cap(), tmp_path / "c", bits=16)
+    desc = json.loads((folder / "capture.json").read_text())
+    desc["meta"]["white_level"] = 4095
+    (folder / "capture.json").write_text(json.dumps(desc))
+    assert read_capture(folder).white_level == 4095
+    assert read_capture(folder, white_level=1000).white_level == 1000
+    cap = _cap()
+    with pytest.raises(InputError, match="white frame is the capture itself"):
+        Capture(eia=cap.eia, white=cap.eia.copy())
+
+
 def test_white_of_another_size_is_rejected(tmp_path):
     cap = _cap()
     write_image(tmp_path / "eia.png", cap.eia.astype(np.uint16))

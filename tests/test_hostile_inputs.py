@@ -105,6 +105,35 @@ def _gt(values):
     return edit
 
 
+def _capture_json(edit):
+    """An edit of a capture folder's capture.json (`_variant`): ``edit(desc)`` changes the loaded dict."""
+    def apply(d: Path) -> None:
+        desc = json.loads((d / "capture.json").read_text())
+        edit(desc)
+        (d / "capture.json").write_text(json.dumps(desc))
+    return apply
+
+
+def _constant_views(d: Path) -> None:
+    """Every view of an HCI folder one grey: no texture anywhere."""
+    from iimdepth.io.images import write_image
+
+    for f in d.glob("input_Cam*.png"):
+        write_image(f, np.full((24, 24, 3), 0.5, np.float32))
+
+
+def _readme_optics(d: Path) -> None:
+    (d / "README").write_text("SUMMARY OF OPTICAL PARAMETERS\n-----\npixel-size abc um\npitch 125 um\n"
+                              "focal-length 2433 um\nmagnification 20 x\n")
+
+
+def _tiff(path: Path, a: np.ndarray, **kwargs) -> Path:
+    import tifffile
+
+    tifffile.imwrite(path, a, **kwargs)
+    return path
+
+
 def _folder(p: Path, *files: str) -> Path:
     """A folder holding `files` (a user's own, small text files)."""
     p.mkdir(parents=True, exist_ok=True)
@@ -205,6 +234,24 @@ CASES = [
                                                str(t / "o"), "--quiet"], ["eia.png", "small_white.png"], [t / "o"]), 2),
     ("run-garbage-png", lambda i, t: (["run", str(i["garbage_png"]), "--out", str(t / "o"), "--quiet"],
                                       ["garbage.png"], [t / "o"]), 2),
+    ("run-white-is-the-capture", lambda i, t: (["run", str(i["eia"]), "--white", str(i["eia"]), "--out",
+                                                str(t / "o"), "--quiet"], ["white frame is the capture"], [t / "o"]), 2),
+    ("run-white-with-nan", lambda i, t: (["run", str(_tiff(t / "eia.tif", np.ones((60, 60), np.float32))), "--white",
+                                          str(_tiff(t / "white_nan.tif", np.full((60, 60), np.nan, np.float32))),
+                                          "--out", str(t / "o"), "--quiet"], ["white_nan.tif"], [t / "o"]), 2),
+    ("run-constant-views", lambda i, t: (["run", str(_variant(i["hci"], t / "flat", _constant_views)), "--out",
+                                          str(t / "o"), "--method", "cost-volume", "--quiet"], ["constant"],
+                                         [t / "o"]), 2),
+    ("run-capture-json-meta-not-an-object", lambda i, t: (["run", str(_variant(i["capture"], t / "c1", _capture_json(
+        lambda d: d.update(meta="oops")))), "--out", str(t / "o"), "--quiet"], ["capture.json"], [t / "o"]), 2),
+    ("run-capture-json-eia-null", lambda i, t: (["run", str(_variant(i["capture"], t / "c2", _capture_json(
+        lambda d: d.update(eia=None)))), "--out", str(t / "o"), "--quiet"], ["capture.json"], [t / "o"]), 2),
+    ("run-capture-json-white-level-text", lambda i, t: (["run", str(_variant(i["capture"], t / "c3", _capture_json(
+        lambda d: d["meta"].update(white_level="lots")))), "--out", str(t / "o"), "--quiet"], ["capture.json"],
+        [t / "o"]), 2),
+    ("run-tiff-stack", lambda i, t: (["run", str(_tiff(t / "stack.tif", np.zeros((5, 40, 40), np.uint16))), "--out",
+                                      str(t / "o"), "--quiet"], ["stack.tif: a stack of images (5 along pages"],
+                                     [t / "o"]), 2),
     # decode
     ("decode-missing", lambda i, t: (["decode", str(t / "nope.png"), "--out", str(t / "o")], ["nope.png"],
                                      [t / "o"]), 2),
@@ -256,6 +303,13 @@ CASES = [
     ("info-corrupt-pfm", lambda i, t: (["info", str(i["bad_pfm"])], ["bad.pfm"], []), 2),
     ("info-corrupt-weights", lambda i, t: (["info", str(i["bad_weights"])], ["bad.safetensors"], []), 2),
     ("info-garbage-png", lambda i, t: (["info", str(i["garbage_png"])], ["garbage.png"], []), 2),
+    ("info-readme-optics-not-a-number", lambda i, t: (["info", str(_variant(i["capture"], t / "c4", _readme_optics))],
+                                                      ["README: optical parameter line 'pixel-size abc um'"],
+                                                      []), 2),
+    ("info-tiff-time-series", lambda i, t: (["info", str(_tiff(t / "series.ome.tif", np.zeros((3, 40, 40), np.uint16),
+                                                               metadata={"axes": "TYX"}))], ["series.ome.tif"], []), 2),
+    ("predict-constant-views", lambda i, t: (["predict", str(_variant(i["hci"], t / "flat", _constant_views)),
+                                              "--out", str(t / "o")], ["constant"], [t / "o"]), 2),
     ("info-cfg-not-ini", lambda i, t: (["info", str(_variant(i["hci"], t / "s9", lambda d: (d / "parameters.cfg")
                                                              .write_text("garbage\n[x]\n= =")))],
                                        ["parameters.cfg"], []), 2),

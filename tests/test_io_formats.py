@@ -219,3 +219,33 @@ def test_file_names_that_are_not_utf8(tmp_path):
     missing = os.fsencode(tmp_path) + b"/no\xff.png"
     r = subprocess.run([sys.executable, "-m", "iimdepth", "info", missing], capture_output=True, env=env, timeout=120)
     assert r.returncode == 2 and r.stderr.count(b"\n") == 1 and b"no\\udcff.png: no such file" in r.stderr
+
+
+def test_tiff_axes_decide_colour_stack_or_first_image(tmp_path):
+    """A TIFF is read by its axes: planar RGB (S or a 3-plane C axis) is colour, channels last; a stack of
+    pages or time points is refused naming what it holds; further images are left out with a warning."""
+    import warnings
+
+    import tifffile
+
+    rgb = np.arange(3 * 4 * 5, dtype=np.uint8).reshape(3, 4, 5)
+    tifffile.imwrite(tmp_path / "planar.tif", rgb, photometric="rgb", planarconfig="separate")
+    np.testing.assert_array_equal(read_raw(tmp_path / "planar.tif"), np.moveaxis(rgb, 0, -1))
+    tifffile.imwrite(tmp_path / "c3.ome.tif", rgb, metadata={"axes": "CYX"})
+    assert read_raw(tmp_path / "c3.ome.tif").shape == (4, 5, 3)
+    tifffile.imwrite(tmp_path / "one.tif", rgb[:1].astype(np.uint16), photometric="minisblack")
+    assert read_raw(tmp_path / "one.tif").shape == (4, 5)  # a single page of a stack is an image
+    tifffile.imwrite(tmp_path / "pages.tif", np.zeros((5, 4, 5), np.uint16), photometric="minisblack")
+    with pytest.raises(InputError, match=r"pages.tif: a stack of images \(5 along pages"):
+        read_raw(tmp_path / "pages.tif")
+    tifffile.imwrite(tmp_path / "t.ome.tif", np.zeros((2, 1, 4, 5), np.uint16), metadata={"axes": "TCYX"})
+    with pytest.raises(InputError, match="2 along time"):
+        read_raw(tmp_path / "t.ome.tif")
+    with tifffile.TiffWriter(tmp_path / "two.tif") as t:
+        t.write(np.ones((4, 5), np.uint16))
+        t.write(np.zeros((2, 2), np.uint16))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        a = read_raw(tmp_path / "two.tif")
+    assert a.shape == (4, 5) and a.max() == 1
+    assert any("holds 2 images" in str(w.message) for w in caught)

@@ -71,6 +71,17 @@ def test_report_without_figures_or_gt():
     assert "6.74952" in html
 
 
+def test_report_shows_the_inputs_warnings_first():
+    """What run prints as 'warning:' (e.g. a lens pitch that disagrees with the optics) is on the page too,
+    above the summary, escaped; no box without warnings."""
+    r = _result()
+    assert "Warnings" not in build_report(r)
+    r["input"]["warnings"] = ["measured lens pitch 27.1 px differs from the optics' <26.0> px by 4.2 %"]
+    html = build_report(r)
+    assert "<b>Warnings</b>" in html and "&lt;26.0&gt; px by 4.2 %" in html
+    assert html.index("Warnings") < html.index("<h2>Summary</h2>")
+
+
 def test_write_report_atomic(tmp_path):
     p = write_report(tmp_path / "sub" / "report.html", _result(), None)
     assert p.read_text(encoding="utf-8").startswith("<!DOCTYPE html>")

@@ -130,6 +130,18 @@ class LightField:
         vc, uc = self.centre_index
         return self.views[vc, uc]
 
+    def check_texture(self) -> None:
+        """Refuse a light field whose centre view is constant: every method matches the centre view's
+        texture, so there is no depth to estimate (e.g. a capture flat-fielded with itself as the white
+        frame, whose views are all 1.0)."""
+        c = self.centre_view
+        lo, hi = float(np.nanmin(c)), float(np.nanmax(c))
+        if not hi - lo > 1e-6:
+            hint = (" (after the flat field: is the white frame the capture itself, or is the capture saturated?)"
+                    if self.meta.get("format") == "iim-decode" else "")
+            raise InputError(f"the centre view is constant ({lo:.4g} everywhere): there is no texture to estimate "
+                             f"depth from{hint}")
+
     @property
     def views_present(self) -> np.ndarray:
         """(V, U) bool: the views this light field holds; all but a star-only folder's (`iimdepth.io.hci`)

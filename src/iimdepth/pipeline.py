@@ -501,6 +501,7 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
     largest interval a star of ``settings.n_views`` fits."""
     try:
         interval = lf.star_interval(settings.n_views, settings.interval)
+        lf.check_texture()
         if lf.disparity is not None:  # a GT that scores nothing: refused before the work, not after it
             check_ground_truth(lf.disparity, source=source)
         raw, confidence = method_estimate(method, lf, interval=interval)

@@ -53,6 +53,7 @@ td.num{text-align:right;font-variant-numeric:tabular-nums}
 .grid{display:flex;flex-wrap:wrap;gap:14px} figure{margin:0;max-width:100%} figure img{max-width:100%;height:auto;
 border:1px solid #eee;image-rendering:auto} figcaption{font-size:.85em;color:#555;max-width:420px}
 pre{background:#f7f7f7;padding:.6em;overflow:auto;font-size:.85em}
+.warn{background:#fff4e5;border:1px solid #f0b35a;padding:.3em .9em;margin:.8em 0}
 """
 
 
@@ -134,6 +135,8 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
         f"<p class='sub'>input <code>{_esc(inp.get('path', ''))}</code> ({_esc(inp.get('kind', ''))}"
         f"{', the bundled sample' if inp.get('bundled_default') else ''}); method <b>{_esc(method.get('name', ''))}</b>"
         f" ({_esc(method.get('choice', ''))}); iimdepth {_esc(result.get('iimdepth_version', ''))}</p>",
+        *([("<div class='warn'><b>Warnings</b><ul>" + "".join(f"<li>{_esc(w)}</li>" for w in inp["warnings"])
+             + "</ul></div>")] if inp.get("warnings") else []),
         "<h2>Summary</h2>",
         _table([
             ("views (rows x columns)", " x ".join(str(x) for x in inp.get("grid", []))),

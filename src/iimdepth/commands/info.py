@@ -62,12 +62,17 @@ def describe(path: Path) -> list[str]:
         a = read_pfm(path)
         return lines + [f"kind: PFM map, shape {a.shape}", f"values: {_range(a)}"]
     if path.name.lower().endswith((".ome.tif", ".ome.tiff")):
+        from iimdepth.errors import InputError
         from iimdepth.io.ome import read_ome_map
 
-        a, ome = read_ome_map(path)
-        size = f"{ome['pixel_size_um']:.4g} um per pixel" if ome["pixel_size_um"] else "no physical pixel size"
-        return lines + [f"kind: OME-TIFF map of {ome['quantity']}, {a.shape[1]} x {a.shape[0]} px, {size}",
-                        f"values: {_range(a)} {ome['unit'] or '(no unit)'}"]
+        try:
+            a, ome = read_ome_map(path)
+        except InputError:
+            ome = None  # not one 2-D map: described as an image below, which says what the file holds
+        if ome is not None and ome.get("unit") is not None:  # a map written by iimdepth (its annotation)
+            size = f"{ome['pixel_size_um']:.4g} um per pixel" if ome["pixel_size_um"] else "no physical pixel size"
+            return lines + [f"kind: OME-TIFF map of {ome['quantity']}, {a.shape[1]} x {a.shape[0]} px, {size}",
+                            f"values: {_range(a)} {ome['unit'] or '(no unit)'}"]
     from iimdepth.io.images import read_raw
 
     a = read_raw(path)

@@ -46,6 +46,10 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
             raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
                              f"estimates it in one go ('iimdepth decode' writes its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
+    try:
+        lf.check_texture()  # before the network is built
+    except InputError as exc:
+        raise naming(input_path, exc) from None
     # any registered network: the weights say which, and the output names it
     method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
                        tta=tta)

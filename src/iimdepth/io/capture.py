@@ -187,6 +187,10 @@ class Capture:
                 )
             if a.ndim == 3 and eia.ndim == 2:
                 raise InputError(f"the {name} frame has colour channels but the capture is grey")
+            if np.array_equal(a, eia):  # flat-fielded with itself every view is 1.0: no texture, no depth
+                what = "an empty, evenly lit field" if name == "white" else "the sensor with no light"
+                raise InputError(f"the {name} frame is the capture itself (identical pixels); a {name} frame is a "
+                                 f"shot of {what}")
             object.__setattr__(self, name, a)
         meta = dict(self.meta)
         meta.setdefault("white_level", _guess_level(eia))
@@ -303,7 +307,19 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
             raise InputError(f"{j}: not valid JSON ({exc})") from None
         if not isinstance(desc, dict) or "eia" not in desc:
             raise InputError(f"{j}: must be an object with an 'eia' file name")
+        for key in ("eia", "white", "dark", "gt_disparity"):
+            value = desc.get(key)
+            if not (value is None and key != "eia") and not (isinstance(value, str) and value.strip()):
+                raise InputError(f"{j}: {key!r} must name a file in the folder"
+                                 f"{'' if key == 'eia' else ' (or be null)'}, got {value!r}")
+        if not isinstance(desc.get("meta", {}), dict):
+            raise InputError(f"{j}: 'meta' must be an object ({{\"key\": value, ...}}), got {desc['meta']!r}")
         meta = dict(desc.get("meta", {}))
+        json_level = meta.get("white_level")
+        if json_level is not None and not (isinstance(json_level, (int, float)) and not isinstance(json_level, bool)
+                                           and 0 < json_level < float("inf")):
+            raise InputError(f"{j}: meta.white_level must be a positive number (the sensor's full scale, e.g. "
+                             f"4095 for 12-bit data), got {json_level!r}")
         if desc.get("gt_disparity"):
             from iimdepth.io.pfm import read_pfm
 
@@ -322,7 +338,8 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     dk, dk_src, dk_bits = _load(dark, "dark")
     if bits is not None:
         meta["bits"] = bits
-        meta["white_level"] = float(2**bits - 1)
+        # the file's full scale, unless capture.json gives the sensor's (12-bit data in 16-bit files)
+        meta["white_level"] = float(meta["white_level"]) if meta.get("white_level") else float(2**bits - 1)
     if white_level is not None:
         if not (isinstance(white_level, (int, float)) and white_level > 0):
             raise InputError(f"white_level must be a positive number, got {white_level!r}")
@@ -335,7 +352,11 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     try:
         return Capture(eia=eia, white=wh, dark=dk, meta=meta, disparity=gt)
     except InputError as exc:
-        raise InputError(f"{p}: {exc}") from None
+        msg = str(exc)
+        for name, src in (("white", wh_src), ("dark", dk_src)):  # name the frame's own file too
+            if src and f"{name} frame" in msg:
+                msg = f"{msg} (the {name} frame: {src})"
+        raise InputError(f"{p}: {msg}") from None
 
 
 def write_capture(

@@ -26,9 +26,7 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: not a file")
     try:
         if path.suffix.lower() in _TIFF:
-            import tifffile
-
-            a = tifffile.imread(path)
+            a = _read_tiff(path)
         else:
             # OpenCV, not Pillow: Pillow cannot write, and silently truncates on reading, 16-bit RGB PNG.
             # Python reads the bytes and OpenCV decodes them: cv2.imread segfaults on a str path whose
@@ -45,11 +43,44 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
     except Exception as exc:  # decoders raise many types; the user needs the file and the reason
         raise InputError(f"{path}: cannot read image ({type(exc).__name__}: {one_line(exc)})") from None
     a = np.asarray(a)
-    if a.ndim == 3 and a.shape[0] in (1, 3, 4) and a.shape[-1] not in (1, 3, 4):
-        a = np.moveaxis(a, 0, -1)  # planar TIFF
     if a.ndim not in (2, 3) or a.size == 0:
         raise InputError(f"{path}: expected a 2-D image (grey or RGB), got an array of shape {a.shape}")
     return a
+
+
+def _read_tiff(path: Path) -> np.ndarray:
+    """The first image of a TIFF as (H, W) or (H, W, C), by its axes (tifffile's series): samples (S)
+    and a 3- or 4-plane channel axis (C, planar RGB) are colour; a stack of pages, time points, planes or
+    other channel counts is refused, since one image is one frame here. Further images in the file
+    (a preview, another series) are left out with a warning."""
+    import warnings
+
+    import tifffile
+
+    with tifffile.TiffFile(path) as tif:
+        series = tif.series[0]
+        axes, shape = series.axes, tuple(series.shape)
+        stacked = [(ax, n) for ax, n in zip(axes, shape) if ax not in "YXS" and n > 1]
+        colour_planes = stacked == [("C", 3)] or stacked == [("C", 4)]
+        if stacked and not colour_planes:
+            what = ", ".join(f"{n} along {_TIFF_AXES.get(ax, ax)}" for ax, n in stacked)
+            raise InputError(f"{path}: a stack of images ({what}; TIFF axes {axes}, shape {shape}); "
+                             f"iimdepth reads one frame per file: save the frame to use on its own")
+        a = series.asarray()
+        if len(tif.series) > 1:
+            warnings.warn(f"{path}: holds {len(tif.series)} images; read the first ({axes} {shape}), "
+                          f"left out the others", stacklevel=3)
+    keep = [ax for ax, n in zip(axes, shape) if ax in "YXS" or (colour_planes and ax == "C")]
+    a = a.reshape([n for ax, n in zip(axes, shape) if ax in keep])
+    if keep and keep[0] in "CS" and len(keep) == 3:  # planar colour: channels last
+        a = np.moveaxis(a, 0, -1)
+    return a
+
+
+#: tifffile's axis letters, as a user reads them
+_TIFF_AXES = {"T": "time", "Z": "depth (z)", "C": "channels", "I": "pages", "Q": "pages", "P": "phases",
+              "A": "angles", "E": "lambda", "R": "tiles", "H": "lifetime histogram", "L": "exposures",
+              "V": "views", "M": "mosaic tiles"}
 
 
 def to_float(a: np.ndarray, *, name: str = "image") -> np.ndarray:

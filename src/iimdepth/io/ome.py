@@ -125,4 +125,7 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             values = m["Value"]["M"]
             for entry in values if isinstance(values, list) else [values]:
                 info[entry["K"]] = entry["value"]
-    return np.asarray(a, np.float32), info
+    a = np.squeeze(np.asarray(a))
+    if a.ndim != 2:  # a stack (time points, planes, channels): not one of the maps written here
+        raise InputError(f"{path}: holds an array of shape {a.shape}, not one 2-D map")
+    return a.astype(np.float32, copy=False), info

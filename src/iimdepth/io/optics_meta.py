@@ -20,6 +20,9 @@ __all__ = ["README_NAMES", "readme_optics", "find_readme_optics", "effective_pix
 #: File names of a capture folder's description whose "SUMMARY OF OPTICAL PARAMETERS" is read.
 README_NAMES = ("README", "README.txt", "README.md", "readme.txt")
 
+#: The README fields this module reads (a malformed value of one of them is an error, not the section's end).
+_FIELDS_READ = ("pixel-size", "pitch", "focal-length", "magnification", "na", "medium-index")
+
 _UNIT_UM = {"um": 1.0, "µm": 1.0, "micron": 1.0, "microns": 1.0, "mm": 1000.0, "nm": 1e-3}
 
 
@@ -46,13 +49,17 @@ def readme_optics(path: str | os.PathLike) -> dict | None:
             if values:
                 break  # the section ends at its first blank line
             continue
-        hit = re.match(r"\s*([A-Za-z][A-Za-z_-]*)\s+([-+0-9.eE]+)\s*(\S*)", line)
+        hit = re.match(r"\s*([A-Za-z][A-Za-z_-]*)\s+(\S+)\s*(\S*)", line)
         if hit is None:
             break
+        key = hit.group(1).lower().replace("_", "-")
         try:
-            values[hit.group(1).lower().replace("_", "-")] = (float(hit.group(2)), hit.group(3).lower())
+            values[key] = (float(hit.group(2)), hit.group(3).lower())
         except ValueError:
-            raise InputError(f"{path}: optical parameter line {line.strip()!r} has no number") from None
+            if key not in _FIELDS_READ:  # another kind of line: the section has ended (as before)
+                break
+            raise InputError(f"{path}: optical parameter line {line.strip()!r}: {hit.group(2)!r} is not a "
+                             f"number") from None
 
     def length_um(key: str) -> float:
         if key not in values:
