@@ -91,7 +91,7 @@ def test_registry_and_protocol():
     for name in METHODS:
         m = get_method(name)
         assert isinstance(m, DepthMethod) and m.name == name
-    with pytest.raises(InputError, match="bad options"):
+    with pytest.raises(InputError, match="unknown option nonsense; it takes disparity_range"):
         get_method("epi-st", nonsense=1)
     with pytest.raises(InputError, match="disparity_range"):
         get_method("cost-volume", disparity_range=(2, 1))

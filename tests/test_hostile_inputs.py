@@ -134,6 +134,23 @@ def _tiff(path: Path, a: np.ndarray, **kwargs) -> Path:
     return path
 
 
+def _tiff_views(folder: Path, view, n: int = 9) -> Path:
+    """A generic view folder (``view_RR_CC.tif``) of n x n float TIFF views, ``view(v, u)`` each."""
+    import tifffile
+
+    folder.mkdir(parents=True)
+    for v in range(n):
+        for u in range(n):
+            a = view(v, u)
+            tifffile.imwrite(folder / f"view_{v:02d}_{u:02d}.tif", a,
+                             photometric="rgb" if a.ndim == 3 and a.shape[-1] == 3 else "minisblack")
+    return folder
+
+
+def _textured(shape, scale=1.0, seed=0):
+    return lambda v, u: (np.random.default_rng(seed + 9 * v + u).uniform(0.2, 0.8, shape) * scale).astype(np.float32)
+
+
 def _folder(p: Path, *files: str) -> Path:
     """A folder holding `files` (a user's own, small text files)."""
     p.mkdir(parents=True, exist_ok=True)
@@ -207,8 +224,6 @@ CASES = [
                                       "--method", "epi-st", "--quiet"], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
     ("run-gt-all-inf", lambda i, t: (["run", str(_variant(i["hci"], t / "s5", _gt(np.inf))), "--out", str(t / "o"),
                                       "--method", "epi-st", "--quiet"], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
-    ("run-gt-too-small-to-score", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "--method", "epi-st",
-                                                 "--quiet"], ["scene"], [t / "o"]), 2),
     ("run-view-of-other-size", lambda i, t: (["run", str(_variant(i["hci"], t / "s6", lambda d: __import__(
         "iimdepth.io.images", fromlist=["x"]).write_image(d / "input_Cam007.png", np.zeros((10, 10, 3), np.float32)))),
         "--out", str(t / "o"), "--quiet"], ["input_Cam007.png"], [t / "o"]), 2),
@@ -249,7 +264,27 @@ CASES = [
     ("run-capture-json-white-level-text", lambda i, t: (["run", str(_variant(i["capture"], t / "c3", _capture_json(
         lambda d: d["meta"].update(white_level="lots")))), "--out", str(t / "o"), "--quiet"], ["capture.json"],
         [t / "o"]), 2),
-    ("run-tiff-stack", lambda i, t: (["run", str(_tiff(t / "stack.tif", np.zeros((5, 40, 40), np.uint16))), "--out",
+    ("run-float-views-in-0-255", lambda i, t: (["run", str(_tiff_views(t / "f255", _textured((24, 24, 3), 255.0))),
+                                                "--out", str(t / "o"), "--method", "cost-volume", "--quiet"],
+                                               ["view_00_00.tif: float pixel values"], [t / "o"]), 2),
+    ("run-view-with-nan", lambda i, t: (["run", str(_tiff_views(t / "fnan", lambda v, u: np.where(
+        np.eye(24, dtype=bool)[..., None] & (v == 2), np.nan, _textured((24, 24, 3))(v, u)).astype(np.float32))),
+        "--out", str(t / "o"), "--method", "cost-volume", "--quiet"], ["view_02_00.tif: 72 NaN"], [t / "o"]), 2),
+    ("run-uint32-views", lambda i, t: (["run", str(_tiff_views(t / "u32", lambda v, u: np.full((24, 24), 7, np.uint32))),
+                                        "--out", str(t / "o"), "--quiet"], ["uint32 pixels"], [t / "o"]), 2),
+    ("run-views-one-px-high", lambda i, t: (["run", str(_tiff_views(t / "thin", _textured((1, 40)))), "--out",
+                                             str(t / "o"), "--method", "cost-volume", "--quiet"],
+                                            ["thin: views of 40x1 px"], [t / "o"]), 2),
+    ("run-out-in-proc", lambda i, t: (["run", str(i["hci"]), "--out", "/proc/iimdepth_out", "--quiet"],
+                                      ["/proc/iimdepth_out"], []), 2),
+    ("run-min-confidence-leaves-nothing", lambda i, t: (["run", str(_hci(t / "s40", size=40)), "--out", str(t / "o"),
+                                                         "--method", "cost-volume", "--min-confidence", "1", "--quiet"],
+                                                        ["--min-confidence 1 leaves no pixel"], [t / "o"]), 2),
+    ("run-default-method-with-an-option-it-lacks", lambda i, t: (["run", str(i["hci"]), "--out", str(t / "o"), "-o",
+                                                                  "disparity_range=[-1, 1]", "--quiet"],
+                                                                 ["the default method is cnn3d2d-cv"], [t / "o"]), 2),
+    ("run-tiff-stack", lambda i, t: (["run", str(_tiff(t / "stack.tif", np.zeros((5, 40, 40), np.uint16),
+                                                       photometric="minisblack")), "--out",
                                       str(t / "o"), "--quiet"], ["stack.tif: a stack of images (5 along pages"],
                                      [t / "o"]), 2),
     # decode
@@ -296,6 +331,9 @@ CASES = [
                                              "--no-wmf", "--no-figures"], ["scene"], [t / "o"]), 2),
     ("evaluate-gt-all-nan", lambda i, t: (["evaluate", str(_variant(i["hci"], t / "s8", _gt(np.nan))), "--methods",
                                            "epi-st", "--out", str(t / "o")], ["gt_disp_lowres.pfm"], [t / "o"]), 2),
+    ("evaluate-interval-too-large", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "cost-volume", "--interval",
+                                                   "5", "--border", "0", "--out", str(t / "o")], ["the largest interval that fits is 1"],
+                                                  [t / "o"]), 2),
     ("evaluate-5x5-views", lambda i, t: (["evaluate", str(i["hci5"]), "--methods", "epi-st", "--border", "0",
                                           "--out", str(t / "o")], ["scene5"], [t / "o"]), 2),
     # info
@@ -359,6 +397,19 @@ def test_hostile_input_is_refused_in_one_line_naming_it(case, inputs, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == siblings, name  # no temporary left beside
 
 
+def test_a_scene_too_small_to_score_still_gets_its_depth(inputs, tmp_path):
+    """A 24x24 scene with GT: the HCI rules' 15 px border leaves no pixel to score, so run and predict
+    warn in one line and write the depth without scores (evaluate, whose job is the scores, refuses)."""
+    r = CliRunner().invoke(cli, ["run", str(inputs["hci"]), "--out", str(tmp_path / "o"), "--method", "epi-st",
+                                 "--quiet"])
+    assert r.exit_code == 0, r.output
+    warned = [line for line in r.stderr.splitlines() if line.startswith("iimdepth: warning:")]
+    assert len(warned) == 1 and "15 px" in warned[0] and "without scores" in warned[0]
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["ground_truth"] is None and any("15 px" in w for w in m["input"]["warnings"])
+    assert "without scores" in (tmp_path / "o" / "report.html").read_text()
+
+
 def test_one_line_joins_a_librarys_multi_line_message():
     from iimdepth.errors import one_line
 
@@ -413,7 +464,7 @@ def test_a_batch_with_a_failure_exits_1_and_finishes_the_others(inputs, tmp_path
     batch = tmp_path / "batch"
     batch.mkdir()
     _hci(batch / "good", seed=2, size=40)
-    _hci(batch / "bad", seed=2, size=24)  # its GT cannot be scored in a 15 px border
+    _gt(np.nan)(_hci(batch / "bad", seed=2, size=40))  # its GT: all NaN, of another size than the views
     out = tmp_path / "out"
     r = CliRunner().invoke(cli, ["run", str(batch), "--out", str(out), *_RUN, "--workers", "1"])
     assert r.exit_code == 1, r.output

@@ -109,7 +109,7 @@ def test_disparity_outputs_all_written(tmp_path, rng):
     paths = write_disparity_outputs(d, tmp_path / "out", "disp")
     assert set(paths) == {"pfm", "tiff", "png16", "colour"}
     np.testing.assert_array_equal(read_pfm(paths["pfm"]), d)
-    np.testing.assert_array_equal(read_image(paths["tiff"])[..., 0], d)
+    np.testing.assert_array_equal(read_raw(paths["tiff"]), d)
     colour = read_raw(paths["colour"])
     assert colour.ndim == 3 and colour.shape[0] >= 32 and colour.shape[1] > 48  # map plus a colour bar
     # no temporary files are left behind

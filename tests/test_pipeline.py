@@ -434,6 +434,13 @@ def test_batch_skips_finished_and_survives_a_bad_capture(tmp_path):
     assert json.loads((tmp_path / "out" / "batch.json").read_text())["failed"][0]["input"].endswith("broken")
     again = run_batch(root, tmp_path / "out", settings, workers=1)
     assert len(again["skipped"]) == 2 and len(again["failed"]) == 1 and not again["complete"]
+    # other settings: the finished results are not theirs, so the inputs run again (and are replaced)
+    other = RunSettings(method="epi-st", wmf=False, progress=False)
+    assert not is_finished(tmp_path / "out" / "cap6", other.to_dict())
+    redo = run_batch(root, tmp_path / "out", other, workers=1)
+    assert len(redo["complete"]) == 2 and not redo["skipped"]
+    m = json.loads((tmp_path / "out" / "cap6" / "metrics.json").read_text())
+    assert m["method"]["name"] == "epi-st" and m["wmf"]["applied"] is False
 
 
 @pytest.mark.slow

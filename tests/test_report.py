@@ -82,6 +82,18 @@ def test_report_shows_the_inputs_warnings_first():
     assert html.index("Warnings") < html.index("<h2>Summary</h2>")
 
 
+def test_report_of_a_path_that_is_not_utf8(tmp_path):
+    """A Linux folder name need not be UTF-8 (Python holds its bytes as surrogates): the page is written,
+    the name shown with U+FFFD."""
+    import os
+
+    r = _result()
+    r["input"]["path"] = os.fsdecode(b"/data/bad\xff\xfename")
+    path = write_report(tmp_path / "report.html", r)
+    text = path.read_text(encoding="utf-8")
+    assert "bad\ufffd\ufffdname" in text
+
+
 def test_write_report_atomic(tmp_path):
     p = write_report(tmp_path / "sub" / "report.html", _result(), None)
     assert p.read_text(encoding="utf-8").startswith("<!DOCTYPE html>")

@@ -2,8 +2,8 @@
 Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. one started by
 dask-jobqueue on an HPC system).
 
-Finished outputs (`iimdepth.pipeline.is_finished`) are skipped, a failing input is reported while the
-others go on, and ``batch.json`` in the output root lists what was complete, skipped, failed and
+Finished outputs made with the same settings (`iimdepth.pipeline.is_finished`) are skipped, a failing
+input is reported while the others go on, and ``batch.json`` in the output root lists what was complete, skipped, failed and
 ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a warning). Exit codes
 of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when some failed (the
 others still finish), 2 when the batch itself is refused before any input runs. Each
@@ -171,13 +171,13 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     todo = []
     for item, name in zip(items, names):
         out = out_root / name
-        if not force and is_finished(out):
+        item_settings = {**settings.to_dict(), "progress": False}
+        if item.is_file():  # the folder's own calibration frames, where none are given
+            item_settings["white"] = settings.white or (str(own_white) if own_white else None)
+            item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
+        if not force and is_finished(out, item_settings):  # done, and with these settings
             summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
         else:
-            item_settings = {**settings.to_dict(), "progress": False}
-            if item.is_file():  # the folder's own calibration frames, where none are given
-                item_settings["white"] = settings.white or (str(own_white) if own_white else None)
-                item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
             todo.append((str(item), str(out), item_settings))
     bar = tqdm(total=len(todo), desc="batch", unit="input", disable=not settings.progress or None)
     if scheduler == DEFAULT_SCHEDULER and (workers == 1 or len(todo) <= 1):

@@ -333,6 +333,8 @@ def evaluate(
     if len(set(names)) != len(names):
         raise InputError(f"two scenes share a name: {', '.join(names)}")
 
+    from iimdepth.methods import star_views
+
     rows: list[Row] = []
     loaded: dict[str, LightField] = {}
     kinds: dict[str, str] = {}
@@ -362,6 +364,13 @@ def evaluate(
             gt = lf.disparity
             signal = captures.signal(lf) if capture else None
             scene_objs = captures.methods(objs) if capture else objs
+            if interval is not None and not capture:  # --interval checked as run checks it, before any work
+                try:
+                    for m in scene_objs:
+                        if star_views(m):
+                            lf.star_interval(star_views(m), interval)
+                except InputError as exc:
+                    raise naming(src if not isinstance(src, LightField) else name, exc) from None
 
             def scored(d, m, conf, truth=gt, used=interval):
                 out = score(d, truth, border=border)

@@ -121,10 +121,27 @@ def get_method(name: str, **options: Any) -> DepthMethod:
     """Instantiate the method registered as `name` with keyword `options` (an unknown or ill-typed
     option is an `InputError` naming the method)."""
     factory = _factory(name)
+    known = option_names(name)
+    unknown = sorted(set(options) - set(known)) if known is not None else []
+    if unknown:
+        raise InputError(f"{name}: unknown option{'s' * (len(unknown) > 1)} {', '.join(unknown)}; it takes "
+                         f"{', '.join(known) or 'none'}")
     try:
         return factory(**options)
     except TypeError as exc:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
+
+
+def option_names(name: str) -> list[str] | None:
+    """The keyword options the factory of method `name` takes, from its signature (None where it takes
+    any keyword or has no signature to read)."""
+    try:
+        params = inspect.signature(_factory(name)).parameters.values()
+    except (TypeError, ValueError):
+        return None
+    if any(p.kind == p.VAR_KEYWORD for p in params):
+        return None
+    return sorted(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
 
 
 def accepts(name: str, option: str) -> bool:

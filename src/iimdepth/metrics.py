@@ -72,6 +72,15 @@ def evaluation_mask(
 def check_ground_truth(gt: np.ndarray, *, border: int = HCI_BORDER, source: str = "ground truth") -> None:
     """Refuse, when the input is read (before any estimate), a GT map that leaves no pixel to score:
     no finite value, or none inside the `border`. `source` names the input in the message."""
+    why = unscored_ground_truth(gt, border=border, source=source)
+    if why is not None:
+        raise InputError(why)
+
+
+def unscored_ground_truth(gt: np.ndarray, *, border: int = HCI_BORDER, source: str = "ground truth") -> str | None:
+    """Why a GT map of a scene too small for the `border` scores nothing (a sentence naming `source`),
+    or None where it can be scored. A GT with no finite value at all is a broken file: `InputError`.
+    `run` and `predict` warn with the sentence and go on without the scores; `evaluate` refuses."""
     ref = _as_map(gt, "gt")
     finite = np.isfinite(ref)
     if not finite.any():
@@ -79,10 +88,11 @@ def check_ground_truth(gt: np.ndarray, *, border: int = HCI_BORDER, source: str 
     try:
         inside = evaluation_mask(ref.shape, border=border)
     except InputError as exc:
-        raise InputError(f"{source}: the ground truth cannot be scored ({exc})") from None
+        return f"{source}: the ground truth cannot be scored ({exc})"
     if not (inside & finite).any():
-        raise InputError(f"{source}: no ground-truth pixel left to evaluate ({ref.shape[1]}x{ref.shape[0]} px, "
-                         f"{border} px border, {int(finite.sum())} finite values)")
+        return (f"{source}: no ground-truth pixel left to evaluate ({ref.shape[1]}x{ref.shape[0]} px, "
+                f"{border} px border, {int(finite.sum())} finite values)")
+    return None
 
 
 def errors(

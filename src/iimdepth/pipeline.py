@@ -66,7 +66,8 @@ from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
 from iimdepth.methods import accepts, available, get_method, star_views
 from iimdepth.methods import estimate as method_estimate
-from iimdepth.metrics import check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density
+from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
+                              unscored_ground_truth)
 from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
 from iimdepth.refine import default_radius, weighted_median
@@ -415,6 +416,16 @@ def views_read(method: Any) -> int | None:
     return star_views(method)
 
 
+def _builds_without(candidate: str) -> bool:
+    """Whether method `candidate` can be built with its own defaults (then a failure with the user's options
+    is theirs to fix, not a reason to fall back to another method)."""
+    try:
+        get_method(candidate)
+    except (IimdepthError, OSError, ImportError):
+        return False
+    return True
+
+
 def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None,
                   n_views: int | None = None) -> tuple[Any, dict]:
     """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
@@ -454,6 +465,10 @@ def choose_method(name: str | None, options: dict | None = None, *, kind: str | 
         try:
             method, extra = build(candidate)
         except (IimdepthError, OSError, ImportError) as exc:
+            if (options or n_views is not None) and isinstance(exc, InputError) and _builds_without(candidate):
+                # the user's own options do not fit the default: say so, rather than run another method
+                raise InputError(f"{exc} (the default method is {candidate}; --method chooses one that takes "
+                                 f"these options)") from None
             reasons.append(f"{candidate}: {exc}")
             continue
         why = "default" if not reasons else "default fallback (" + "; ".join(reasons) + ")"
@@ -501,6 +516,9 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
     largest interval a star of ``settings.n_views`` fits."""
     try:
         interval = lf.star_interval(settings.n_views, settings.interval)
+        if min(lf.size) < 2:  # checked before the work: the point cloud is a surface of pixel quads
+            raise InputError(f"views of {lf.size[1]}x{lf.size[0]} px; run needs at least 2x2 px per view "
+                             f"(predict writes the disparity of thinner views)")
         lf.check_texture()
         if lf.disparity is not None:  # a GT that scores nothing: refused before the work, not after it
             check_ground_truth(lf.disparity, source=source)
@@ -556,6 +574,10 @@ def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, u
         kept = np.ones(confident.shape, bool) if signal is None else signal
         low = int((kept & ~confident).sum())
         mask = kept & confident
+        if not mask.any():  # refused, not an empty cloud and blank renders
+            raise InputError(f"--min-confidence {settings.min_confidence:g} leaves no pixel for the point cloud "
+                             f"(the confidence reaches {float(confidence[kept].max()) if kept.any() else 0:.3f}); "
+                             f"lower it")
     colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
     cloud = point_cloud(xyz, colours, mask=mask, unit=unit)
     dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=unit)
@@ -701,15 +723,27 @@ def legacy_result_entries(out_dir: Path) -> set[str] | None:
     return {*outputs, *(f"{o}.json" for o in outputs), METRICS_NAME, "report.html"}  # + 16-bit PNGs' scales
 
 
-def is_finished(out_dir: str | os.PathLike) -> bool:
-    """True when `out_dir` holds the ``metrics.json`` of a complete run."""
+def is_finished(out_dir: str | os.PathLike, settings: dict | None = None) -> bool:
+    """True when `out_dir` holds the ``metrics.json`` of a complete run, and, where `settings` (a
+    `RunSettings.to_dict`) are given, one made with those settings (progress bars aside): a batch rerun
+    with another method or options redoes its inputs instead of keeping results of the old ones."""
     p = Path(out_dir) / METRICS_NAME
     if not p.is_file():
         return False
     try:
-        return json.loads(p.read_text()).get("status") == "complete"
+        record = json.loads(p.read_text())
     except (ValueError, OSError):
         return False
+    if not isinstance(record, dict) or record.get("status") != "complete":
+        return False
+    if settings is None:
+        return True
+
+    def comparable(d) -> dict:
+        d = json.loads(json.dumps(to_jsonable(d)))
+        return {k: v for k, v in d.items() if k != "progress"} if isinstance(d, dict) else {}
+
+    return comparable(record.get("settings", {})) == comparable(settings)
 
 
 def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settings: RunSettings | None = None) -> RunResult:
@@ -750,6 +784,11 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         with stages("load"):
             loaded = load_input(src, settings)
             lf = loaded.lightfield
+            if lf.disparity is not None:  # a scene too small for the HCI border: depth yes, scores no
+                why = unscored_ground_truth(lf.disparity, source=str(src))
+                if why is not None:
+                    loaded.info.setdefault("warnings", []).append(f"{why}; the depth is made without scores")
+                    lf = dataclasses.replace(lf, disparity=None)
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
         with stages("estimate"):

@@ -223,7 +223,8 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
     parts.append("<h2>Files</h2>")
     parts.append(_table(sorted((result.get("outputs") or {}).items())))
     parts.append("</body></html>")
-    return "\n".join(parts)
+    # a Linux file name need not be UTF-8 (Python holds its bytes as surrogates): shown with U+FFFD instead
+    return "\n".join(parts).encode("utf-8", "surrogateescape").decode("utf-8", "replace")
 
 
 def write_report(path: str | os.PathLike, result: dict, figure_dir: str | os.PathLike | None = None) -> Path:

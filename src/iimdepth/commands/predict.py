@@ -6,6 +6,7 @@ Writes ``disparity.pfm``, ``disparity.tif``, ``disparity.png`` (16-bit + JSON sc
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -53,10 +54,13 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
     # any registered network: the weights say which, and the output names it
     method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
                        tta=tta)
-    if lf.disparity is not None:  # a GT that scores nothing is refused before the network runs
-        from iimdepth.metrics import check_ground_truth
+    if lf.disparity is not None:  # a broken GT is refused before the network runs; a tiny scene's is not scored
+        from iimdepth.metrics import unscored_ground_truth
 
-        check_ground_truth(lf.disparity, source=str(input_path))
+        why = unscored_ground_truth(lf.disparity, source=str(input_path))
+        if why is not None:
+            click.echo(f"iimdepth: warning: {why}; the depth is made without scores", err=True)
+            lf = dataclasses.replace(lf, disparity=None)
     t0 = time.perf_counter()
     try:
         d = method.estimate(lf, interval=interval)

@@ -133,5 +133,5 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     elif c.get("reason"):
         click.echo(f"  held-out views MAE: none ({c['reason']})")
     for w in m["input"].get("warnings", []) or []:
-        click.echo(f"  warning: {w}", err=True)
+        click.echo(f"iimdepth: warning: {w}", err=True)
     click.echo(f"  {m['timings_s']['total']:.2f} s; report: {result.out_dir / 'report.html'}")

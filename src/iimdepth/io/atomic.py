@@ -97,7 +97,19 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") ->
     for p in ([target] if target.is_dir() else []) + [base]:  # the folder, and its parent for the swap
         if not os.access(p, os.W_OK | os.X_OK):
             raise InputError(f"{target}: the {what} cannot be written ({p} is read-only)")
+    _probe(base, target, what)
     return target
+
+
+def _probe(base: Path, target: Path, what: str) -> None:
+    """Create and remove a hidden folder in `base`: permissions do not tell everything (/proc and other
+    pseudo file systems refuse new entries to root too), and this must fail before the work, not after."""
+    import tempfile
+
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".iimdepth-probe-", dir=base))
+    except OSError as exc:
+        raise InputError(f"{target}: the {what} cannot be written ({base}: {exc.strerror or exc})") from None
 
 
 def check_output_file(path: str | os.PathLike, *, what: str = "output file") -> Path:
@@ -111,6 +123,7 @@ def check_output_file(path: str | os.PathLike, *, what: str = "output file") -> 
         raise InputError(f"{target}: the {what} lies below {base}, which is not a folder")
     if not os.access(base, os.W_OK | os.X_OK):
         raise InputError(f"{target}: the {what} cannot be written ({base} is read-only)")
+    _probe(base, target, what)
     return target
 
 

@@ -100,11 +100,24 @@ def to_float(a: np.ndarray, *, name: str = "image") -> np.ndarray:
 
 
 def read_image(path: str | os.PathLike, *, channels: str = "keep") -> np.ndarray:
-    """Read an image as float32 (H, W, C) with C in {1, 3}; alpha is dropped.
+    """Read a view as float32 (H, W, C) with C in {1, 3}; alpha is dropped.
 
     ``channels``: ``"keep"`` (grey stays 1 channel), ``"rgb"`` (grey is repeated) or ``"grey"``.
+    Refused, naming the file: NaN or infinite pixels, float values far outside 0..1 (a 0..255 float
+    TIFF would be read as a blown-out view), and integers wider than 16 bits (read as fractions of
+    their full scale they would be black).
     """
     a = read_raw(path)
+    if np.issubdtype(a.dtype, np.integer) and a.dtype.itemsize > 2:
+        raise InputError(f"{path}: {a.dtype} pixels; views must be 8- or 16-bit integers, or float in 0..1")
+    if np.issubdtype(a.dtype, np.floating):
+        finite = np.isfinite(a)
+        if not finite.all():
+            raise InputError(f"{path}: {int((~finite).sum())} NaN or infinite pixels in a view")
+        lo, hi = float(a.min()), float(a.max())
+        if hi > 1.5 or lo < -0.5:  # a little outside 0..1 is rounding or a bright highlight
+            raise InputError(f"{path}: float pixel values {lo:.4g} .. {hi:.4g}; float views must lie in 0..1 "
+                             f"(divide by 255 or 65535, or save the view as an 8- or 16-bit image)")
     if a.ndim == 2:
         a = a[..., None]
     if a.shape[-1] == 4:
