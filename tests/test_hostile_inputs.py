@@ -348,6 +348,12 @@ CASES = [
                                                                metadata={"axes": "TYX"}))], ["series.ome.tif"], []), 2),
     ("predict-constant-views", lambda i, t: (["predict", str(_variant(i["hci"], t / "flat", _constant_views)),
                                               "--out", str(t / "o")], ["constant"], [t / "o"]), 2),
+    ("run-cfg-is-a-folder", lambda i, t: (["run", str(_variant(i["hci"], t / "s10", lambda d: (
+        (d / "parameters.cfg").unlink(), (d / "parameters.cfg").mkdir()))), "--out", str(t / "o"), "--quiet"],
+        ["parameters.cfg: not a file"], [t / "o"]), 2),
+    ("run-cfg-fractional-grid", lambda i, t: (["run", str(_variant(i["hci"], t / "s11", _cfg_value("num_cams_x", "9.7"))),
+                                               "--out", str(t / "o"), "--quiet"], ["num_cams_y / num_cams_x"],
+                                              [t / "o"]), 2),
     ("info-cfg-not-ini", lambda i, t: (["info", str(_variant(i["hci"], t / "s9", lambda d: (d / "parameters.cfg")
                                                              .write_text("garbage\n[x]\n= =")))],
                                        ["parameters.cfg"], []), 2),
@@ -408,6 +414,17 @@ def test_a_scene_too_small_to_score_still_gets_its_depth(inputs, tmp_path):
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert m["ground_truth"] is None and any("15 px" in w for w in m["input"]["warnings"])
     assert "without scores" in (tmp_path / "o" / "report.html").read_text()
+
+
+def test_a_cfg_of_another_image_size_is_warned_about(inputs, tmp_path):
+    """parameters.cfg says 512x512 px, the views are 24x24: depth takes them as a crop of that sensor, and
+    run says so (a resized scene would need the cfg corrected)."""
+    scene = _variant(inputs["hci"], tmp_path / "s", lambda d: [_cfg_value(k, "512")(d) for k in
+                                                              ("image_resolution_x_px", "image_resolution_y_px")])
+    r = CliRunner().invoke(cli, ["run", str(scene), "--out", str(tmp_path / "o"), "--method", "epi-st", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert any("gives 512x512 px, the views are 24x24" in line for line in r.stderr.splitlines()
+               if line.startswith("iimdepth: warning:"))
 
 
 def test_one_line_joins_a_librarys_multi_line_message():

@@ -67,7 +67,7 @@ def test_decode_user_errors_write_nothing(capture_dir, tmp_path):
         (("--pitch", "2"), "below the smallest"),
         (("--pitch", "5000"), "too large"),
         (("--lattice", tmp_path / "nope.json"), "no such lattice file"),
-        (("--white-level", "-3"), "white_level must be a positive"),
+        (("--white-level", "-3"), "white_level (--white-level) must be a positive"),
     ]
     for extra, msg in cases:
         out = tmp_path / "o"

@@ -119,6 +119,25 @@ def test_bad_pitch_hints():
         estimate_lattice(white, pitch_hint=500.0)
 
 
+def test_a_hint_at_a_harmonic_warns_and_one_far_off_names_the_hint():
+    """A --pitch hint near half the pitch fits a finer lattice: it is kept (the user asked for it) but
+    warned about (as a hint near the diagonal is: antleg at 20 px, 2026-12-18); a hint near no lattice says so and names --pitch; the right
+    hint gives no warning."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    white = simulate_capture(_lf(size=48), pitch=12.0, seed=1).white
+    with pytest.warns(InputWarning, match="may be a harmonic or the diagonal"):  # antleg's diagonal too (audit)
+        lat = estimate_lattice(white, pitch_hint=6.0)
+    assert abs(lat.pitch - 6.0) < 0.1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InputWarning)
+        assert abs(estimate_lattice(white, pitch_hint=12.3).pitch - 12.0) < 0.01
+    with pytest.raises(InputError, match=r"no lens lattice near the hinted pitch 16 px \(--pitch"):
+        estimate_lattice(white, pitch_hint=16.0)
+
+
 def test_pitch_below_three_pixels_is_rejected():
     yy, xx = np.mgrid[0:256, 0:256]
     fine = (np.cos(2 * np.pi * xx / 2.5) + 1) * (np.cos(2 * np.pi * yy / 2.5) + 1)

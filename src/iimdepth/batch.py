@@ -153,7 +153,7 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder")
     if not isinstance(workers, int) or workers < 1:
-        raise InputError(f"workers must be a positive integer, got {workers!r}")
+        raise InputError(f"workers (--workers) must be a positive integer, got {workers!r}")
     check_output_dir(out_root, what="batch output folder")
 
     own = folder_frames(folder)  # frames known by name are never inputs; used where none are given

@@ -201,26 +201,26 @@ class RunSettings:
         elif given is not None and given != self.n_views:
             raise InputError(f"--views {self.n_views} and -o n_views={given} disagree; give one")
         if self.wmf_radius is not None and (not isinstance(self.wmf_radius, int) or self.wmf_radius < 1):
-            raise InputError(f"wmf_radius must be a positive integer, got {self.wmf_radius!r}")
+            raise InputError(f"wmf_radius (--wmf-radius) must be a positive integer, got {self.wmf_radius!r}")
         if not self.wmf_sigma > 0:
             raise InputError(f"wmf_sigma must be positive, got {self.wmf_sigma!r}")
         if not isinstance(self.n_views, int) or self.n_views < 3 or self.n_views % 2 == 0:
-            raise InputError(f"n_views must be an odd integer >= 3, got {self.n_views!r}")
+            raise InputError(f"n_views (--views) must be an odd integer >= 3, got {self.n_views!r}")
         if self.interval is not None and (not isinstance(self.interval, int) or self.interval < 1):
-            raise InputError(f"interval must be a positive integer, got {self.interval!r}")
+            raise InputError(f"interval (--interval) must be a positive integer, got {self.interval!r}")
         if not isinstance(self.densify_levels, int) or not 1 <= self.densify_levels <= 3:
-            raise InputError(f"densify_levels must be 1, 2 or 3, got {self.densify_levels!r}")
+            raise InputError(f"densify_levels (--densify-levels) must be 1, 2 or 3, got {self.densify_levels!r}")
         if not isinstance(self.render_size, int) or not 64 <= self.render_size <= 4096:
-            raise InputError(f"render_size must be an integer from 64 to 4096, got {self.render_size!r}")
+            raise InputError(f"render_size (--render-size) must be an integer from 64 to 4096, got {self.render_size!r}")
         if self.pitch is not None and not self.pitch > 0:
-            raise InputError(f"pitch must be a positive number of pixels, got {self.pitch!r}")
+            raise InputError(f"pitch (--pitch) must be a positive number of pixels, got {self.pitch!r}")
         if self.min_signal is not None and not (isinstance(self.min_signal, (int, float)) and 0 <= self.min_signal < 1):
-            raise InputError(f"min_signal must be a fraction in [0, 1), got {self.min_signal!r}")
+            raise InputError(f"min_signal (--min-signal) must be a fraction in [0, 1), got {self.min_signal!r}")
         if self.min_confidence is not None and not (
                 isinstance(self.min_confidence, (int, float)) and 0 <= self.min_confidence <= 1):
-            raise InputError(f"min_confidence must be a number in [0, 1], got {self.min_confidence!r}")
+            raise InputError(f"min_confidence (--min-confidence) must be a number in [0, 1], got {self.min_confidence!r}")
         if self.balance not in ("auto", "on", "off"):
-            raise InputError(f"balance must be 'auto', 'on' or 'off', got {self.balance!r}")
+            raise InputError(f"balance (--balance) must be 'auto', 'on' or 'off', got {self.balance!r}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -274,6 +274,12 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
                      f"disparity pixels (give --optics for micrometres)")
     elif params:  # invalid cfg values are an error naming the cfg, never depth in pixels in silence
         optics = optics_from_hci_params(params, source=str(p / "parameters.cfg"))
+        intr = params.get("intrinsics", {})
+        cfg_size = (intr.get("image_resolution_y_px"), intr.get("image_resolution_x_px"))
+        if tuple(lf.size) != cfg_size:  # a crop keeps the cfg's pixel size; resized views would not
+            notes.append(f"{p / 'parameters.cfg'}: gives {cfg_size[1]}x{cfg_size[0]} px, the views are "
+                         f"{lf.size[1]}x{lf.size[0]}; depth takes them as a crop of that sensor (its pixel size); "
+                         f"if they were resized, correct image_resolution_x_px / _y_px")
     return LoadedInput(lightfield=lf, kind=kind, source=str(p), optics=optics,
                        info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
                              **({"warnings": notes} if notes else {})})

@@ -333,6 +333,26 @@ def _hann2(h: int, w: int) -> np.ndarray:
     return (np.hanning(h)[:, None] * np.hanning(w)[None, :]).astype(np.float32)
 
 
+def _warn_if_harmonic(img: np.ndarray, period: float, hint: float, pmax: float, prominence: float, name: str) -> None:
+    """Warn when the image is periodic at a longer period than the one a `--pitch` hint made the fit take:
+    a hint near a harmonic (pitch / 2) or the diagonal (pitch / sqrt 2) of the lattice finds a finer,
+    wrong one, whose views are nonsense."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    free = [p for p in _spectral_peaks(img, MIN_PITCH * 0.8, pmax) if p[2] >= prominence]
+    if not free:
+        return
+    top = max(p[3] for p in free)
+    longest = 1.0 / min(float(np.hypot(p[0], p[1])) for p in free if p[3] >= 0.05 * top)
+    if longest > 1.2 * period:
+        warnings.warn(f"{name}: the --pitch hint {hint:g} px gave a lattice of {period:.2f} px, but the image is "
+                      f"periodic at {longest:.2f} px too (strong peaks): the hint may be a harmonic or the "
+                      f"diagonal of the lens pitch; leave --pitch out to let the fit choose", InputWarning,
+                      stacklevel=3)
+
+
 def _spectral_peaks(img: np.ndarray, pmin: float, pmax: float, fmin_override=None, fmax_override=None):
     """Whitened power-spectrum peaks ``(fx, fy, prominence)`` of `img` with periods in [pmin, pmax],
     one of each +-f pair (fy > 0, or fy == 0 and fx > 0), strongest first."""
@@ -558,7 +578,7 @@ def estimate_lattice(
     pmax_image = min(h, w) / 3.0
     if pitch_hint is not None:
         if not (isinstance(pitch_hint, (int, float, np.floating)) and math.isfinite(pitch_hint)):
-            raise InputError(f"pitch_hint must be a number, got {pitch_hint!r}")
+            raise InputError(f"the lens pitch hint (--pitch) must be a number, got {pitch_hint!r}")
         if pitch_hint < MIN_PITCH:
             raise InputError(f"pitch {pitch_hint} px is below the smallest supported pitch of {MIN_PITCH} px")
         if pitch_hint > pmax_image:
@@ -581,6 +601,12 @@ def estimate_lattice(
     strong = [p for p in peaks if p[2] >= PROMINENCE]
     if len(strong) < 2:
         best = max((p[2] for p in peaks), default=0.0)
+        if pitch_hint is not None:
+            raise InputError(
+                f"no lens lattice near the hinted pitch {pitch_hint:g} px (--pitch; periods "
+                f"{0.85 * pitch_hint:.1f}-{1.15 * pitch_hint:.1f} px searched) in {name}: strongest peak there "
+                f"{best:.0f}x the background, need {PROMINENCE:.0f}x; check the hint, or leave --pitch out to "
+                f"search every pitch")
         raise InputError(
             f"no lens lattice found in {name}: the spectrum has no periodic peaks (strongest "
             f"{best:.0f}x the background, need {PROMINENCE:.0f}x); is it noise, flat, or out of focus?"
@@ -589,6 +615,8 @@ def estimate_lattice(
     cand = [np.array(p[:2]) for p in strong if p[3] >= 0.05 * top]  # by power: the fundamentals
     cand.sort(key=lambda v: np.hypot(*v))
     k1 = cand[0]
+    if pitch_hint is not None:
+        _warn_if_harmonic(coarse, 1.0 / float(np.hypot(*k1)), pitch_hint, pmax_image, PROMINENCE, name)
     k2 = None
     for v in cand[1:]:
         cosang = abs(np.dot(k1, v)) / (np.hypot(*k1) * np.hypot(*v))
@@ -620,7 +648,7 @@ def estimate_lattice(
     ky = ky if ky[1] > 0 else -ky
     pitch0 = 1.0 / np.hypot(*kx)
     if pitch0 < MIN_PITCH:
-        raise InputError(f"{name}: lens pitch {pitch0:.2f} px is below the supported minimum of {MIN_PITCH} px")
+        raise InputError(f"{name}: lens pitch {pitch0:.3f} px is below the supported minimum of {MIN_PITCH} px")
     tile = int(max(64, min(8 * pitch0 * 1.0, min(h, w) / 2)))
     keep = _tile_keep(img, tile, pitch0)
     lim = 1.0 / max(ch, cw)

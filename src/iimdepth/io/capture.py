@@ -342,7 +342,7 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         meta["white_level"] = float(meta["white_level"]) if meta.get("white_level") else float(2**bits - 1)
     if white_level is not None:
         if not (isinstance(white_level, (int, float)) and white_level > 0):
-            raise InputError(f"white_level must be a positive number, got {white_level!r}")
+            raise InputError(f"white_level (--white-level) must be a positive number, got {white_level!r}")
         meta["white_level"] = float(white_level)
     level = meta.get("white_level") or _guess_level(np.asarray(eia, np.float32))
     wh = _in_eia_units(wh, wh_bits, bits, level, "white", meta)

@@ -123,9 +123,16 @@ def read_hci(path: str | os.PathLike) -> LightField:
 
     cfg_path = folder / CFG_NAME
     params: dict = {}
+    if cfg_path.exists() and not cfg_path.is_file():
+        raise InputError(f"{cfg_path}: not a file (the scene's camera parameters belong in it)")
     if cfg_path.is_file():
         params = read_cfg(cfg_path)
-        n_v, n_u = int(params["extrinsics"]["num_cams_y"]), int(params["extrinsics"]["num_cams_x"])
+        grid = [params["extrinsics"]["num_cams_y"], params["extrinsics"]["num_cams_x"]]
+        if not all(isinstance(n, (int, float)) and not isinstance(n, bool) and n >= 1 and float(n).is_integer()
+                   for n in grid):
+            raise InputError(f"{cfg_path}: num_cams_y / num_cams_x must be positive whole numbers, got "
+                             f"{grid[0]!r} / {grid[1]!r}")
+        n_v, n_u = (int(n) for n in grid)
     else:
         side = int(round(np.sqrt(len(cams))))
         if side * side != len(cams):
