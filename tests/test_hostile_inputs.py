@@ -427,6 +427,28 @@ def test_a_cfg_of_another_image_size_is_warned_about(inputs, tmp_path):
                if line.startswith("iimdepth: warning:"))
 
 
+def test_views_named_otherwise_run_with_pattern_and_a_failed_batch_of_them_says_so(inputs, tmp_path):
+    """Views named img-V-U.png are no layout run detects: as a folder of images they fail as captures, and
+    run says --pattern would read them; with --pattern they are one light field."""
+    import shutil
+
+    folder = tmp_path / "odd"
+    folder.mkdir()
+    for i in range(81):
+        shutil.copy(inputs["hci"] / f"input_Cam{i:03d}.png", folder / f"img-{i // 9}-{i % 9}.png")
+    r = CliRunner().invoke(cli, ["run", str(folder), "--out", str(tmp_path / "b"), *_RUN])
+    assert r.exit_code == 1
+    assert "--pattern 'img-{v}-{u}.png'" in r.stderr
+    r = CliRunner().invoke(cli, ["run", str(folder), "--pattern", "img-{v}-{u}.png", "--out", str(tmp_path / "o"),
+                                 *_RUN])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["input"]["kind"] == "views" and m["input"]["grid"] == [9, 9] and m["settings"]["pattern"]
+    r = CliRunner().invoke(cli, ["run", str(inputs["eia"]), "--pattern", "img-{v}-{u}.png", "--out",
+                                 str(tmp_path / "p"), *_RUN])
+    assert r.exit_code == 2 and "not a folder" in r.stderr
+
+
 def test_one_line_joins_a_librarys_multi_line_message():
     from iimdepth.errors import one_line
 
@@ -463,6 +485,7 @@ def test_a_batch_with_a_symlink_loop_runs_the_good_inputs_and_names_the_loop(inp
     batch.mkdir()
     _hci(batch / "good", seed=2, size=40)
     os.symlink("loop", batch / "loop")
+    os.symlink(batch, batch / "self")  # a link back to the batch folder: a loop that resolves
     out = tmp_path / "out"
     from iimdepth.errors import InputWarning
 
@@ -471,10 +494,10 @@ def test_a_batch_with_a_symlink_loop_runs_the_good_inputs_and_names_the_loop(inp
     assert r.exit_code == 0, r.output
     assert "Traceback" not in r.output
     warned = [str(w.message) for w in caught if "loop" in str(w.message)]
-    assert len(warned) == 1 and "symbolic link loop" in warned[0] and "\n" not in warned[0]
+    assert len(warned) == 2 and all("symbolic link loop" in w and "\n" not in w for w in warned)
     summary = json.loads((out / "batch.json").read_text())
     assert [Path(x["input"]).name for x in summary["complete"]] == ["good"]
-    assert [Path(x["input"]).name for x in summary["ignored"]] == ["loop"]
+    assert [Path(x["input"]).name for x in summary["ignored"]] == ["loop", "self"]
 
 
 def test_a_batch_with_a_failure_exits_1_and_finishes_the_others(inputs, tmp_path):

@@ -172,6 +172,9 @@ class RunSettings:
         Render height and width in pixels.
     progress : bool
         Show a progress bar per stage (tqdm, on stderr).
+    pattern : str, optional
+        View file pattern of a folder of views named otherwise than the detected layouts, e.g.
+        ``"img-{v}-{u}.png"`` (`iimdepth.io.views`); the input is then that one folder of views.
     """
 
     method: str | None = None
@@ -191,6 +194,7 @@ class RunSettings:
     densify_levels: int = 2
     render_size: int = 480
     progress: bool = True
+    pattern: str | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.method_options, dict):
@@ -221,6 +225,10 @@ class RunSettings:
             raise InputError(f"min_confidence (--min-confidence) must be a number in [0, 1], got {self.min_confidence!r}")
         if self.balance not in ("auto", "on", "off"):
             raise InputError(f"balance (--balance) must be 'auto', 'on' or 'off', got {self.balance!r}")
+        if self.pattern is not None:
+            from iimdepth.io.views import pattern_to_regex
+
+            pattern_to_regex(self.pattern)  # {v} and {u} once each, or a clear error
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -250,8 +258,13 @@ class RunResult:
 
 # -- load -----------------------------------------------------------------------------------------------
 
-def single_input_kind(path: Path) -> str:
-    """`detect_input` of `path`, refusing a batch folder (`run` takes one input)."""
+def single_input_kind(path: Path, pattern: str | None = None) -> str:
+    """`detect_input` of `path`, refusing a batch folder (`run` takes one input); with a view `pattern`
+    the input is a folder of views."""
+    if pattern is not None:
+        if not Path(path).is_dir():
+            raise InputError(f"{path}: --pattern names the views of a folder, but this is not a folder")
+        return "views"
     kind = detect_input(path)
     if kind == "batch":
         raise InputError(f"{path}: a folder of several inputs; use run_batch (the CLI does this itself)")
@@ -261,12 +274,12 @@ def single_input_kind(path: Path) -> str:
 def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     """Read `path` into a `LightField`: decode a raw capture, or read a folder of views."""
     p = Path(path)
-    kind = single_input_kind(p)
+    kind = single_input_kind(p, settings.pattern)
     if kind == "capture":
         return _load_capture(p, settings)
     if settings.white or settings.dark or settings.pitch:
         raise InputError(f"{p}: --white/--dark/--pitch apply to raw captures, but this is a folder of views")
-    lf = read_lightfield(p)
+    lf = read_lightfield(p, pattern=settings.pattern)
     optics, notes = None, []
     params = lf.meta.get("params")
     if params and params.get("meta", {}).get("kind") == "iim-decoded":  # `iimdepth decode`'s views: no camera
@@ -776,7 +789,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
     check_result_dir(out, legacy=legacy_result_entries)
     # Check what can be checked before any work (the input first: choosing a method may import torch).
-    kind = single_input_kind(src)
+    kind = single_input_kind(src, settings.pattern)
     user_optics = load_optics(settings.optics) if settings.optics else None
     method, method_info = choose_method(settings.method, settings.method_options, kind=kind,
                                         n_views=settings.n_views)

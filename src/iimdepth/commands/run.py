@@ -24,6 +24,19 @@ def _parse_option(text: str):
     return key, parsed
 
 
+def _pattern_hint(name: str) -> str:
+    """A --pattern for a view file name: its first two numbers as {v} and {u} (e.g. img-3-4.png ->
+    img-{v}-{u}.png), or the generic example where it has fewer."""
+    import re
+
+    parts = re.split(r"(\d+)", name)
+    numbers = [i for i, part in enumerate(parts) if part.isdigit()]
+    if len(numbers) < 2:
+        return "*_{v}_{u}.png"
+    parts[numbers[0]], parts[numbers[1]] = "{v}", "{u}"
+    return "".join(parts)
+
+
 @click.command("run")
 @click.argument("input_path", metavar="[INPUT]", required=False, type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
@@ -59,10 +72,13 @@ def _parse_option(text: str):
               help="Where a folder of captures runs: this machine's process pool, a Dask LocalCluster of --workers "
                    "processes, or the Dask cluster whose scheduler is at that address (needs iimdepth[dask]).")
 @click.option("--force", is_flag=True, help="Batch: redo captures whose output is already complete.")
+@click.option("--pattern", default=None, metavar="PATTERN",
+              help="File names of the views of INPUT, a folder of views named otherwise than HCI's or "
+                   "NAME_RR_CC.png, e.g. 'img-{v}-{u}.png' ({v} row, {u} column, * any text).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(input_path, out_dir, white, dark, optics, method, method_options, wmf, wmf_radius, pitch, balance,
             n_views, interval, min_signal, min_confidence, densify_levels, render_size, workers, scheduler, force,
-            quiet) -> None:
+            pattern, quiet) -> None:
     """Depth, metric depth, point clouds, renders, metrics.json and report.html for INPUT.
 
     INPUT is a raw elemental-image-array capture (an image file, with --white/--dark, or a capture
@@ -86,15 +102,20 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         white=str(white) if white else None, dark=str(dark) if dark else None, pitch=pitch, balance=balance,
         n_views=n_views, interval=interval, min_signal=min_signal, min_confidence=min_confidence,
         densify_levels=densify_levels, render_size=render_size,
-        progress=not quiet,
+        progress=not quiet, pattern=pattern,
     )
-    if input_path is not None and detect_input(input_path) == "batch":
+    if input_path is not None and pattern is None and detect_input(input_path) == "batch":
         summary = run_batch(input_path, out_dir, settings, workers=workers, force=force, scheduler=scheduler)
         for r in summary["failed"]:
             click.echo(f"FAILED {r['input']}: {r['error']}", err=True)
         left_out = f", {len(summary['ignored'])} left out" if summary.get("ignored") else ""
         click.echo(f"batch: {len(summary['complete'])} complete, {len(summary['skipped'])} skipped, "
                    f"{len(summary['failed'])} failed{left_out}; summary in {Path(out_dir) / 'batch.json'}")
+        failed_files = [Path(r["input"]) for r in summary["failed"] if Path(r["input"]).is_file()]
+        if len(failed_files) >= 4 and not summary["complete"] and len(failed_files) == len(summary["failed"]):
+            click.echo(f"iimdepth: hint: if the {len(failed_files)} images of {input_path} are the views of one light "
+                       f"field, name them with --pattern (e.g. --pattern '{_pattern_hint(failed_files[0].name)}')",
+                       err=True)
         if summary["failed"]:
             raise SystemExit(1)
         return

@@ -87,6 +87,13 @@ def batch_items(folder: Path, exclude: tuple[str | None, ...] = (), *,
             continue
         if real in skip:
             continue
+        if e.is_dir() and (real == folder.resolve() or real in folder.resolve().parents):
+            # a link to the batch folder itself or above it: following it would run the batch in itself
+            reason = "a symbolic link loop (it points to the batch folder or one above it)"
+            warnings.warn(f"{e}: {reason}, left out", InputWarning, stacklevel=2)
+            if ignored is not None:
+                ignored.append({"input": str(e), "reason": reason})
+            continue
         if e.is_dir() or e.suffix.lower() in IMAGE_SUFFIXES:
             items.append(e)
     return items
