@@ -449,6 +449,27 @@ def test_views_named_otherwise_run_with_pattern_and_a_failed_batch_of_them_says_
     assert r.exit_code == 2 and "not a folder" in r.stderr
 
 
+def test_a_white_frame_of_another_sensor_area_is_warned_about(tmp_path):
+    """A white frame shifted by half a lens against the capture (another sensor area or alignment) decodes
+    nonsense views: run says so in one warning line; the capture's own white frame gives none."""
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+    from iimdepth.synth import generate
+
+    cap = simulate_capture(generate(5, size=40, views=9, family="specimen", disparity_range=(-1.0, 1.0),
+                                    supersample=1), pitch=12.0, seed=5)
+    top = float(max(cap.eia.max(), cap.white.max()))
+    write_image(tmp_path / "eia.png", cap.eia / top)
+    write_image(tmp_path / "white.png", cap.white / top)
+    write_image(tmp_path / "white_shifted.png", np.roll(cap.white, (6, 6), axis=(0, 1)) / top)
+    for white, warned in (("white.png", False), ("white_shifted.png", True)):
+        r = CliRunner().invoke(cli, ["run", str(tmp_path / "eia.png"), "--white", str(tmp_path / white), "--out",
+                                     str(tmp_path / white.split(".")[0]), *_RUN])
+        assert r.exit_code == 0, r.output
+        lines = [line for line in r.stderr.splitlines() if "off the white frame's lattice" in line]
+        assert len(lines) == int(warned) and all(line.startswith("iimdepth: warning:") for line in lines)
+
+
 def test_one_line_joins_a_librarys_multi_line_message():
     from iimdepth.errors import one_line
 

@@ -138,6 +138,16 @@ def test_a_hint_at_a_harmonic_warns_and_one_far_off_names_the_hint():
         estimate_lattice(white, pitch_hint=16.0)
 
 
+def test_lattice_offset_is_near_zero_for_the_capture_and_half_a_lens_for_a_shifted_white():
+    from iimdepth.iim.grid import lattice_offset
+
+    cap = simulate_capture(_lf(size=48), pitch=12.0, seed=1)
+    lat = estimate_lattice(cap.white)
+    assert lattice_offset(cap.white, lat) < 0.02 and lattice_offset(cap.eia, lat) < 0.1
+    shifted = np.roll(cap.white, (6, 6), axis=(0, 1))  # half a lens along both axes
+    assert lattice_offset(cap.eia, estimate_lattice(shifted)) > 0.5
+
+
 def test_pitch_below_three_pixels_is_rejected():
     yy, xx = np.mgrid[0:256, 0:256]
     fine = (np.cos(2 * np.pi * xx / 2.5) + 1) * (np.cos(2 * np.pi * yy / 2.5) + 1)

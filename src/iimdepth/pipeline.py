@@ -50,7 +50,7 @@ import numpy as np
 
 from iimdepth import __version__
 from iimdepth.compute import method_compute
-from iimdepth.errors import IimdepthError, InputError, naming
+from iimdepth.errors import IimdepthError, InputError, InputWarning, naming
 from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi
 from iimdepth.io.atomic import (atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
@@ -330,6 +330,11 @@ def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
     return optics_from_dict(found[0], source=str(found[1])), str(found[1])
 
 
+#: Largest offset (fraction of a lens pitch, `iimdepth.iim.grid.lattice_offset`) of a capture's lenses from
+#: its white frame's lattice before `run` warns: the real antleg capture sits 0.08-0.10 off its own
+#: white frame, one shifted by half a lens 0.6 (2026-12-18).
+MAX_WHITE_OFFSET = 0.25
+
 #: Lens lattices fitted in this process, by white frame file (resolved path, mtime, size) and pitch
 #: hint: the captures of a series share one white frame, and the fit (a large part of a capture's time:
 #: docs/pipeline.md, "Batch mode") is then done once per worker instead of once per capture.
@@ -367,6 +372,12 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         white_lattice, lattice_fit = _white_frame_lattice(capture, settings.pitch)
+        if white_lattice is not None:
+            off = grid.lattice_offset(capture.eia, white_lattice)
+            if off > MAX_WHITE_OFFSET:  # e.g. a white frame of another sensor area or setup
+                warnings.warn(f"{path}: its lenses sit {off:.2f} of a lens pitch off the white frame's lattice "
+                              f"(a white frame of the same setup: under 0.15); is the white frame from the same "
+                              f"sensor area and alignment?", InputWarning, stacklevel=2)
         full = decode(capture, lattice=white_lattice, pitch=settings.pitch,
                       n_star=settings.n_views, progress=settings.progress and sys.stderr.isatty())
     lf = roi(full)

@@ -333,6 +333,27 @@ def _hann2(h: int, w: int) -> np.ndarray:
     return (np.hanning(h)[:, None] * np.hanning(w)[None, :]).astype(np.float32)
 
 
+def lattice_offset(image: np.ndarray, lattice: Lattice, *, crop: int = 1024) -> float:
+    """How far the lens pattern of `image` sits from `lattice` (a fraction of a lens pitch, 0..0.71): per
+    lattice axis the phase of the image's Fourier coefficient at that axis' frequency, taken at the
+    lattice's lens centres (the lenses' vignetting makes a lens pattern brightest at its centres), on a
+    central crop. About 0 for the frame the lattice was fitted on; 0.08-0.10 for the real antleg capture
+    against its white frame, 0.6 for a white frame from a sensor area shifted by half a lens
+    (2026-12-18). The distortion of the centres is left out."""
+    img = _grey(image, "image").astype(np.float64)
+    h, w = img.shape
+    ch, cw = min(h, crop), min(w, crop)
+    y0, x0 = (h - ch) // 2, (w - cw) // 2
+    sub = img[y0:y0 + ch, x0:x0 + cw]
+    sub = sub - sub.mean()
+    yy, xx = np.mgrid[y0:y0 + ch, x0:x0 + cw].astype(np.float64)
+    inv = np.linalg.inv(lattice.basis)  # pixel -> continuous (column, row) lens coordinates
+    px, py = xx - lattice.offset[0], yy - lattice.offset[1]
+    fractions = [np.angle(np.sum(sub * np.exp(-2j * np.pi * (inv[i, 0] * px + inv[i, 1] * py)))) / (2 * np.pi)
+                 for i in (0, 1)]
+    return float(np.hypot(*fractions))
+
+
 def _warn_if_harmonic(img: np.ndarray, period: float, hint: float, pmax: float, prominence: float, name: str) -> None:
     """Warn when the image is periodic at a longer period than the one a `--pitch` hint made the fit take:
     a hint near a harmonic (pitch / 2) or the diagonal (pitch / sqrt 2) of the lattice finds a finer,
