@@ -421,7 +421,8 @@ def optics_from_hci_params(params: dict, *, width_px: int | None = None,
     except KeyError as exc:
         raise InputError(f"{source}: missing field {exc} needed for depth") from None
     except (TypeError, ValueError) as exc:  # InputError is a ValueError: a value that is no valid optics
-        raise InputError(f"{source}: {str(exc).removeprefix('optics: ')}") from None
+        text = str(exc).removeprefix("optics: ").replace("width_px", "image_resolution_x_px")  # the cfg's key
+        raise InputError(f"{source}: {text}") from None
 
 
 class _Presets(dict):
