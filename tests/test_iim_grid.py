@@ -148,6 +148,26 @@ def test_lattice_offset_is_near_zero_for_the_capture_and_half_a_lens_for_a_shift
     assert lattice_offset(cap.eia, estimate_lattice(shifted)) > 0.5
 
 
+def test_an_image_few_lenses_across_that_fits_a_harmonic_is_warned_about():
+    """50 px crops of a 9 px white frame: the fundamental's peak is too broad to be prominent, the fit takes
+    the 4.5 px harmonic and says that the image holds more power at 9 px (audit 2026-12-18); 64 px crops
+    and the whole frame fit 9 px without a warning."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    white = simulate_capture(_lf(size=48), pitch=9.0, seed=3).white
+    for y, x in ((0, 0), (100, 120), (200, 200)):
+        with pytest.warns(InputWarning, match="periodic at 9.0. px with more power.*took a harmonic"):
+            assert abs(estimate_lattice(white[y:y + 50, x:x + 50]).pitch - 4.5) < 0.05
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", InputWarning)
+            assert abs(estimate_lattice(white[y:y + 64, x:x + 64]).pitch - 9.0) < 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InputWarning)
+        assert abs(estimate_lattice(white).pitch - 9.0) < 0.01
+
+
 def test_pitch_below_three_pixels_is_rejected():
     yy, xx = np.mgrid[0:256, 0:256]
     fine = (np.cos(2 * np.pi * xx / 2.5) + 1) * (np.cos(2 * np.pi * yy / 2.5) + 1)

@@ -354,6 +354,33 @@ def lattice_offset(image: np.ndarray, lattice: Lattice, *, crop: int = 1024) -> 
     return float(np.hypot(*fractions))
 
 
+def _warn_if_half_frequency(img: np.ndarray, k1: np.ndarray, name: str) -> None:
+    """Warn when an image only a few lenses across holds more power at half the fitted lattice frequency
+    (twice its period) than at it: there the fundamental's peak is too broad to count as prominent and
+    the fit takes its harmonic (a 50 px crop of a 9 px lattice fitted 4.5 px, audit of 2026-12-18).
+    Direct Fourier sums at the two frequencies, on the Hann-windowed image; images over 12 fitted
+    periods across are not checked (their fundamental is resolved)."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    period = 1.0 / float(np.hypot(*k1))
+    h, w = img.shape
+    if min(h, w) > 12 * period:
+        return
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    a = (img - img.mean()) * _hann2(h, w)
+
+    def power(f) -> float:
+        return float(abs(np.sum(a * np.exp(-2j * np.pi * (f[0] * xx + f[1] * yy)))) ** 2)
+
+    if power(np.asarray(k1) / 2.0) > power(k1):
+        warnings.warn(f"{name}: fitted a lens pitch of {period:.2f} px, but the image is periodic at "
+                      f"{2 * period:.2f} px with more power ({min(h, w)} px across: few lenses); if the lens "
+                      f"pitch is {2 * period:.2f} px the fit took a harmonic: give --pitch", InputWarning,
+                      stacklevel=3)
+
+
 def _warn_if_harmonic(img: np.ndarray, period: float, hint: float, pmax: float, prominence: float, name: str) -> None:
     """Warn when the image is periodic at a longer period than the one a `--pitch` hint made the fit take:
     a hint near a harmonic (pitch / 2) or the diagonal (pitch / sqrt 2) of the lattice finds a finer,
@@ -638,6 +665,8 @@ def estimate_lattice(
     k1 = cand[0]
     if pitch_hint is not None:
         _warn_if_harmonic(coarse, 1.0 / float(np.hypot(*k1)), pitch_hint, pmax_image, PROMINENCE, name)
+    else:
+        _warn_if_half_frequency(coarse, k1, name)
     k2 = None
     for v in cand[1:]:
         cosang = abs(np.dot(k1, v)) / (np.hypot(*k1) * np.hypot(*v))
