@@ -40,6 +40,16 @@ def test_info_on_hci_scene(antinous_dir):
     assert "baseline_mm=100.0" in r.stdout
 
 
+def test_info_on_a_grid_too_small_for_the_star_names_the_star_that_fits(tmp_path):
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+
+    folder = write_hci(generate(1, size=16, views=5, supersample=1), tmp_path / "s5")
+    r = run_cli("info", folder)
+    assert r.returncode == 0, r.stderr
+    assert "9 views per direction do not fit a 5x5 view grid; --views 5" in r.stdout
+
+
 def test_info_on_pfm(tmp_path):
     write_pfm(tmp_path / "d.pfm", np.arange(6, dtype=np.float32).reshape(2, 3))
     r = run_cli("info", tmp_path / "d.pfm")

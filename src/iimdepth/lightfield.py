@@ -180,9 +180,11 @@ class LightField:
             raise InputError(f"interval must be a positive integer, got {interval!r}")
         k_max = self.max_star_interval(n_views)
         if k_max < 1:
+            side = min(self.grid) if min(self.grid) % 2 else min(self.grid) - 1
+            hint = f" (--views {side} reads a star that fits, with methods that take it)" if side >= 3 else ""
             raise InputError(
                 f"a star of {n_views} views per direction needs a view grid of at least "
-                f"{n_views}x{n_views}, but this light field has {self.grid[0]}x{self.grid[1]} views"
+                f"{n_views}x{n_views}, but this light field has {self.grid[0]}x{self.grid[1]} views{hint}"
             )
         if interval is None:
             interval = k_max

@@ -41,7 +41,7 @@ def describe(path: Path) -> list[str]:
             f"kind: light field ({lf.meta.get('format')})",
             f"views: {n_v} x {n_u} (rows x columns), centre view index {lf.centre_index}",
             f"view size: {w} x {h} px, {lf.channels} channel(s)",
-            f"largest star interval for 9 views: {lf.max_star_interval(9)}",
+            _star_line(lf),
         ]
         present = lf.views_present
         if not present.all():
@@ -79,6 +79,19 @@ def describe(path: Path) -> list[str]:
     h, w = a.shape[:2]
     c = 1 if a.ndim == 2 else a.shape[2]
     return lines + [f"kind: image, {w} x {h} px, {c} channel(s), dtype {a.dtype}", f"values: {_range(a.astype('float64'))}"]
+
+
+def _star_line(lf) -> str:
+    """The paper's 9-view star on this grid: its largest interval, or the largest star that fits."""
+    k = lf.max_star_interval(9)
+    if k >= 1:
+        return f"largest star interval for 9 views: {k}"
+    side = min(lf.grid)
+    n = side if side % 2 else side - 1
+    if n < 3:
+        return f"star: none fits a {lf.grid[0]}x{lf.grid[1]} view grid (a star needs at least 3x3 views)"
+    return (f"star: 9 views per direction do not fit a {lf.grid[0]}x{lf.grid[1]} view grid; --views {n} (or fewer, "
+            f"odd) reads a smaller star (methods with an n_views option; the networks read 9)")
 
 
 def _describe_capture(path: Path) -> list[str]:
