@@ -151,3 +151,23 @@ def test_info_without_path_prints_the_compute_path():
 
     assert f"network weights: cnn3d2d{'_slim' if SLIM_FOR_FP32_CPUS else ''}.safetensors" in forced.stdout
     assert "--weights slim" in forced.stdout or SLIM_FOR_FP32_CPUS
+
+
+def test_info_on_what_run_writes(tmp_path):
+    """A result folder is described by its record (not as a batch of its PNGs); its cloud, its scaled
+    16-bit map and its metrics.json too; a report.html is refused naming what info describes."""
+    from iimdepth.io.hci import write_hci
+    from iimdepth.pipeline import RunSettings, run
+    from iimdepth.synth import generate
+
+    scene = write_hci(generate(2, size=40, views=9, supersample=1), tmp_path / "scene")
+    out = run(scene, tmp_path / "out", RunSettings(method="epi-st", wmf=False, densify_levels=1, render_size=64,
+                                                   progress=False)).out_dir
+    r = run_cli("info", out)
+    assert r.returncode == 0 and "result folder of an iimdepth run" in r.stdout and "method epi-st" in r.stdout
+    r = run_cli("info", out / "cloud.ply")
+    assert r.returncode == 0 and "PLY point cloud, 1,600 points" in r.stdout
+    r = run_cli("info", out / "disparity.png")
+    assert r.returncode == 0 and "16-bit PNG map with its scale" in r.stdout
+    r = run_cli("info", out / "report.html")
+    assert r.returncode == 2 and "does not describe .html files" in r.stderr

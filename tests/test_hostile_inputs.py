@@ -151,6 +151,22 @@ def _textured(shape, scale=1.0, seed=0):
     return lambda v, u: (np.random.default_rng(seed + 9 * v + u).uniform(0.2, 0.8, shape) * scale).astype(np.float32)
 
 
+def _toml(t: Path, text: str) -> Path:
+    (t / "c.toml").write_text(text)
+    return t / "c.toml"
+
+
+def _weights_with(t: Path, info: dict) -> Path:
+    """A copy of the shipped EPINET weights whose JSON beside it says `info`."""
+    import shutil
+
+    from iimdepth.models.inference import WEIGHTS_DIR
+
+    shutil.copy(WEIGHTS_DIR / "epinet.safetensors", t / "w.safetensors")
+    (t / "w.json").write_text(json.dumps(info))
+    return t / "w.safetensors"
+
+
 def _folder(p: Path, *files: str) -> Path:
     """A folder holding `files` (a user's own, small text files)."""
     p.mkdir(parents=True, exist_ok=True)
@@ -357,7 +373,25 @@ CASES = [
     ("info-cfg-not-ini", lambda i, t: (["info", str(_variant(i["hci"], t / "s9", lambda d: (d / "parameters.cfg")
                                                              .write_text("garbage\n[x]\n= =")))],
                                        ["parameters.cfg"], []), 2),
+    ("evaluate-option-name", lambda i, t: (["evaluate", str(_hci(t / "s40", size=40)), "--methods", "cost-volume",
+                                            "--option", "cost-volume.name=epi-st", "--out", str(t / "o")],
+                                           ["unknown option name"], [t / "o"]), 2),
+    ("evaluate-border-too-large-without-gt", lambda i, t: (["evaluate", str(_hci(t / "nogt", size=40, gt=False)),
+                                                            "--methods", "cost-volume", "--border", "25", "--out",
+                                                            str(t / "o")], ["--border 25 leaves no pixel"],
+                                                           [t / "o"]), 2),
+    ("evaluate-negative-border", lambda i, t: (["evaluate", str(i["hci"]), "--methods", "cost-volume", "--border",
+                                                "-1", "--out", str(t / "o")], ["--border must be"], [t / "o"]), 2),
+    ("info-weights-bad-options-json", lambda i, t: (["info", str(_weights_with(t, {"model": "epinet",
+                                                                                  "options": [1, 2]}))],
+                                                    ["w.json: 'options' must be a JSON object"], []), 2),
+    ("info-weights-unknown-model", lambda i, t: (["info", str(_weights_with(t, {"model": "nosuch"}))],
+                                                 ["w.safetensors: unknown model 'nosuch'"], []), 2),
+    ("info-html", lambda i, t: (["info", str(_folder(t / "h", "report.html") / "report.html")],
+                                ["does not describe .html files"], []), 2),
     # synth
+    ("synth-one-view", lambda i, t: (["synth", str(t / "v1"), "--size", "16", "--views", "1", "--eia"],
+                                     ["--views must be an odd number >= 3"], [t / "v1"]), 2),
     ("synth-out-is-a-file", lambda i, t: (["synth", str(i["file"]), "--size", "16"], ["a_file"], [i["file"]]), 2),
     ("synth-out-below-a-file", lambda i, t: (["synth", str(i["file"] / "x"), "--size", "16"], ["a_file"],
                                              [i["file"]]), 2),
@@ -373,6 +407,15 @@ CASES = [
                                           ["a_file"], [i["file"]]), 2),
     ("train-out-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--out",
                                               str(i["file"] / "run")], ["a_file"], [i["file"]]), 2),
+    ("train-lr-nan", lambda i, t: (["train", "--config", str(_toml(t, "[model]\nname = \"cnn3d2d\"\n[train]\n"
+                                                                 "lr = nan\n"))], ["lr must be a positive number"], []), 2),
+    ("train-validation-every-0", lambda i, t: (["train", "--config", str(_toml(t, "[validation]\nevery = 0\n"))],
+                                               ["every must be an integer >= 1"], []), 2),
+    ("train-section-not-a-table-with-out", lambda i, t: (["train", "--config", str(_toml(t, "train = 5\n")), "--out",
+                                                          str(t / "run")], ["[train]: must be a table"], []), 2),
+    ("train-export-without-best", lambda i, t: (["train", "--config", str(_toml(t, f"[train]\nout = '{t / 'r'}'\n")),
+                                                 "--export", str(t / "w.safetensors")], ["nothing to export"],
+                                                [t / "w.safetensors"]), 2),
     ("train-export-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--export",
                                                  str(i["file"] / "w.safetensors")], ["a_file"], [i["file"]]), 2),
 ]

@@ -161,3 +161,34 @@ def _cloud(depth):
 
     xyz = PRESETS["antleg"].backproject(depth / 10)
     return point_cloud(xyz, np.ones(depth.shape + (3,), np.float32), unit="um")
+
+
+def test_reader_passes_on_what_is_not_an_iimdepth_input(tmp_path):
+    """napari's contract: None for what the reader cannot read (other readers then try), never an
+    exception: a FIFO, no path, and an ordinary image with no white or dark frame beside it."""
+    import os
+
+    from iimdepth.io.images import write_image
+
+    os.mkfifo(tmp_path / "fifo")
+    write_image(tmp_path / "photo.png", np.random.default_rng(0).uniform(0, 1, (32, 48, 3)).astype(np.float32))
+    for path in (tmp_path / "fifo", None, b"x", tmp_path / "photo.png"):
+        assert _reader.get_reader(path) is None, path
+
+
+def test_writer_refuses_bad_targets_and_takes_foreign_metadata(tmp_path):
+    from iimdepth.errors import InputError
+    from iimdepth.napari_plugin._writer import write_map
+
+    a = np.ones((8, 8), np.float32)
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(InputError, match="existing folder"):
+        write_map(tmp_path / "folder", a, {})
+    with pytest.raises(InputError, match="lies below"):
+        write_map(tmp_path / "afile" / "m.ome.tif", a, {})
+    assert not list(tmp_path.glob(".*part*"))
+    for i, meta in enumerate((None, {"metadata": {"iimdepth": "junk"}}, {"metadata": {"iimdepth": {"method": "x"}}})):
+        assert Path(write_map(tmp_path / f"m{i}.ome.tif", a, meta)[0]).is_file()
+    with pytest.raises(InputError, match="not opened by the iimdepth reader"):
+        _widget._loaded_of(type("L", (), {"metadata": {"iimdepth": {"kind": "views"}}, "name": "x"})())

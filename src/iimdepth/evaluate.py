@@ -210,8 +210,7 @@ def heldout_score(lf: LightField, disparity: np.ndarray, method, *, interval: in
     from iimdepth.methods import views_read
 
     h, w = disparity.shape
-    b = border if 2 * border < min(h, w) else 0
-    mask = M.evaluation_mask((h, w), border=b)
+    mask = M.evaluation_mask((h, w), border=border)  # `evaluate` has checked that the border leaves pixels
     if signal is not None:
         mask = mask & signal
     try:
@@ -243,8 +242,7 @@ def score(
     if gt is not None:
         out.update(M.error_metrics(disparity, gt, border=border, mask=mask))
     h, w = disparity.shape
-    b = border if 2 * border < min(h, w) else 0
-    inner = disparity[b : h - b, b : w - b]
+    inner = disparity[border : h - border, border : w - border]
     img8 = M.to_8bit(inner)
     out["de"] = M.discrete_entropy(img8)
     out["psd"] = M.power_spectrum_density(img8)
@@ -323,6 +321,8 @@ def evaluate(
             items.append((next(auto), s))
     if not items:
         raise InputError("no scene given")
+    if isinstance(border, bool) or not isinstance(border, (int, np.integer)) or border < 0:
+        raise InputError(f"--border must be a whole number of pixels >= 0, got {border!r}")
     for n, src in items:  # fail before any work on a missing scene
         if not isinstance(src, LightField) and not Path(src).is_dir():
             if not Path(src).exists():
@@ -358,6 +358,9 @@ def evaluate(
             if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
                 M.check_ground_truth(lf.disparity, border=border, source=str(src if not isinstance(src, LightField)
                                                                               else name))
+            elif 2 * border >= min(lf.size):  # the no-reference scores keep the same border: refused alike
+                raise InputError(f"{src if not isinstance(src, LightField) else name}: --border {border} leaves no "
+                                 f"pixel of its {lf.size[1]}x{lf.size[0]} views to score; give a smaller --border")
             vc, uc = lf.centre_index  # keep only what figures need: the centre view and the GT
             loaded[name] = LightField(lf.views[vc : vc + 1, uc : uc + 1].copy(), disparity=lf.disparity,
                                       meta=lf.meta)

@@ -117,7 +117,7 @@ def _factory(name: str):
     return getattr(importlib.import_module(module_name), factory_name)
 
 
-def get_method(name: str, **options: Any) -> DepthMethod:
+def get_method(name: str, /, **options: Any) -> DepthMethod:
     """Instantiate the method registered as `name` with keyword `options` (an unknown or ill-typed
     option is an `InputError` naming the method)."""
     factory = _factory(name)
@@ -141,7 +141,8 @@ def option_names(name: str) -> list[str] | None:
         return None
     if any(p.kind == p.VAR_KEYWORD for p in params):
         return None
-    return sorted(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+    # ``name`` is how the registry labels an instance, not the user's to set (evaluate keys rows by it)
+    return sorted(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "name")
 
 
 def accepts(name: str, option: str) -> bool:

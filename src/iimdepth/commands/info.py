@@ -16,6 +16,35 @@ def _range(a) -> str:
     return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g})"
 
 
+METRICS = "metrics.json"
+#: file suffixes `describe` reads (besides metrics.json and .ply)
+_DESCRIBED = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pfm", ".safetensors")
+
+
+def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
+    """A run's metrics.json: what it ran on, with which method, and its main figures."""
+    import json
+
+    from iimdepth.errors import InputError
+
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+        inp, method, depth = m["input"], m["method"], m["depth"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not the metrics.json of an iimdepth run ({type(exc).__name__}: {exc})") from None
+    lines = [f"kind: {'result folder' if folder else 'metrics.json'} of an iimdepth run ({m.get('status')}, "
+             f"iimdepth {m.get('iimdepth_version')})",
+             f"input: {inp.get('path')} ({inp.get('kind')}); method {method.get('name')} ({method.get('choice')})",
+             f"depth: {depth.get('min')} .. {depth.get('max')} {depth.get('unit')}"]
+    c = m.get("consistency") or {}
+    if c.get("heldout_views_mae") is not None:
+        lines.append(f"held-out views MAE: {c['heldout_views_mae']:.5f}")
+    gt = (m.get("ground_truth") or {}).get("raw")
+    if gt:
+        lines.append("vs GT (raw): " + ", ".join(f"{k} {v:.4f}" for k, v in gt.items()))
+    return lines
+
+
 def describe(path: Path) -> list[str]:
     """Lines describing `path`; raises InputError for what cannot be read."""
     from iimdepth.errors import InputError
@@ -23,6 +52,20 @@ def describe(path: Path) -> list[str]:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     lines: list[str] = [f"path: {path}"]
+    if path.is_dir() and (path / METRICS).is_file():  # a run's result folder: its record, not its PNGs
+        return lines + _describe_metrics(path / METRICS, folder=True)
+    if path.is_file() and path.name == METRICS:
+        return lines + _describe_metrics(path)
+    if path.is_file() and path.suffix.lower() == ".ply":
+        from iimdepth.io.ply import read_ply
+
+        cloud = read_ply(path)
+        return lines + [f"kind: PLY point cloud, {len(cloud):,} points", f"x, y, z: {_range(cloud.points[:, 0])}; "
+                        f"{_range(cloud.points[:, 1])}; {_range(cloud.points[:, 2])} {cloud.unit or ''}".rstrip()]
+    if path.is_file() and path.suffix.lower() not in _DESCRIBED:
+        raise InputError(f"{path}: info does not describe {path.suffix or 'extension-less'} files (it describes "
+                         f"light-field folders, captures, run results and their metrics.json, images, PFM and "
+                         f"OME-TIFF maps, .ply clouds and .safetensors weights)")
     if path.is_dir():
         from iimdepth.io.views import read_lightfield
         from iimdepth.io.inputs import detect_input
@@ -75,6 +118,12 @@ def describe(path: Path) -> list[str]:
                             f"values: {_range(a)} {ome['unit'] or '(no unit)'}"]
     from iimdepth.io.images import read_raw
 
+    if path.suffix.lower() == ".png" and Path(f"{path}.json").is_file():  # a 16-bit map with its scale beside it
+        from iimdepth.io.disparity import read_png16
+
+        m = read_png16(path)
+        return lines + [f"kind: 16-bit PNG map with its scale ({path.name}.json), {m.shape[1]} x {m.shape[0]} px",
+                        f"values: {_range(m)}"]
     a = read_raw(path)
     h, w = a.shape[:2]
     c = 1 if a.ndim == 2 else a.shape[2]
@@ -194,7 +243,8 @@ def describe_compute() -> list[str]:
 @click.command("info")
 @click.argument("path", type=click.Path(path_type=Path), required=False)
 def command(path: Path | None) -> None:
-    """Describe what PATH holds: a light-field folder, an image (capture), a PFM map or network weights.
+    """Describe what PATH holds: a light-field folder, a raw capture (image or folder), a run's result
+    folder or metrics.json, an image, a PFM, 16-bit PNG or OME-TIFF map, a .ply cloud or network weights.
 
     Without PATH: the version and the compute path (device, precision, CPU instruction set) that the
     networks use on this machine; with PATH it ends with the compute line."""

@@ -93,6 +93,8 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
         return _write_preset_captures(out_dir, n_scenes, seed, fam, overwrite)
     if eia_jitter and not eia:
         raise InputError("--eia-jitter only applies with --eia")
+    if views < 3:  # checked before any scene is written: one view is no light field (and no lens image)
+        raise InputError(f"--views must be an odd number >= 3 (a light field needs a grid of views), got {views}")
     if noise_sigma is not None and not 0 <= noise_sigma <= 0.5:
         raise InputError(f"--noise must be in [0, 0.5], got {noise_sigma}")
     sim = _forward_model() if eia else None
@@ -123,7 +125,7 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
         write_json_atomic(folder / "scene.json", desc)
         write_image(folder / "mask_visible.png", meta["visible"].astype(np.uint8) * np.uint8(255))
         write_image(folder / "contact_sheet.png", contact_sheet(lf))
-        click.echo(f"wrote {folder}  (disparity {lf.disparity.min():+.2f}..{lf.disparity.max():+.2f} px, "
+        click.echo(f"wrote {folder}  (disparity {np.nanmin(lf.disparity):+.2f}..{np.nanmax(lf.disparity):+.2f} px, "
                    f"{len(meta['scene']['surfaces'])} surfaces)")
         if sim is not None:
             simulate_capture, write_capture = sim

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from iimdepth.compute import autocast, resolve_device, resolve_precision, to_channels_last
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, naming
 from iimdepth.lightfield import N_DIHEDRAL, LightField, dihedral, dihedral_inverse_map
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -83,7 +83,7 @@ def read_weights_info(path: str | os.PathLike) -> dict:
             raise InputError(f"{js}: corrupt weights metadata ({exc})") from None
         if not isinstance(info, dict) or "model" not in info:
             raise InputError(f"{js}: weights metadata must be a JSON object with a 'model' key")
-        return info
+        return _checked_info(info, js)
     from safetensors import safe_open
 
     try:
@@ -93,7 +93,20 @@ def read_weights_info(path: str | os.PathLike) -> dict:
         raise InputError(f"{path}: not a readable safetensors file ({type(exc).__name__}: {exc})") from None
     if "model" not in meta:
         raise InputError(f"{path}: no {js.name} beside it and no model name in the file's metadata")
-    return {"model": meta["model"], "options": json.loads(meta.get("options", "{}"))}
+    try:
+        options = json.loads(meta.get("options", "{}"))
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: corrupt 'options' in the file's metadata ({exc})") from None
+    return _checked_info({"model": meta["model"], "options": options}, path)
+
+
+def _checked_info(info: dict, where: Path) -> dict:
+    """`info` with a string 'model' and a table of 'options', or an `InputError` naming `where`."""
+    if not isinstance(info.get("model"), str):
+        raise InputError(f"{where}: 'model' must be a model name (a string), got {info.get('model')!r}")
+    if not isinstance(info.get("options", {}), dict):
+        raise InputError(f"{where}: 'options' must be a JSON object of model options, got {info['options']!r}")
+    return info
 
 
 def read_weights_state(path: str | os.PathLike) -> dict:
@@ -128,7 +141,10 @@ def load_stored_model(path: str | os.PathLike, build, *, what: str = "weights fi
         hint = " (the installed package is incomplete: reinstall iimdepth)" if shipped else ""
         raise InputError(f"{path}: {what} not found{hint}")
     info = read_weights_info(path)
-    model = build(info)
+    try:
+        model = build(info)
+    except InputError as exc:  # an unknown model or option recorded with the file: name the file
+        raise naming(path, exc) from None
     state = read_weights_state(path)
     check_state_fits(state, model, f"{path}: tensors do not fit model {info.get('model')!r} with options "
                                    f"{info.get('options', {})}")

@@ -33,14 +33,17 @@ def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData
     """`read_input` when `path` is one capture or folder of views, else None (napari asks other readers)."""
     from iimdepth.io.inputs import detect_input
 
-    p = _single_path(path)
+    try:
+        p = _single_path(path)
+    except TypeError:  # not a path at all (None, bytes of another kind): not ours
+        return None
     if p is None:
         return None
     if p.name.lower().endswith((".ome.tif", ".ome.tiff")):
         return read_ome if _is_iimdepth_map(p) else None
     try:
         kind = detect_input(p)
-    except InputError:
+    except (InputError, OSError):  # also a FIFO, a device, an unreadable folder
         return None
     if kind == "batch":
         return None
@@ -48,9 +51,12 @@ def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData
         from iimdepth.io.capture import frames_beside
 
         try:
-            if frames_beside(p) is None:  # a white or dark frame is no capture
-                return None
-        except InputError:
+            frames = frames_beside(p)
+        except (InputError, OSError):
+            return None
+        # a white or dark frame is no capture; an image with no frame beside it and no capture
+        # description is most likely an ordinary image (napari's own reader opens it)
+        if frames is None or not any(frames):
             return None
     return read_input
 

@@ -24,7 +24,7 @@ def _loaded_of(layer: Any):
     """The `LoadedInput` the reader stored in `layer` (reloaded from its source when the object is gone,
     e.g. after a session was saved and reopened)."""
     meta = (getattr(layer, "metadata", None) or {}).get(META_KEY)
-    if not meta:
+    if not isinstance(meta, dict) or not (meta.get("loaded") is not None or meta.get("source")):
         name = getattr(layer, "name", layer)
         raise InputError(f"layer {name!r} was not opened by the iimdepth reader: open a capture or a folder of "
                          f"views with it (File > Open, plugin iimdepth)")

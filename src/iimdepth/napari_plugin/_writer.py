@@ -21,13 +21,20 @@ def write_map(path: str | os.PathLike, data: Any, meta: dict) -> list[str]:
 
     from iimdepth.io.ome import write_ome_map
 
-    info = (meta.get("metadata") or {}).get(META_KEY) or {}
+    from pathlib import Path
+
+    from iimdepth.io.atomic import check_output_file
+
+    meta = meta if isinstance(meta, dict) else {}
+    info = (meta.get("metadata") or {}).get(META_KEY) if isinstance(meta.get("metadata"), dict) else None
+    info = info if isinstance(info, dict) else {}  # another plugin's (or a damaged) metadata: a plain map
+    check_output_file(Path(path), what="OME-TIFF file")
     a = np.asarray(data)
     if a.ndim != 2:
         raise InputError(f"{path}: the iimdepth writer saves 2-D maps (depth, disparity); this layer has shape {a.shape}")
     quantity = info.get("quantity") or meta.get("name") or "map"
     unit = info.get("unit") or "a.u."
-    method = (info.get("method") or {}).get("name")
+    method = info.get("method").get("name") if isinstance(info.get("method"), dict) else info.get("method")
     description = "; ".join(x for x in (f"source {info['source']}" if info.get("source") else "",
                                         f"method {method}" if method else "") if x)
     return [str(write_ome_map(path, a, quantity=quantity, unit=unit, pixel_size_um=info.get("pixel_size_um"),

@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,6 +150,24 @@ RUNTIME_KEYS = {"data": ("workers",),
                 "validation": ("tile",)}
 
 
+#: (test, what it must be) per numeric key, checked at load (NaN and inf always refused): values that
+#: would otherwise fail after the data are prepared (every = 0), never validate (tile = 0) or act as
+#: another value without a word (lr_decay_every = 0 as 1, patches_per_epoch = -5 as 1 step).
+_POSITIVE, _NONNEG = (lambda v: v > 0, "a positive number"), (lambda v: v >= 0, "a number >= 0")
+_TRAIN_RANGES = {"lr": _POSITIVE, "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
+                 "lr_decay_every": (lambda v: v >= 1, "an integer >= 1"), "warmup_steps": _NONNEG,
+                 "threads": _NONNEG, "checkpoint_minutes": _POSITIVE, "max_minutes": _NONNEG,
+                 "budget_minutes": _NONNEG, "grad_clip": _NONNEG}
+_DATA_RANGES = {"patches_per_epoch": _NONNEG}
+_AUGMENT_RANGES = {"scale_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
+                   "grey_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
+                   "colour": (lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
+                   "brightness": (lambda v: 0 <= v < 1, "a fraction in [0, 1)"),
+                   "noise": (lambda v: 0 <= v <= 0.5, "in [0, 0.5]")}
+_VALIDATION_RANGES = {"border": _NONNEG, "every": (lambda v: v >= 1, "an integer >= 1"),
+                      "tile": (lambda v: v >= 16, "an integer >= 16")}
+
+
 def strip_runtime(d: dict) -> dict:
     d = json.loads(json.dumps(d))
     for sec, keys in RUNTIME_KEYS.items():
@@ -220,7 +239,9 @@ def config_from_dict(
     raw = json.loads(json.dumps(raw))  # deep copy
     for dotted, value in (overrides or {}).items():
         sec, _, key = dotted.partition(".")
-        raw.setdefault(sec, {})[key] = value
+        if not isinstance(raw.setdefault(sec, {}), dict):
+            raise InputError(f"{where} [{sec}]: must be a table, got {type(raw[sec]).__name__}")
+        raw[sec][key] = value
     unknown = sorted(set(raw) - set(_SECTIONS))
     if unknown:
         raise InputError(f"{where}: unknown section(s) {', '.join(unknown)}; allowed: {', '.join(_SECTIONS)}")
@@ -294,6 +315,25 @@ def config_from_dict(
 
     val = _build(ValidationConfig, raw.get("validation", {}), f"{where} [validation]")
     val = dataclasses.replace(val, scenes=tuple(_resolve(base, p) for p in val.scenes))
+    for section, obj, rules in (("data", data, _DATA_RANGES), ("augment", aug, _AUGMENT_RANGES),
+                                ("train", train, _TRAIN_RANGES), ("validation", val, _VALIDATION_RANGES)):
+        for key, (ok, what) in rules.items():
+            v = getattr(obj, key)
+            if not (math.isfinite(v) and ok(v)):  # NaN, inf and out-of-range values refused at load
+                raise InputError(f"{where} [{section}]: {key} must be {what}, got {v!r}")
+    if data.n_views < 3 or data.n_views % 2 == 0 or data.interval < 1:
+        raise InputError(f"{where} [data]: need an odd n_views >= 3 and interval >= 1, got {data.n_views} / "
+                         f"{data.interval}")
+    from iimdepth.synth import FAMILIES
+
+    for i, src in enumerate(data.sources):
+        if src.kind == "synthetic":
+            if src.seed < 0 or not 16 <= src.size <= 8192:
+                raise InputError(f"{where} [[data.sources]] #{i + 1}: need seed >= 0 and 16 <= size <= 8192, got "
+                                 f"{src.seed} / {src.size}")
+            if src.family not in FAMILIES:
+                raise InputError(f"{where} [[data.sources]] #{i + 1}: family must be one of {', '.join(FAMILIES)}, "
+                                 f"got {src.family!r}")
     train_paths = {Path(p).resolve() for s in data.sources for p in s.paths}
     leaked = sorted(str(p) for p in train_paths & {Path(v).resolve() for v in val.scenes})
     if leaked:

@@ -542,6 +542,10 @@ def _end_epoch(s: _Session, p: _Progress, *, progress: bool) -> None:
         try:
             metrics = validate(s.model, s.val_scenes, cfg, device=s.device, precision=s.precision)
         except Exception as exc:  # a validation failure must not kill a long run
+            if isinstance(exc, InputError) and not math.isfinite(p.best):
+                # the settings or scenes never validate (a star that does not fit, a bad border): every epoch
+                # would fail the same way, so the run stops here rather than train without validation
+                raise InputError(f"{cfg.path or 'config'} [validation]: the first validation failed: {exc}") from None
             tqdm.write(f"epoch {p.epoch}: validation failed ({type(exc).__name__}: {exc})")
             metrics = {"mse_x100": math.inf, "badpix_0.07": math.nan}
         row.update({f"val_{k}": round(v, 5) for k, v in metrics.items() if f"val_{k}" in LOG_FIELDS})
@@ -569,6 +573,10 @@ def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which
     run_dir = Path(run_dir)
     if which not in ("best", "checkpoint"):
         raise InputError(f"which must be 'best' or 'checkpoint', got {which!r}")
+    if not (run_dir / f"{which}.pt").is_file():
+        hint = ("no validation has succeeded in this run (or it has none); --export-from checkpoint exports the "
+                "last state" if which == "best" else "the run has not saved a checkpoint yet")
+        raise InputError(f"{run_dir / f'{which}.pt'}: nothing to export: {hint}")
     st = load_checkpoint(run_dir / f"{which}.pt")
     model = build_model(st["model_name"], **st["model_options"])
     model.load_state_dict(st["model"])
