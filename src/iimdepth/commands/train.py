@@ -33,6 +33,7 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
     """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png); a
     config with ``[model] name = "refiner"`` trains the refiner of ``refined-cv`` (`iimdepth.train.refiner`)."""
+    from iimdepth.errors import InputError, naming
     from iimdepth.io.tomlfile import read_toml
     from iimdepth.train.config import load_config
     from iimdepth.train.refiner import is_refiner_config
@@ -57,7 +58,10 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
     if prepare:
         from iimdepth.train.data import load_scenes
 
-        scenes = load_scenes(cfg.data, progress=not quiet)
+        try:
+            scenes = load_scenes(cfg.data, progress=not quiet)
+        except InputError as exc:
+            raise naming(f"{cfg.path or 'config'} [data]", exc) from None
         click.echo(f"{len(scenes)} scene(s) ready in {cfg.data.cache}"
                    + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else ""))
         return

@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, naming
 from iimdepth.train.config import Config
 
 LOG_FIELDS = ("epoch", "step", "patches", "train_mae", "lr", "wall_s", "patches_per_s", "val_mse_x100",
@@ -398,7 +398,10 @@ def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, s
     # writing one cache folder at once crashed a torchrun test run).
     if world > 1 and not is_main:
         dist.barrier()
-    scenes = load_scenes(d_cfg, progress=progress and is_main)
+    try:
+        scenes = load_scenes(d_cfg, progress=progress and is_main)
+    except InputError as exc:  # a missing scene folder, no sources: name the config it came from
+        raise naming(f"{cfg.path or 'config'} [data]", exc) from None
     if world > 1 and is_main:
         dist.barrier()
     seed = stream_seed(t_cfg.seed, rank, prog.global_step)
