@@ -171,3 +171,15 @@ def test_info_on_what_run_writes(tmp_path):
     assert r.returncode == 0 and "16-bit PNG map with its scale" in r.stdout
     r = run_cli("info", out / "report.html")
     assert r.returncode == 2 and "does not describe .html files" in r.stderr
+
+
+def test_info_counts_a_series_as_run_does(tmp_path):
+    """Two EIAs beside one white frame: two inputs sharing that frame, as run_batch counts them."""
+    from iimdepth.io.images import write_image
+
+    img = np.random.default_rng(0).uniform(0.2, 0.8, (64, 64)).astype(np.float32)
+    for name in ("eia.png", "eia2.png", "white.png"):
+        write_image(tmp_path / name, img)
+    r = run_cli("info", tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "a folder of 2 inputs" in r.stdout and "shared by its images: white.png" in r.stdout

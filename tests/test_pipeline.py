@@ -639,3 +639,19 @@ def test_captures_sharing_a_white_frame_fit_its_lattice_once(tmp_path, monkeypat
     os.utime(white, ns=(1, 1))  # the white frame changed on disk: fitted again
     pipeline.load_input(paths[0], settings)
     assert len(fits) == 2
+
+
+def test_ground_truth_beyond_the_search_range_is_warned_about():
+    """A simulated capture whose GT reaches beyond the +-1 px searched on captures: run says so (the
+    estimate would pile up inside the range); within it, or a method without a range: nothing."""
+    from iimdepth.classical.cost_volume import StarCostVolume
+    from iimdepth.lightfield import LightField
+    from iimdepth.pipeline import ground_truth_beyond_range
+
+    views = np.zeros((9, 9, 8, 8, 1), np.float32)
+    gt = np.linspace(-2.9, 0.6, 64, dtype=np.float32).reshape(8, 8)
+    narrow = StarCostVolume(disparity_range=(-1.0, 1.0))
+    note = ground_truth_beyond_range(LightField(views, disparity=gt), narrow)
+    assert note is not None and "-2.90 .. 0.60" in note and "-o disparity_range" in note
+    assert ground_truth_beyond_range(LightField(views, disparity=np.clip(gt, -1, 1)), narrow) is None
+    assert ground_truth_beyond_range(LightField(views, disparity=gt), object()) is None

@@ -456,6 +456,22 @@ def _builds_without(candidate: str) -> bool:
     return True
 
 
+def ground_truth_beyond_range(lf: LightField, method: Any) -> str | None:
+    """A warning where more than 5 % of the ground truth lies outside the method's search range (a
+    simulated capture whose disparities exceed the +-1 px per view step searched on captures): the
+    estimate then piles up inside the range and its scores say little. None otherwise."""
+    rng = getattr(method, "disparity_range", None)
+    if lf.disparity is None or rng is None:
+        return None
+    gt = lf.disparity[np.isfinite(lf.disparity)]
+    lo, hi = float(rng[0]), float(rng[1])
+    outside = float(np.mean((gt < lo) | (gt > hi))) if gt.size else 0.0
+    if outside <= 0.05:
+        return None
+    return (f"{100 * outside:.0f} % of the ground truth ({float(gt.min()):.2f} .. {float(gt.max()):.2f} px per view "
+            f"step) lies outside the searched {lo:g} .. {hi:g}: widen it with -o disparity_range=[a, b]")
+
+
 def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None,
                   n_views: int | None = None) -> tuple[Any, dict]:
     """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
@@ -821,6 +837,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                     lf = dataclasses.replace(lf, disparity=None)
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
+        note = ground_truth_beyond_range(lf, method)
+        if note:
+            loaded.info.setdefault("warnings", []).append(note)
         with stages("estimate"):
             raw, interval, confidence = estimate(method, lf, settings, source=str(src))
         centre = lf.centre_view

@@ -73,10 +73,15 @@ def describe(path: Path) -> list[str]:
         kind = detect_input(path)
         if kind == "capture":
             return lines + _describe_capture(path)
-        if kind == "batch":
+        if kind == "batch":  # counted as run_batch counts them: the folder's own white/dark frames are no inputs
+            from iimdepth.io.capture import folder_frames
             from iimdepth.io.inputs import batch_items
 
-            return lines + [f"kind: a folder of {len(batch_items(path))} inputs (`iimdepth run` runs it as a batch)"]
+            own = folder_frames(path)
+            n = len(batch_items(path, exclude=tuple(own.calibration)))
+            shared = ", ".join(f.name for f in own.calibration)
+            return lines + [f"kind: a folder of {n} input{'s' * (n != 1)} (`iimdepth run` runs it as a batch)"
+                            + (f"; calibration frames shared by its images: {shared}" if shared else "")]
 
         lf = read_lightfield(path)
         (n_v, n_u), (h, w) = lf.grid, lf.size
