@@ -53,7 +53,10 @@ def test_info_on_a_grid_too_small_for_the_star_names_the_star_that_fits(tmp_path
 def test_info_on_pfm(tmp_path):
     write_pfm(tmp_path / "d.pfm", np.arange(6, dtype=np.float32).reshape(2, 3))
     r = run_cli("info", tmp_path / "d.pfm")
-    assert r.returncode == 0 and "shape (2, 3)" in r.stdout and "0 .. 5" in r.stdout
+    assert r.returncode == 0 and "shape (2, 3)" in r.stdout and "0 .. 5" in r.stdout and "NaN" not in r.stdout
+    write_pfm(tmp_path / "n.pfm", np.array([[1.0, np.nan, np.inf]], np.float32))
+    r = run_cli("info", tmp_path / "n.pfm")
+    assert r.returncode == 0 and "1 .. 1 (mean 1; 2 of 3 values NaN or infinite)" in r.stdout
 
 
 @pytest.mark.parametrize(

@@ -10,10 +10,13 @@ import click
 def _range(a) -> str:
     import numpy as np
 
-    f = a[np.isfinite(a)]
+    finite = np.isfinite(a)
+    f = a[finite]
     if f.size == 0:
         return "no finite values"
-    return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g})"
+    missing = a.size - f.size
+    rest = f"; {missing:,} of {a.size:,} values NaN or infinite" if missing else ""
+    return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g}{rest})"
 
 
 METRICS = "metrics.json"
