@@ -128,3 +128,24 @@ def test_bad_input_raises_before_opencv(kwargs, match):
     d, g = args.pop("disparity"), args.pop("guide")
     with pytest.raises(InputError, match=match):
         weighted_median(d, g, **args)
+
+
+def test_colour_guided_filter_is_safe_and_identical_in_threads():
+    """OpenCV's colour-guided weighted median is not thread-safe (two threads corrupted the heap): the
+    wrapper serialises its calls, so threads get the serial results; a 0..255 float guide is refused."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(3)
+    guides = [rng.random((40, 40, 3)).astype(np.float32) for _ in range(2)]
+    d = rng.normal(size=(40, 40)).astype(np.float32)
+    serial = [weighted_median(d, g, radius=3) for g in guides]
+    for _ in range(10):
+        with ThreadPoolExecutor(2) as ex:
+            out = [f.result() for f in [ex.submit(weighted_median, d, g, radius=3) for g in guides]]
+        for a, b in zip(out, serial):
+            np.testing.assert_array_equal(a, b)
+    with pytest.raises(InputError, match="float guide must lie in 0..1"):
+        weighted_median(d, guides[0] * 255, radius=3)
+    assert weighted_median(d, guides[0], radius=3, tolerance=np.float32(1e-3)).shape == d.shape
+    with pytest.raises(InputError, match="positive finite"):
+        weighted_median(d, guides[0], radius=3, tolerance=float("inf"))

@@ -39,12 +39,14 @@ References
 from __future__ import annotations
 
 import math
+import threading
 
 import numpy as np
 
 from iimdepth.errors import InputError
 
 WEIGHTS = ("exp", "iv1", "iv2", "off")
+_OPENCV_WMF = threading.Lock()  # serialises OpenCV's weighted median (see `weighted_median`)
 _RNG_SEED = 0x11D  # any fixed value: makes the k-means of a 3-channel guide reproducible
 
 
@@ -65,6 +67,9 @@ def _guide_uint8(guide: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     elif np.issubdtype(g.dtype, np.floating):
         if not np.isfinite(g).all():
             raise InputError("guide contains NaN or infinite values")
+        if float(g.max()) > 1.5 or float(g.min()) < -0.5:  # a 0..255 float guide would clip to white
+            raise InputError(f"a float guide must lie in 0..1, got {float(g.min()):.4g} .. {float(g.max()):.4g} "
+                             f"(divide by 255, or pass it as uint8)")
         out = np.rint(np.clip(g, 0.0, 1.0) * 255.0).astype(np.uint8)
     elif g.dtype == bool:
         out = g.astype(np.uint8) * 255
@@ -144,6 +149,8 @@ def weighted_median(
     tolerance : float
         Largest error (in disparity units) the quantisation may add; sets the number of fine passes
         (``ceil(range / (512 * tolerance * 256))`` groups, one OpenCV call each, plus one coarse call).
+        At most 256 groups: beyond a range of ``131072 * tolerance`` (131 px at 1e-3) the error bound is
+        ``range / 131072`` instead (one outlier widens the range for the whole map).
 
     Returns
     -------
@@ -156,14 +163,16 @@ def weighted_median(
     >>> d = np.zeros((32, 32), np.float32); d[:, 16:] = 1.0; d[5, 5] = 9.0   # edge + impulse
     >>> g = np.zeros((32, 32), np.uint8); g[:, 16:] = 200
     >>> out = weighted_median(d, g, radius=2)
-    >>> float(out[5, 5]), float(out[5, 15]), float(out[5, 16])
-    (0.0, 0.0, 1.0)
+    >>> [round(float(v), 2) for v in (out[5, 5], out[5, 15], out[5, 16])]  # exact to `tolerance`
+    [0.0, 0.0, 1.0]
     """
     import cv2
 
     d, g, valid = _check(disparity, guide, radius, sigma, weight, mask)
-    if not (isinstance(tolerance, (int, float)) and tolerance > 0):
-        raise InputError(f"tolerance must be a positive number, got {tolerance!r}")
+    if isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.integer, np.floating)) \
+            or not (0 < tolerance < math.inf):
+        raise InputError(f"tolerance must be a positive finite number, got {tolerance!r}")
+    tolerance = float(tolerance)
     h, w = d.shape
     if not valid.any():
         return np.full((h, w), np.nan, np.float32)
@@ -173,9 +182,12 @@ def weighted_median(
     cv_mask = valid.astype(np.uint8)
 
     def run(levels: np.ndarray) -> np.ndarray:
-        cv2.setRNGSeed(_RNG_SEED)
         src = np.ascontiguousarray(levels, np.uint8)
-        out = cv2.ximgproc.weightedMedianFilter(g, src, r, sigma=float(sigma), weightType=wtype, mask=cv_mask)
+        # one call at a time in the process: with a colour guide OpenCV's clustering is not thread-safe
+        # (two threads corrupted the heap, 'malloc(): invalid size', docs/performance.md)
+        with _OPENCV_WMF:
+            cv2.setRNGSeed(_RNG_SEED)
+            out = cv2.ximgproc.weightedMedianFilter(g, src, r, sigma=float(sigma), weightType=wtype, mask=cv_mask)
         return out.astype(np.int64)
 
     lo = float(d[valid].min())
