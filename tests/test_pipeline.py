@@ -655,3 +655,18 @@ def test_ground_truth_beyond_the_search_range_is_warned_about():
     assert note is not None and "-2.90 .. 0.60" in note and "-o disparity_range" in note
     assert ground_truth_beyond_range(LightField(views, disparity=np.clip(gt, -1, 1)), narrow) is None
     assert ground_truth_beyond_range(LightField(views, disparity=gt), object()) is None
+
+
+def test_run_settings_check_types_and_take_numpy_numbers():
+    """API use: a string flag is no boolean ('no' would filter), bools are no counts, numpy numbers are
+    numbers, and run wants a RunSettings, not a dict."""
+    from iimdepth.errors import InputError
+
+    for kwargs, message in ((dict(wmf="no"), "wmf must be True or False"), (dict(interval=True), "whole number"),
+                            (dict(wmf_sigma="a"), "must be a number"), (dict(pattern=5), "must be a string")):
+        with pytest.raises(InputError, match=message):
+            RunSettings(**kwargs)
+    s = RunSettings(n_views=np.int64(9), interval=np.int64(2), min_signal=np.float32(0.25))
+    assert (type(s.n_views), type(s.interval), type(s.min_signal)) == (int, int, float)
+    with pytest.raises(InputError, match="settings must be a RunSettings"):
+        run(None, "unused_out", {"method": "cost-volume"})

@@ -197,6 +197,25 @@ class RunSettings:
     pattern: str | None = None
 
     def __post_init__(self) -> None:
+        for name in ("n_views", "interval", "wmf_radius", "densify_levels", "render_size"):  # whole numbers
+            v = getattr(self, name)
+            if isinstance(v, np.integer):  # a count computed with numpy is a count
+                object.__setattr__(self, name, int(v))
+            elif isinstance(v, bool) or (v is not None and not isinstance(v, int)):
+                raise InputError(f"{name} must be a whole number, got {v!r}")
+        for name in ("wmf_sigma", "pitch", "min_signal", "min_confidence"):  # real numbers
+            v = getattr(self, name)
+            if isinstance(v, (np.integer, np.floating)):
+                object.__setattr__(self, name, float(v))
+            elif isinstance(v, bool) or (v is not None and not isinstance(v, (int, float))):
+                raise InputError(f"{name} must be a number, got {v!r}")
+        for name in ("wmf", "progress"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):  # 'no' would be true
+                raise InputError(f"{name} must be True or False, got {getattr(self, name)!r}")
+        for name in ("method", "optics", "white", "dark", "pattern"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, str):
+                raise InputError(f"{name} must be a string (a name or a path), got {v!r}")
         if not isinstance(self.method_options, dict):
             raise InputError(f"method_options must be a mapping, got {type(self.method_options).__name__}")
         given = self.method_options.get("n_views")
@@ -810,7 +829,10 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     RunResult
         The output folder, the metrics (as written to ``metrics.json``) and the maps.
     """
-    settings = settings or RunSettings()
+    settings = RunSettings() if settings is None else settings
+    if not isinstance(settings, RunSettings):
+        raise InputError(f"settings must be a RunSettings, got {type(settings).__name__} (RunSettings(**your_dict) "
+                         f"makes one)")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
     stale = clean_stale_parts(out)  # what a killed run left beside the folder

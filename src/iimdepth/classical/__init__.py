@@ -27,6 +27,9 @@ def check_lightfield(lf, n_views: int, interval: int | None) -> int:
     """Check the input of an estimator and return the star interval to use."""
     if not isinstance(lf, LightField):
         raise InputError(f"expected a LightField, got {type(lf).__name__}")
+    if interval is not None and (isinstance(interval, bool) or not isinstance(interval, (int, np.integer))
+                                 or interval < 1):
+        raise InputError(f"interval must be a positive whole number of views, got {interval!r}")
     if interval is None:
         interval = lf.max_star_interval(n_views)
         if interval < 1:

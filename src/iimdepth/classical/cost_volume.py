@@ -119,6 +119,7 @@ class StarCostVolume:
         first estimate, `labels` being the offsets); the views are then resampled with `cv2.remap`.
         """
         labels = self.labels if labels is None else np.asarray(labels, np.float64)
+        check_lightfield(lf, self.n_views, interval)  # before its size is read: a clear error for a bare array
         h, w = lf.size
         out = np.empty((labels.size, h, w), np.float32)
         for li, c in self.cost_slices(lf, labels, interval=interval, base=base):
