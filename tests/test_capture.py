@@ -69,6 +69,14 @@ def test_capture_json_white_level_is_the_sensors_full_scale(tmp_path):
         Capture(eia=cap.eia, white=cap.eia.copy())
 
 
+def test_writing_a_16_bit_capture_into_8_bit_files_is_refused(tmp_path):
+    """Clipping 0..65535 to 255 would destroy the capture (every pixel white): refused, nothing written."""
+    cap = Capture(eia=np.full((40, 40), 30000.0, np.float32), meta={"white_level": 65535.0})
+    with pytest.raises(InputError, match="do not fit 8-bit files"):
+        write_capture(cap, tmp_path / "c8", bits=8)
+    assert not (tmp_path / "c8").exists() and not list(tmp_path.iterdir())
+
+
 def test_white_of_another_size_is_rejected(tmp_path):
     cap = _cap()
     write_image(tmp_path / "eia.png", cap.eia.astype(np.uint16))

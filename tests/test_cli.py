@@ -186,3 +186,16 @@ def test_info_counts_a_series_as_run_does(tmp_path):
     r = run_cli("info", tmp_path)
     assert r.returncode == 0, r.stderr
     assert "a folder of 2 inputs" in r.stdout and "shared by its images: white.png" in r.stdout
+
+
+def test_the_package_offers_its_entry_points_lazily():
+    """``import iimdepth`` stays light (no torch, no OpenCV), and iimdepth.run / read_lightfield /
+    get_method / weighted_median are there on first use; a LightField prints its shape, not its arrays."""
+    code = ("import sys, iimdepth; light = 'torch' not in sys.modules and 'cv2' not in sys.modules; "
+            "names = all(n in dir(iimdepth) for n in ('run', 'RunSettings', 'read_lightfield', 'get_method')); "
+            "import numpy as np; lf = iimdepth.LightField(np.zeros((3, 3, 4, 5, 1), np.float32)); "
+            "print(light, names, callable(iimdepth.run), repr(lf))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                       env=dict(os.environ, PYTHONPATH=str(SRC)))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "True True True LightField(3x3 views of 4x5 px, 1 channel(s))"

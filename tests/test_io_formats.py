@@ -249,3 +249,20 @@ def test_tiff_axes_decide_colour_stack_or_first_image(tmp_path):
         a = read_raw(tmp_path / "two.tif")
     assert a.shape == (4, 5) and a.max() == 1
     assert any("holds 2 images" in str(w.message) for w in caught)
+
+
+def test_a_light_field_built_from_arrays_writes_a_scene_that_reads_back(tmp_path):
+    """write_hci of a LightField without camera parameters (9x7 views, grey): the folder reads back with
+    its grid and views, its cfg says no camera, and run gives depth in disparity pixels."""
+    from iimdepth.io.hci import read_cfg, write_hci
+    from iimdepth.io.views import read_lightfield
+    from iimdepth.lightfield import LightField
+
+    views = np.random.default_rng(1).uniform(0, 1, (9, 7, 12, 16, 1)).astype(np.float32)
+    folder = write_hci(LightField(views), tmp_path / "scene", bits=16)
+    back = read_lightfield(folder)
+    assert back.grid == (9, 7) and back.size == (12, 16)
+    np.testing.assert_allclose(back.views, views, atol=1.0 / 65535)
+    assert read_cfg(folder / "parameters.cfg")["meta"]["kind"] == "no-camera"
+    with pytest.raises(InputError, match="writes a LightField"):
+        write_hci(views, tmp_path / "x")

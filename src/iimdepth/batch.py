@@ -20,6 +20,7 @@ import json
 import multiprocessing as mp
 import os
 import re
+import sys
 import time
 import traceback
 from concurrent.futures import Executor, ProcessPoolExecutor, as_completed
@@ -126,10 +127,24 @@ def batch_executor(scheduler: str, workers: int, *, threads: int,
         yield client.get_executor(pure=False)
 
 
+def _guard_hint() -> str:
+    """Where the batch runs from a user's script: the reminder that spawned workers import that script
+    again, so its top level must be guarded (its missing guard kills every worker at start-up)."""
+    main = sys.modules.get("__main__")
+    script = getattr(main, "__file__", None)
+    if not script or Path(script).name in ("iimdepth", "__main__.py") or "pytest" in Path(script).name:
+        return ""
+    return (f" (if {Path(script).name} calls run_batch at its top level, put that under "
+            f"`if __name__ == \"__main__\":`: each worker process imports the script again)")
+
+
 def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
               workers: int = 2, force: bool = False, scheduler: str = DEFAULT_SCHEDULER,
               local_cluster_options: dict | None = None) -> dict:
     """`run` on every input in `folder` (files and sub-folders), ``out_root/<name>/`` each.
+
+    The process pool spawns its workers, which import the calling script again: call `run_batch` from
+    a script under ``if __name__ == "__main__":`` (the CLI does).
 
     ``settings.white`` / ``settings.dark`` apply to every capture (one calibration for many captures; a
     capture folder's own frames are then overridden); those files are not inputs themselves. Without
@@ -195,7 +210,7 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
                     r = fut.result()
                 except Exception as exc:  # a worker died (killed, out of memory, lost): the others still finish
                     src, out, _ = futures[fut]
-                    r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}"}
+                    r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}{_guard_hint()}"}
                 summary[r["status"]].append(r)
                 bar.update(1)
     bar.close()

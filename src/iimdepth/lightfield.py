@@ -130,6 +130,13 @@ class LightField:
         vc, uc = self.centre_index
         return self.views[vc, uc]
 
+    def __repr__(self) -> str:  # not the arrays (a notebook would print millions of values)
+        (n_v, n_u), (h, w) = self.grid, self.size
+        extra = "".join(f", {name}" for name in ("disparity", "depth") if getattr(self, name) is not None)
+        present = self.meta.get("views_present") if isinstance(self.meta, dict) else None
+        star = f", {int(np.asarray(present).sum())} views present" if present is not None else ""
+        return f"LightField({n_v}x{n_u} views of {h}x{w} px, {self.channels} channel(s){extra}{star})"
+
     def check_texture(self) -> None:
         """Refuse a light field whose centre view is constant: every method matches the centre view's
         texture, so there is no depth to estimate (e.g. a capture flat-fielded with itself as the white

@@ -57,6 +57,7 @@ from iimdepth.io.atomic import (atomic_dir, check_result_dir, clean_stale_parts,
                                 write_text_atomic)
 from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
+from iimdepth.io.hci import NO_CAMERA_KINDS
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import default_input, detect_input
 from iimdepth.io.ome import lateral_sampling_um, write_ome_map
@@ -301,9 +302,11 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     lf = read_lightfield(p, pattern=settings.pattern)
     optics, notes = None, []
     params = lf.meta.get("params")
-    if params and params.get("meta", {}).get("kind") == "iim-decoded":  # `iimdepth decode`'s views: no camera
-        notes.append(f"{p}: views decoded from an integral-imaging capture carry no optics; depth is in "
-                     f"disparity pixels (give --optics for micrometres)")
+    kind_of_cfg = (params or {}).get("meta", {}).get("kind")
+    if kind_of_cfg in NO_CAMERA_KINDS:  # `iimdepth decode`'s views, or a light field written from arrays
+        what = ("views decoded from an integral-imaging capture carry" if kind_of_cfg == "iim-decoded"
+                else "a scene written without camera parameters carries")
+        notes.append(f"{p}: {what} no optics; depth is in disparity pixels (give --optics for micrometres)")
     elif params:  # invalid cfg values are an error naming the cfg, never depth in pixels in silence
         optics = optics_from_hci_params(params, source=str(p / "parameters.cfg"))
         intr = params.get("intrinsics", {})

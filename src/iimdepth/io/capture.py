@@ -388,6 +388,9 @@ def write_capture(
     def store(a: np.ndarray):
         if bits == 32:
             return a.astype(np.float32)
+        if float(a.max()) > top + 0.5:  # clipping would destroy the data (16-bit values into 8-bit files)
+            raise InputError(f"{target}: values up to {float(a.max()):.6g} do not fit {bits}-bit files (0..{top}); "
+                             f"write bits=16 or 32, or rescale the capture first")
         q = np.rint(np.clip(a, 0, top))
         return q.astype(np.uint8 if bits == 8 else np.uint16)
 

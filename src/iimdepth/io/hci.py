@@ -86,6 +86,11 @@ def read_cfg(path: str | os.PathLike) -> dict[str, dict[str, int | float | str]]
     return params
 
 
+#: ``[meta] kind`` of scenes whose cfg holds no camera (zeros in its camera fields): `iimdepth decode`'s
+#: views and light fields written from arrays; their depth is in disparity pixels.
+NO_CAMERA_KINDS = ("iim-decoded", "no-camera")
+
+
 def write_cfg(path: str | os.PathLike, params: dict[str, dict]) -> None:
     parser = configparser.ConfigParser()
     for section, values in params.items():
@@ -191,13 +196,22 @@ def write_hci(
     """Write a `LightField` as an HCI scene folder, atomically (a temporary folder renamed at the end).
 
     ``params`` (cfg sections) defaults to ``lf.meta['params']``; the grid fields are set from the views.
+    A light field without camera fields (one built from arrays) gets zeros for them and ``[meta] kind =
+    "no-camera"``, so the folder reads back and `iimdepth run` gives its depth in disparity pixels.
     """
+    if not isinstance(lf, LightField):
+        raise InputError(f"write_hci writes a LightField, got {type(lf).__name__}")
     target = Path(path)
     n_v, n_u = lf.grid
     h, w = lf.size
     params = {s: dict(v) for s, v in (params if params is not None else lf.meta.get("params", {})).items()}
     params.setdefault("intrinsics", {}).update(image_resolution_x_px=w, image_resolution_y_px=h)
     params.setdefault("extrinsics", {}).update(num_cams_x=n_u, num_cams_y=n_v)
+    lacking = [(sec, k) for sec, keys in REQUIRED_FIELDS.items() for k in keys if k not in params[sec]]
+    if lacking:
+        for sec, k in lacking:
+            params[sec][k] = 0.0
+        params.setdefault("meta", {}).setdefault("kind", "no-camera")
     with atomic_dir(target, overwrite=overwrite) as tmp:
         present = lf.views_present
         for v in range(n_v):
