@@ -3,10 +3,10 @@ Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. on
 dask-jobqueue on an HPC system).
 
 Finished outputs made with the same settings (`iimdepth.pipeline.is_finished`) are skipped, a failing
-input is reported while the others go on, and ``batch.json`` in the output root lists what was complete, skipped, failed and
-ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a warning). Exit codes
-of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when some failed (the
-others still finish), 2 when the batch itself is refused before any input runs. Each
+input is reported while the others go on, and ``batch.json`` in the output root lists what was complete,
+skipped, failed and ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a
+warning). Exit codes of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when
+some failed (the others still finish), 2 when the batch itself is refused before any input runs. Each
 scheduler is a `concurrent.futures.Executor` (Dask's through ``Client.get_executor``,
 `batch_executor`), so the batch submits, collects and reports the same way on all of them. Worker
 processes keep their module state between captures, which is what lets a series share one lens-lattice

@@ -170,14 +170,20 @@ class LightField:
                              f"views (a star); use a method that reads the star")
 
     # -- selection -----------------------------------------------------------------------------------
+    def _reach(self) -> int:
+        """Views from the centre view to the nearest edge of the grid."""
+        vc, uc = self.centre_index
+        n_v, n_u = self.grid
+        return min(vc, n_v - 1 - vc, uc, n_u - 1 - uc)
+
     def max_star_interval(self, n_views: int = 9) -> int:
         """The largest view interval k at which a star of `n_views` per direction fits the grid (0 if none)."""
         _check_n_views(n_views)
-        half = (n_views - 1) // 2
-        vc, uc = self.centre_index
-        n_v, n_u = self.grid
-        reach = min(vc, n_v - 1 - vc, uc, n_u - 1 - uc)
-        return reach // half
+        return self._reach() // ((n_views - 1) // 2)
+
+    def largest_star(self) -> int:
+        """Views per direction of the largest star that fits the grid (at interval 1; below 3: none)."""
+        return 2 * self._reach() + 1
 
     def star_interval(self, n_views: int = 9, interval: int | None = None) -> int:
         """The view interval of a star of `n_views` per direction: `interval` checked against the grid, or
@@ -187,7 +193,7 @@ class LightField:
             raise InputError(f"interval must be a positive integer, got {interval!r}")
         k_max = self.max_star_interval(n_views)
         if k_max < 1:
-            side = min(self.grid) if min(self.grid) % 2 else min(self.grid) - 1
+            side = self.largest_star()
             hint = f" (--views {side} reads a star that fits, with methods that take it)" if side >= 3 else ""
             raise InputError(
                 f"a star of {n_views} views per direction needs a view grid of at least "

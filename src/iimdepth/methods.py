@@ -132,25 +132,28 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
 
 
+def _keywords(name: str) -> tuple[list[str], bool] | None:
+    """(the keywords the factory of method `name` takes by name, whether it takes any other keyword too),
+    read from its signature (nothing is built, so no weights are loaded); None where it has none to read."""
+    try:
+        params = inspect.signature(_factory(name)).parameters.values()
+    except (TypeError, ValueError):  # no signature to read (a builtin)
+        return None
+    named = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+    return named, any(p.kind == p.VAR_KEYWORD for p in params)
+
+
 def option_names(name: str) -> list[str] | None:
     """The keyword options the factory of method `name` takes, from its signature (None where it takes
     any keyword or has no signature to read)."""
-    try:
-        params = inspect.signature(_factory(name)).parameters.values()
-    except (TypeError, ValueError):
-        return None
-    if any(p.kind == p.VAR_KEYWORD for p in params):
+    keywords = _keywords(name)
+    if keywords is None or keywords[1]:
         return None
     # ``name`` is how the registry labels an instance, not the user's to set (evaluate keys rows by it)
-    return sorted(p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "name")
+    return sorted(k for k in keywords[0] if k != "name")
 
 
 def accepts(name: str, option: str) -> bool:
-    """Whether the factory of method `name` takes the keyword `option` by name (read from its signature:
-    nothing is built, so no weights are loaded)."""
-    try:
-        params = inspect.signature(_factory(name)).parameters
-    except (TypeError, ValueError):  # no signature to read (a builtin)
-        return False
-    p = params.get(option)
-    return p is not None and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)
+    """Whether the factory of method `name` takes the keyword `option` by name."""
+    keywords = _keywords(name)
+    return keywords is not None and option in keywords[0]

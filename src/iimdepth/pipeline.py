@@ -353,8 +353,8 @@ def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
 
 
 #: Largest offset (fraction of a lens pitch, `iimdepth.iim.grid.lattice_offset`) of a capture's lenses from
-#: its white frame's lattice before `run` warns: the real antleg capture sits 0.08-0.10 off its own
-#: white frame, one shifted by half a lens 0.6 (2026-12-18).
+#: its white frame's lattice before `run` warns: between a capture's own white frame (about 0.1) and one
+#: shifted by half a lens (about 0.6); the measurements are in docs/pipeline.md ("load").
 MAX_WHITE_OFFSET = 0.25
 
 #: Lens lattices fitted in this process, by white frame file (resolved path, mtime, size) and pitch

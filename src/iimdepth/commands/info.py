@@ -19,11 +19,6 @@ def _range(a) -> str:
     return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g}{rest})"
 
 
-METRICS = "metrics.json"
-#: file suffixes `describe` reads (besides metrics.json and .ply)
-_DESCRIBED = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp", ".pfm", ".safetensors")
-
-
 def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
     """A run's metrics.json: what it ran on, with which method, and its main figures."""
     import json
@@ -54,10 +49,13 @@ def describe(path: Path) -> list[str]:
 
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
+    from iimdepth.io.images import IMAGE_SUFFIXES
+    from iimdepth.pipeline import METRICS_NAME
+
     lines: list[str] = [f"path: {path}"]
-    if path.is_dir() and (path / METRICS).is_file():  # a run's result folder: its record, not its PNGs
-        return lines + _describe_metrics(path / METRICS, folder=True)
-    if path.is_file() and path.name == METRICS:
+    if path.is_dir() and (path / METRICS_NAME).is_file():  # a run's result folder: its record, not its PNGs
+        return lines + _describe_metrics(path / METRICS_NAME, folder=True)
+    if path.is_file() and path.name == METRICS_NAME:
         return lines + _describe_metrics(path)
     if path.is_file() and path.suffix.lower() == ".ply":
         from iimdepth.io.ply import read_ply
@@ -65,7 +63,7 @@ def describe(path: Path) -> list[str]:
         cloud = read_ply(path)
         return lines + [f"kind: PLY point cloud, {len(cloud):,} points", f"x, y, z: {_range(cloud.points[:, 0])}; "
                         f"{_range(cloud.points[:, 1])}; {_range(cloud.points[:, 2])} {cloud.unit or ''}".rstrip()]
-    if path.is_file() and path.suffix.lower() not in _DESCRIBED:
+    if path.is_file() and path.suffix.lower() not in (*IMAGE_SUFFIXES, ".pfm", ".safetensors"):
         raise InputError(f"{path}: info does not describe {path.suffix or 'extension-less'} files (it describes "
                          f"light-field folders, captures, run results and their metrics.json, images, PFM and "
                          f"OME-TIFF maps, .ply clouds and .safetensors weights)")
@@ -113,7 +111,6 @@ def describe(path: Path) -> list[str]:
         a = read_pfm(path)
         return lines + [f"kind: PFM map, shape {a.shape}", f"values: {_range(a)}"]
     if path.name.lower().endswith((".ome.tif", ".ome.tiff")):
-        from iimdepth.errors import InputError
         from iimdepth.io.ome import read_ome_map
 
         try:
@@ -143,8 +140,7 @@ def _star_line(lf) -> str:
     k = lf.max_star_interval(9)
     if k >= 1:
         return f"largest star interval for 9 views: {k}"
-    side = min(lf.grid)
-    n = side if side % 2 else side - 1
+    n = lf.largest_star()
     if n < 3:
         return f"star: none fits a {lf.grid[0]}x{lf.grid[1]} view grid (a star needs at least 3x3 views)"
     return (f"star: 9 views per direction do not fit a {lf.grid[0]}x{lf.grid[1]} view grid; --views {n} (or fewer, "

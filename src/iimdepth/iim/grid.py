@@ -337,9 +337,9 @@ def lattice_offset(image: np.ndarray, lattice: Lattice, *, crop: int = 1024) -> 
     """How far the lens pattern of `image` sits from `lattice` (a fraction of a lens pitch, 0..0.71): per
     lattice axis the phase of the image's Fourier coefficient at that axis' frequency, taken at the
     lattice's lens centres (the lenses' vignetting makes a lens pattern brightest at its centres), on a
-    central crop. About 0 for the frame the lattice was fitted on; 0.08-0.10 for the real antleg capture
-    against its white frame, 0.6 for a white frame from a sensor area shifted by half a lens
-    (2026-12-18). The distortion of the centres is left out."""
+    central crop. About 0 for the frame the lattice was fitted on, up to 0.71 for a lattice shifted by
+    half a lens along both axes (measured values: docs/pipeline.md, "load"). The distortion of the
+    centres is left out."""
     img = _grey(image, "image").astype(np.float64)
     h, w = img.shape
     ch, cw = min(h, crop), min(w, crop)
@@ -357,7 +357,7 @@ def lattice_offset(image: np.ndarray, lattice: Lattice, *, crop: int = 1024) -> 
 def _warn_if_half_frequency(img: np.ndarray, k1: np.ndarray, name: str) -> None:
     """Warn when an image only a few lenses across holds more power at half the fitted lattice frequency
     (twice its period) than at it: there the fundamental's peak is too broad to count as prominent and
-    the fit takes its harmonic (a 50 px crop of a 9 px lattice fitted 4.5 px, audit of 2026-12-18).
+    the fit takes its harmonic (a 50 px crop of a 9 px lattice fits 4.5 px).
     Direct Fourier sums at the two frequencies, on the Hann-windowed image; images over 12 fitted
     periods across are not checked (their fundamental is resolved)."""
     import warnings
