@@ -75,6 +75,19 @@ def test_user_errors_exit_2_without_traceback(tmp_path, make, message):
     assert r.stderr.strip().count("\n") == 0  # one line
 
 
+@pytest.mark.parametrize("command", ["run", "predict", "evaluate", "decode", "train"])
+def test_an_empty_out_is_refused(tmp_path, monkeypatch, command):
+    # an unset shell variable (--out "$OUT") would otherwise write into the current folder
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    monkeypatch.chdir(tmp_path)
+    r = CliRunner().invoke(cli, [command, str(tmp_path / "in"), "--out", " "])
+    assert r.exit_code == 2 and "an empty path; name the output folder" in r.output
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_unknown_subcommand_is_a_usage_error():
     r = run_cli("frobnicate")
     assert r.returncode == 2 and "Traceback" not in r.stderr

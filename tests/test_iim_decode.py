@@ -182,6 +182,12 @@ def test_bad_decode_input():
         decode(cap, lattice=wrong)
     with pytest.raises(InputError, match="normalize"):
         decode(cap, normalize=-1.0)
+    for bad in (0.0, 1.5, "0.5", float("nan")):  # Python callers have no CLI check in front of them
+        with pytest.raises(InputError, match="roi_threshold must be a number in"):
+            decode(cap, roi_threshold=bad)
+    for bad in (8, 1, 9.0):
+        with pytest.raises(InputError, match="n_star must be an odd integer"):
+            decode(cap, n_star=bad)
     flat = Capture(eia=np.full((200, 200), 100.0, np.float32))
     with pytest.raises(InputError, match="flat"):
         decode(flat)

@@ -91,6 +91,31 @@ def test_bad_views_rejected(views, message):
         LightField(views)
 
 
+def test_views_with_nan_or_on_another_scale_rejected():
+    # The readers refuse such files; a LightField built from arrays in Python must be refused as well
+    # (the plain cost volume ran on NaN views and on 0..255 floats and returned a saturated map).
+    views = np.full((5, 5, 6, 6, 1), 0.5, np.float32)
+    views[2, 2, 3, 3] = np.nan
+    with pytest.raises(InputError, match="1 NaN or infinite"):
+        LightField(views)
+    with pytest.raises(InputError, match=r"values 0 \.\. 255.*divide 8-bit data by 255"):
+        LightField(np.linspace(0, 255, 5 * 5 * 36, dtype=np.float32).reshape(5, 5, 6, 6, 1))
+    LightField(np.full((5, 5, 6, 6, 1), 1.2, np.float32))  # a highlight a little above 1 is kept
+
+
+def test_views_a_star_folder_lacks_may_be_nan_and_crop_keeps_the_map():
+    views = np.full((9, 9, 4, 4, 1), np.nan, np.float32)
+    present = np.zeros((9, 9), bool)
+    present[4, :] = present[:, 4] = True
+    views[present] = 0.25
+    lf = LightField(views, meta={"views_present": present})
+    roi = lf.crop_views(5)
+    assert roi.views_present.shape == (5, 5) and roi.views_present.sum() == 9
+    views[4, 0, 0, 0] = np.nan  # a NaN in a view that is present is still refused
+    with pytest.raises(InputError, match="NaN"):
+        LightField(views, meta={"views_present": present})
+
+
 def test_gt_shape_checked():
     with pytest.raises(InputError, match="disparity has shape"):
         _lf(disparity=np.zeros((3, 3), np.float32))
@@ -103,3 +128,15 @@ def test_starstack_validation():
         StarStack(np.zeros((3, 9, 4, 4, 3), np.float32))
     with pytest.raises(InputError, match="odd number"):
         StarStack(np.zeros((4, 4, 4, 4, 3), np.float32))
+
+
+def test_dihedral_element_must_be_an_integer():
+    from iimdepth.lightfield import dihedral, dihedral_inverse_map
+
+    views = np.zeros((3, 3, 4, 4, 1), np.float32)
+    for g in (1.5, 8, -1, True):
+        with pytest.raises(InputError, match="integer in 0..7"):
+            dihedral(views, None, g)
+        with pytest.raises(InputError, match="integer in 0..7"):
+            dihedral_inverse_map(np.zeros((4, 4)), g)
+    assert dihedral(views, None, np.int64(5))[0].shape == views.shape

@@ -84,6 +84,13 @@ def test_bad_input():
         M.badpix(a, a, mask=np.ones((3, 3), bool))
     with pytest.raises(InputError, match="2-D"):
         M.rmse(np.zeros((40, 40, 2)), a)
+    # a negative or NaN threshold counted every pixel bad (or none) without a word
+    for bad in (-0.07, float("nan"), "0.07", True):
+        with pytest.raises(InputError, match="threshold must be a non-negative number"):
+            M.error_metrics(a, a, thresholds=(0.07, bad))
+        with pytest.raises(InputError, match="threshold must be a non-negative number"):
+            M.sparsification(a, a, np.ones_like(a), threshold=bad)
+    assert M.error_metrics(a, a, thresholds=(np.float32(0.03), 1))["badpix_1"] == 0.0
 
 
 def test_to_8bit():

@@ -59,6 +59,25 @@ def _check_map(name: str, a: np.ndarray | None, hw: tuple[int, int]) -> np.ndarr
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
+#: Float views must lie in 0..1; a little outside is rounding or a bright highlight, far outside is data
+#: on another scale (0..255 floats), which every method would read as blown out. Shared with the readers.
+VIEW_VALUE_LIMITS = (-0.5, 1.5)
+
+
+def _check_values(views: np.ndarray, present: np.ndarray | None) -> None:
+    """Refuse NaN/infinite values in the views a light field holds, and values far outside 0..1 (the
+    views a star-only folder lacks are NaN by design and are not looked at)."""
+    v = views if present is None or present.all() else views[present]
+    finite = np.isfinite(v)
+    if not finite.all():
+        raise InputError(f"views must be float32 in [0, 1]: {int(v.size - np.count_nonzero(finite))} NaN or "
+                         f"infinite value(s) in the views")
+    lo, hi = float(v.min()), float(v.max())
+    if lo < VIEW_VALUE_LIMITS[0] or hi > VIEW_VALUE_LIMITS[1]:
+        raise InputError(f"views must be float32 in [0, 1], got values {lo:.4g} .. {hi:.4g} (divide 8-bit data "
+                         f"by 255 and 16-bit data by 65535)")
+
+
 @dataclass(frozen=True, eq=False)
 class LightField:
     """A 4-D light field with optional centre-view ground truth.
@@ -99,6 +118,9 @@ class LightField:
                 f"views must be float32 in [0, 1] (convert integer images with iimdepth.io.images), "
                 f"got dtype {v.dtype}"
             )
+        present = self.meta.get("views_present") if isinstance(self.meta, dict) else None
+        present = None if present is None else np.asarray(present, bool)
+        _check_values(v, present if present is not None and present.shape == v.shape[:2] else None)
         hw = (v.shape[2], v.shape[3])
         object.__setattr__(self, "disparity", _check_map("disparity", self.disparity, hw))
         object.__setattr__(self, "depth", _check_map("depth", self.depth, hw))
@@ -230,7 +252,10 @@ class LightField:
             raise InputError(f"cannot keep {n_v}x{n_u} views of a {V}x{U} view grid")
         vc, uc = self.centre_index
         v0, u0 = vc - n_v // 2, uc - n_u // 2
-        return replace(self, views=self.views[v0 : v0 + n_v, u0 : u0 + n_u])
+        meta = self.meta
+        if meta.get("views_present") is not None:  # a star-only folder: its map of views is cropped along
+            meta = {**meta, "views_present": self.views_present[v0 : v0 + n_v, u0 : u0 + n_u]}
+        return replace(self, views=self.views[v0 : v0 + n_v, u0 : u0 + n_u], meta=meta)
 
     def with_views(self, views: np.ndarray) -> "LightField":
         """The same light field (GT, metadata) with other views of the same shape."""
@@ -300,8 +325,8 @@ def dihedral(views: np.ndarray, disparity: np.ndarray | None, g: int, *, mask: n
     Returns ``(views, disparity, mask)``; views are numpy views of the input (no copy), maps likewise.
     Disparity values are unchanged (see the comment above `N_DIHEDRAL`).
     """
-    if not 0 <= g < N_DIHEDRAL:
-        raise InputError(f"dihedral element must be in 0..7, got {g}")
+    if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or not 0 <= g < N_DIHEDRAL:
+        raise InputError(f"dihedral element must be an integer in 0..7, got {g!r}")
     k, t = g % 4, g >= 4
     v = np.rot90(views, k, axes=(0, 1))
     v = np.rot90(v, k, axes=(2, 3))
@@ -315,8 +340,8 @@ def dihedral(views: np.ndarray, disparity: np.ndarray | None, g: int, *, mask: n
 
 def dihedral_inverse_map(a: np.ndarray, g: int) -> np.ndarray:
     """Undo `dihedral` element `g` on a map ``(H, W, ...)``: ``dihedral_inverse_map(dihedral(.., m, g)[1], g) == m``."""
-    if not 0 <= g < N_DIHEDRAL:
-        raise InputError(f"dihedral element must be in 0..7, got {g}")
+    if isinstance(g, bool) or not isinstance(g, (int, np.integer)) or not 0 <= g < N_DIHEDRAL:
+        raise InputError(f"dihedral element must be an integer in 0..7, got {g!r}")
     k, t = g % 4, g >= 4
     if t:
         a = np.swapaxes(a, 0, 1)

@@ -129,10 +129,18 @@ def rmse(estimate, gt, *, border: int = HCI_BORDER, mask=None) -> float:
     return float(np.sqrt(np.mean(e * e)))
 
 
+def _check_threshold(threshold) -> float:
+    """A BadPix threshold as a float, or `InputError` (a negative or NaN one would count every pixel bad
+    or none, silently)."""
+    if isinstance(threshold, bool) or not (isinstance(threshold, (int, float, np.integer, np.floating))
+                                           and threshold >= 0):
+        raise InputError(f"threshold must be a non-negative number, got {threshold!r}")
+    return float(threshold)
+
+
 def badpix(estimate, gt, threshold: float = 0.07, *, border: int = HCI_BORDER, mask=None) -> float:
     """Percentage of evaluated pixels with ``|estimate - gt| > threshold``."""
-    if not (isinstance(threshold, (int, float, np.floating)) and threshold >= 0):
-        raise InputError(f"threshold must be a non-negative number, got {threshold!r}")
+    threshold = _check_threshold(threshold)
     e = errors(estimate, gt, border=border, mask=mask)
     return float(100.0 * np.mean(np.abs(e) > threshold))
 
@@ -141,6 +149,7 @@ def error_metrics(
     estimate, gt, *, border: int = HCI_BORDER, mask=None, thresholds=BADPIX_THRESHOLDS
 ) -> dict[str, float]:
     """All GT metrics at once: ``mse_x100``, ``rmse``, ``badpix_0.07`` ... (one error computation)."""
+    thresholds = [_check_threshold(t) for t in thresholds]
     e = errors(estimate, gt, border=border, mask=mask)
     out = {"mse_x100": float(100.0 * np.mean(e * e)), "rmse": float(np.sqrt(np.mean(e * e)))}
     for t in thresholds:
@@ -164,6 +173,7 @@ def sparsification(
     ``badpix_all``), and ``ause_badpix`` / ``ause_mse_x100``: the area between curve and oracle over the
     fractions (lower is better). Ties in confidence are broken by pixel order (stable sort).
     """
+    threshold = _check_threshold(threshold)
     conf = _as_map(np.asarray(confidence), "confidence")
     est = _as_map(estimate, "estimate")
     if conf.shape != est.shape:

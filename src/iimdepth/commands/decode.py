@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from iimdepth.commands import OutFolder
 from iimdepth.errors import InputError
 
 
@@ -18,7 +19,7 @@ from iimdepth.errors import InputError
               help="Use this lattice.json (from an earlier decode) instead of fitting one.")
 @click.option("--white-level", type=float, help="Sensor full scale, e.g. 4095 for 12-bit data in 16-bit files.")
 @click.option("--views", "views_per_lens", type=int, help="Views per lens (default: floor(pitch)).")
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output folder.")
+@click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path), help="Output folder.")
 @click.option("--all-views", is_flag=True, help="Keep all views, not only the usable ROI.")
 @click.option("--no-balance", is_flag=True, help="Skip the brightness balance between views.")
 @click.option("--roi-threshold", type=float, default=0.5, show_default=True,

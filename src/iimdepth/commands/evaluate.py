@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import click
 
+from iimdepth.commands import OutFolder
 from iimdepth.methods import available
 
 
@@ -47,7 +48,7 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.option("--border", type=int, default=15, show_default=True, help="Pixels ignored on each side.")
 @click.option("--option", "options", multiple=True, metavar="METHOD.KEY=VALUE",
               help="A method option, e.g. cost-volume.n_labels=41 (repeatable).")
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=str), help="Output folder.")
+@click.option("--out", "out_dir", required=True, type=OutFolder(path_type=str), help="Output folder.")
 @click.option("--no-figures", is_flag=True, help="Skip the figure grids.")
 @click.option("--dpi", type=click.IntRange(20, 300), default=80, show_default=True, help="Figure resolution.")
 def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, no_figures, dpi):

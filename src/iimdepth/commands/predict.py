@@ -12,10 +12,12 @@ from pathlib import Path
 
 import click
 
+from iimdepth.commands import OutFolder
+
 
 @click.command("predict")
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path), help="Output folder.")
+@click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path), help="Output folder.")
 @click.option("--weights", default="auto", show_default=True,
               help="auto, paper, slim or a .safetensors file. auto: the paper's network (the slim one on CPUs "
                    "that run it in fp32 once it is as accurate); slim: the distilled half-width network, 1/4 of "

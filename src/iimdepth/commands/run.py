@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from iimdepth.commands import OutFolder
+
 
 def _parse_option(text: str):
     """``KEY=VALUE`` with VALUE a TOML value (number, [list], "string", true) or else a bare string."""
@@ -39,7 +41,7 @@ def _pattern_hint(name: str) -> str:
 
 @click.command("run")
 @click.argument("input_path", metavar="[INPUT]", required=False, type=click.Path(path_type=Path))
-@click.option("--out", "out_dir", required=True, type=click.Path(path_type=Path),
+@click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path),
               help="Output folder (for a folder of captures: one sub-folder per capture).")
 @click.option("--white", type=click.Path(path_type=Path), help="White (radiometry / flat-field) frame of a raw capture.")
 @click.option("--dark", type=click.Path(path_type=Path), help="Dark frame (sensor bias) of a raw capture.")

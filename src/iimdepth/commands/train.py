@@ -11,6 +11,8 @@ from pathlib import Path
 
 import click
 
+from iimdepth.commands import OutFolder
+
 
 @click.command("train")
 @click.option("--config", "config_path", required=True, type=click.Path(path_type=Path),
@@ -19,7 +21,7 @@ import click
 @click.option("--max-steps", type=int, default=None, help="Stop after this many steps in this session (smoke runs).")
 @click.option("--max-minutes", type=float, default=None,
               help="Stop (with a checkpoint) after this much wall time; overrides [train] max_minutes.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
+@click.option("--out", "out_dir", type=OutFolder(path_type=Path), default=None,
               help="Run folder; overrides [train] out.")
 @click.option("--export", "export_path", type=click.Path(path_type=Path), default=None,
               help="Do not train: write the run's weights to this .safetensors (+ .json) and exit.")

@@ -224,6 +224,11 @@ def decode(
 
     if not isinstance(capture, Capture):
         raise InputError(f"capture must be a Capture (iimdepth.io.capture), got {type(capture).__name__}")
+    if isinstance(roi_threshold, bool) or not isinstance(roi_threshold, (int, float, np.number)) \
+            or not 0 < roi_threshold <= 1:  # 0 or less keeps vignetted views, above 1 not even the centre
+        raise InputError(f"roi_threshold must be a number in (0, 1], got {roi_threshold!r}")
+    if isinstance(n_star, bool) or not isinstance(n_star, (int, np.integer)) or n_star < 3 or n_star % 2 == 0:
+        raise InputError(f"n_star must be an odd integer >= 3 (views per star direction), got {n_star!r}")
     h, w = capture.shape
     source = capture.meta.get("source") or {}
     eia_name = source.get("eia") or "capture"  # messages name the files the frames came from

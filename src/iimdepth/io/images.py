@@ -12,6 +12,7 @@ import numpy as np
 
 from iimdepth.errors import InputError, one_line
 from iimdepth.io.atomic import atomic_path
+from iimdepth.lightfield import VIEW_VALUE_LIMITS
 
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp")
 _TIFF = (".tif", ".tiff")
@@ -115,7 +116,7 @@ def read_image(path: str | os.PathLike, *, channels: str = "keep") -> np.ndarray
         if not finite.all():
             raise InputError(f"{path}: {int((~finite).sum())} NaN or infinite pixels in a view")
         lo, hi = float(a.min()), float(a.max())
-        if hi > 1.5 or lo < -0.5:  # a little outside 0..1 is rounding or a bright highlight
+        if lo < VIEW_VALUE_LIMITS[0] or hi > VIEW_VALUE_LIMITS[1]:
             raise InputError(f"{path}: float pixel values {lo:.4g} .. {hi:.4g}; float views must lie in 0..1 "
                              f"(divide by 255 or 65535, or save the view as an 8- or 16-bit image)")
     if a.ndim == 2:
