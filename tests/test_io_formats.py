@@ -104,6 +104,17 @@ def test_png16_round_trip_within_half_a_step(tmp_path, rng):
     assert info["scale"] < 1e-4  # 6 px over 65534 steps
 
 
+def test_png16_is_never_clipped_to_a_figure_range(tmp_path, rng):
+    # run passes the colour figure's 0.5-99.5 percentile range; the 16-bit file must still hold every value
+    d = rng.normal(0, 1, size=(40, 40)).astype(np.float32)
+    d[3, 3] = 9.0
+    write_png16(tmp_path / "d.png", d, value_range=(-0.5, 0.5))
+    info = json.loads((tmp_path / "d.png.json").read_text())
+    assert np.nanmax(np.abs(read_png16(tmp_path / "d.png") - d)) <= info["scale"] / 2 + 1e-6
+    paths = write_disparity_outputs(d, tmp_path / "o", "disp", value_range=(-0.5, 0.5))
+    assert abs(float(read_png16(paths["png16"])[3, 3]) - 9.0) < 1e-3
+
+
 def test_disparity_outputs_all_written(tmp_path, rng):
     d = rng.uniform(-1, 1, size=(32, 48)).astype(np.float32)
     paths = write_disparity_outputs(d, tmp_path / "out", "disp")

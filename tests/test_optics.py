@@ -156,6 +156,13 @@ def test_bad_toml(tmp_path, text, message):
     assert "bad.toml" in str(info.value)
 
 
+def test_a_folder_named_like_a_preset_does_not_hide_it(tmp_path, monkeypatch):
+    # the README's data layout has an antleg/ folder beside the command, and so does `--out antleg`
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "antleg").mkdir()
+    assert load_optics("antleg") == load_optics(PRESETS["antleg"])
+
+
 def test_bad_spec():
     with pytest.raises(InputError, match="neither a TOML file nor a preset"):
         load_optics("no-such-preset")

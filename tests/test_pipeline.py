@@ -284,14 +284,44 @@ def test_hci_folder_input_uses_the_cfg_optics(tmp_path):
               RunSettings(method="cost-volume", method_options={"n_labels": 31}, progress=False))
     m = res.metrics
     assert m["optics"]["kind"] == "camera-grid" and m["depth"]["unit"] == "m"
-    assert set(m["ground_truth"]) == {"raw", "filtered"}
+    assert set(m["ground_truth"]) == {"raw", "filtered", "depth_mae_m"}  # the GT depth is in m too
     assert m["ground_truth"]["filtered"]["mse_x100"] >= 0
+    ok = np.isfinite(lf.depth) & np.isfinite(res.depth)
+    assert m["ground_truth"]["depth_mae_m"] == pytest.approx(np.mean(np.abs(res.depth[ok] - lf.depth[ok])), rel=1e-5)
     # depth follows the cfg formula from the filtered disparity
     from iimdepth.optics import optics_from_hci_params
 
     o = optics_from_hci_params(lf.meta["params"])
     np.testing.assert_allclose(res.depth, o.depth_from_disparity(res.disparity), rtol=1e-5)
     assert (tmp_path / "out" / "gt_disparity_colour.png").is_file()
+
+
+def test_pixels_without_depth_are_counted_and_warned(tmp_path):
+    # cfg optics under which part of the disparity range lies behind the camera: those pixels have no depth
+    # and no point; the record said pixels_left_out 0 and nothing warned
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+
+    lf = generate(5, size=40, views=9, disparity_range=(-1.5, 1.5))
+    params = {s: dict(v) for s, v in lf.meta["params"].items()}
+    i, e = params["intrinsics"], params["extrinsics"]
+    f_px = i["focal_length_mm"] / i["sensor_size_mm"] * lf.size[1]
+    e["focus_distance_m"] = 4 * e["baseline_mm"] / 1000.0 * f_px  # B f / F = 0.25 px: d <= -0.25 is behind
+    write_hci(lf, tmp_path / "scene", params=params)
+    res = run(tmp_path / "scene", tmp_path / "out", RunSettings(method="cost-volume", wmf=False, progress=False))
+    pc = res.metrics["point_cloud"]
+    no_depth = int((~np.isfinite(res.depth)).sum())
+    assert no_depth > 0.05 * res.depth.size
+    assert pc["pixels_without_depth"] == no_depth and pc["pixels_left_out"] == res.depth.size - pc["points"]
+    assert any("have no depth" in w for w in res.metrics["input"]["warnings"])
+
+
+def test_a_cloud_without_any_depth_is_refused():
+    from iimdepth.pipeline import reconstruct
+
+    with pytest.raises(InputError, match="no pixel has a finite depth"):
+        reconstruct(np.full((6, 6, 3), np.nan, np.float32), np.full((6, 6, 3), 0.5, np.float32),
+                    RunSettings(progress=False))
 
 
 def test_default_method_choice_is_explicit(monkeypatch):
@@ -334,6 +364,32 @@ def test_bundled_sample_is_small_licensed_and_runs(tmp_path):
     m = res.metrics
     assert m["input"]["bundled_default"] is True and m["optics"]["name"].startswith("antleg")
     assert m["input"]["lattice"]["pitch_x"] == pytest.approx(27.5, abs=0.3)
+    # the depth factor the record states is the one the depth map was made with (it was that of a view step
+    # of one sensor pixel: 1.75 % off for 27 views under a 27.47 px lens)
+    ok = np.isfinite(res.depth) & (np.abs(res.disparity) > 1e-3)
+    factor = m["optics"]["derived"]["depth_um_per_px_disparity"]
+    assert m["optics"]["derived"]["view_step_px"] == pytest.approx(m["input"]["view_step_px"])
+    np.testing.assert_allclose(res.depth[ok] / res.disparity[ok], factor, rtol=1e-4)
+
+
+def test_decoded_views_of_a_capture_get_its_method_range_and_view_step(tmp_path):
+    """`iimdepth decode`'s views folder is the capture's data: the same default method and +-1 px search,
+    and with --optics the same depth per disparity pixel (its view step was 1 px, depth 1.75 % off)."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    r = CliRunner().invoke(cli, ["decode", str(default_input()), "--out", str(tmp_path / "dec")])
+    assert r.exit_code == 0, r.output
+    views = tmp_path / "dec" / "views"
+    assert detect_input(views) == "hci"
+    res = run(views, tmp_path / "out", RunSettings(optics="antleg", progress=False))
+    m = res.metrics
+    assert m["method"]["name"] == "cost-volume" and m["input"]["decoded_capture"] is True
+    assert m["method"]["defaults_for_captures"]["disparity_range"] == [-1.0, 1.0]
+    step = 27.47 / 27  # the sample's lens pitch over its views per lens
+    assert m["input"]["view_step_px"] == pytest.approx(step, rel=0.01)
+    assert m["optics"]["derived"]["depth_um_per_px_disparity"] == pytest.approx(-218.4, rel=0.002)
 
 
 @pytest.mark.parametrize(
@@ -441,6 +497,28 @@ def test_batch_skips_finished_and_survives_a_bad_capture(tmp_path):
     assert len(redo["complete"]) == 2 and not redo["skipped"]
     m = json.loads((tmp_path / "out" / "cap6" / "metrics.json").read_text())
     assert m["method"]["name"] == "epi-st" and m["wmf"]["applied"] is False
+    # an input whose files were rewritten since is redone, the unchanged one is skipped (both were skipped)
+    frame = sorted(p for p in (root / "cap6").iterdir() if p.is_file())[0]
+    os.utime(frame, ns=(frame.stat().st_atime_ns, frame.stat().st_mtime_ns + 10**9))
+    changed = run_batch(root, tmp_path / "out", other, workers=1)
+    assert [Path(r["input"]).name for r in changed["complete"]] == ["cap6"]
+    assert [Path(r["input"]).name for r in changed["skipped"]] == ["cap7"]
+
+
+def test_input_fingerprint_follows_the_files_a_run_reads(tmp_path):
+    from iimdepth.pipeline import input_fingerprint
+
+    (tmp_path / "v").mkdir()
+    (tmp_path / "v" / "a.png").write_bytes(b"1234")
+    first = input_fingerprint(tmp_path / "v")
+    assert input_fingerprint(tmp_path / "v") == first
+    (tmp_path / "v" / "a.png").write_bytes(b"12345")
+    assert input_fingerprint(tmp_path / "v") != first
+    grown = input_fingerprint(tmp_path / "v")
+    (tmp_path / "v" / "b.png").write_bytes(b"x")
+    assert input_fingerprint(tmp_path / "v") != grown
+    (tmp_path / "w.png").write_bytes(b"w")
+    assert input_fingerprint(tmp_path / "v", white=str(tmp_path / "w.png")) != input_fingerprint(tmp_path / "v")
 
 
 @pytest.mark.slow

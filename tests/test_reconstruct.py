@@ -128,6 +128,36 @@ def test_ply_reads_ascii_and_rejects_garbage(tmp_path):
         read_ply(trunc)
 
 
+def test_ply_vertices_after_another_element_and_a_non_ascii_comment(tmp_path):
+    # PLY files of other tools may put e.g. a camera element first; its bytes must be skipped, not read
+    # as vertices (x read as 7.8e-21 before)
+    cam = np.array([(1.0, 2.0, 3.0)], dtype=[("px", "<f4"), ("py", "<f4"), ("pz", "<f4")])
+    verts = np.array([(1.0, 2.0, 3.0, 10, 20, 30), (4.0, 5.0, 6.0, 40, 50, 60)],
+                     dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+    head = ("ply\nformat binary_little_endian 1.0\nelement camera 1\nproperty float px\nproperty float py\n"
+            "property float pz\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    p = tmp_path / "cam_first.ply"
+    p.write_bytes(head.encode() + cam.tobytes() + verts.tobytes())
+    back = read_ply(p)
+    np.testing.assert_array_equal(back.points, [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(back.colours[1], [40, 50, 60])
+    a = tmp_path / "cam_first_ascii.ply"
+    a.write_text("ply\nformat ascii 1.0\nelement camera 1\nproperty float px\nelement vertex 1\n"
+                 "property float x\nproperty float y\nproperty float z\nend_header\n9\n1 2 3\n")
+    np.testing.assert_array_equal(read_ply(a).points, [[1, 2, 3]])
+    lists = tmp_path / "list_first.ply"
+    lists.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement face 1\nproperty list uchar int v\n"
+                      b"element vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    with pytest.raises(InputError, match="before the vertices holds a list"):
+        read_ply(lists)
+    # the header is ASCII: an optics or scene name with x or micro signs is escaped, not a crash at the end
+    xyz, img = _surface()
+    w = write_ply(tmp_path / "u.ply", point_cloud(xyz, img), comment="optics Zeiss 20\u00d7/0.5 \u00b5-lens")
+    assert b"comment optics Zeiss 20\\xd7/0.5 \\xb5-lens" in w.read_bytes()[:300]
+    assert len(read_ply(w)) == len(point_cloud(xyz, img))
+
+
 def test_render_top_view_reproduces_the_image():
     """From the top, an orthographic render of a flat cloud is the colour image itself (resampled)."""
     h, w = 40, 40

@@ -134,6 +134,25 @@ def test_params_match_depth_and_write_hci(tmp_path, small_lf):
     back = read_hci(out)
     np.testing.assert_array_equal(back.disparity, lf.disparity)
     assert back.grid == (7, 7) and np.abs(back.views - lf.views).max() <= 0.5 / 255 + 1e-6
+    # the GT depth keeps its unit, so that run scores it (it was read without one and never scored)
+    assert back.meta["depth_unit"] == "m"
+    np.testing.assert_array_equal(back.depth, lf.depth)
+
+
+def test_a_synthetic_scene_gets_its_depth_scored(tmp_path, small_lf):
+    from iimdepth.io.hci import write_hci
+    from iimdepth.pipeline import RunSettings, run
+
+    scene = write_hci(small_lf, tmp_path / "scene")
+    m = run(scene, tmp_path / "out", RunSettings(method="cost-volume", n_views=7, wmf=False,
+                                                           progress=False)).metrics
+    assert 0 < m["ground_truth"]["depth_mae_m"] < 1.0
+    # a cfg and folder that say nothing of the unit: the depth stays unscored rather than compared in m
+    cfg = (scene / "parameters.cfg").read_text().replace("depth_unit = m", "")
+    (scene / "parameters.cfg").write_text(cfg)
+    from iimdepth.io.hci import read_hci
+
+    assert "depth_unit" not in read_hci(scene).meta
 
 
 @pytest.mark.parametrize(

@@ -2,8 +2,8 @@
 Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. one started by
 dask-jobqueue on an HPC system).
 
-Finished outputs made with the same settings (`iimdepth.pipeline.is_finished`) are skipped, a failing
-input is reported while the others go on, and ``batch.json`` in the output root lists what was complete,
+Finished outputs made with the same settings from the same input files (`iimdepth.pipeline.is_finished`)
+are skipped, a failing input is reported while the others go on, and ``batch.json`` in the output root lists what was complete,
 skipped, failed and ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a
 warning). Exit codes of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when
 some failed (the others still finish), 2 when the batch itself is refused before any input runs. Each
@@ -31,7 +31,7 @@ from iimdepth.errors import InputError
 from iimdepth.io.atomic import check_output_dir, write_text_atomic
 from iimdepth.io.capture import folder_frames
 from iimdepth.io.inputs import batch_items
-from iimdepth.pipeline import RunSettings, is_finished, run
+from iimdepth.pipeline import RunSettings, input_fingerprint, is_finished, run
 
 __all__ = ["run_batch", "batch_executor", "check_scheduler", "DEFAULT_SCHEDULER"]
 
@@ -190,7 +190,9 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         if item.is_file():  # the folder's own calibration frames, where none are given
             item_settings["white"] = settings.white or (str(own_white) if own_white else None)
             item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
-        if not force and is_finished(out, item_settings):  # done, and with these settings
+        done = not force and is_finished(out, item_settings, input_fingerprint(item, item_settings.get("white"),
+                                                                               item_settings.get("dark")))
+        if done:  # done, with these settings and these input files
             summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
         else:
             todo.append((str(item), str(out), item_settings))

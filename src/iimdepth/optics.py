@@ -233,14 +233,17 @@ class IIMOptics:
     def to_dict(self) -> dict:
         return _to_dict(self)
 
-    def derived(self) -> dict:
+    def derived(self, *, view_step_px: float = 1.0) -> dict:
+        """Figures derived from the fields; the depth per disparity pixel is for one view step of
+        `view_step_px` sensor pixels (a run passes its own: lens pitch / views per lens)."""
         return {
             "relay_magnification": self.relay_magnification,
             "lens_pitch_px": self.lens_pitch_px,
             "lateral_um_per_px": self.lateral_um_per_px,
             "axial_magnification": self.axial_magnification,
             "mla_f_number": self.mla_f_number,
-            "depth_um_per_px_disparity": self._zeta_per_disparity(1.0) / self.axial_magnification,
+            "view_step_px": float(view_step_px),
+            "depth_um_per_px_disparity": self._zeta_per_disparity(view_step_px) / self.axial_magnification,
         }
 
 
@@ -301,7 +304,7 @@ class CameraGridOptics:
     def to_dict(self) -> dict:
         return _to_dict(self)
 
-    def derived(self) -> dict:
+    def derived(self, **_: Any) -> dict:
         return {"f_px": self.f_px, "baseline_m": self.baseline_m}
 
 
@@ -332,7 +335,7 @@ class PixelOptics:
     def to_dict(self) -> dict:
         return _to_dict(self)
 
-    def derived(self) -> dict:
+    def derived(self, **_: Any) -> dict:
         return {}
 
 
@@ -390,7 +393,7 @@ def load_optics(spec: "str | os.PathLike | Optics") -> Optics:
         return spec
     text = os.fspath(spec)
     path = Path(text)
-    if not path.suffix and not path.exists():
+    if not path.suffix and not path.is_file():  # a folder named like a preset (an --out antleg) is no TOML
         if text not in preset_names():
             raise InputError(f"optics: {text!r} is neither a TOML file nor a preset "
                              f"(presets: {', '.join(preset_names())})")

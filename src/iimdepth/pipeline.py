@@ -53,11 +53,11 @@ from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError, InputWarning, naming
 from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi
-from iimdepth.io.atomic import (atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
+from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
 from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
-from iimdepth.io.hci import NO_CAMERA_KINDS
+from iimdepth.io.hci import NO_CAMERA_KINDS, read_cfg
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import default_input, detect_input
 from iimdepth.io.ome import lateral_sampling_um, write_ome_map
@@ -78,7 +78,7 @@ from iimdepth.threads import ordered_map
 __all__ = ["RunSettings", "RunResult", "LoadedInput", "Clouds", "run", "load_input", "resolve_optics",
            "view_step_px", "choose_method", "estimate", "refine", "to_depth", "reconstruct", "render",
            "quality_metrics", "consistency_metrics", "confidence_summary", "ground_truth_metrics", "write_outputs",
-           "run_record", "signal_mask", "STAGES", "is_finished", "capture_optics", "views_read"]
+           "run_record", "signal_mask", "STAGES", "is_finished", "input_fingerprint", "capture_optics", "views_read"]
 
 #: The stages of `run`, in order (the keys of ``metrics.json["timings_s"]``).
 STAGES = ("load", "estimate", "refine", "depth", "reconstruct", "render", "metrics", "write", "report")
@@ -303,6 +303,7 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     optics, notes = None, []
     params = lf.meta.get("params")
     kind_of_cfg = (params or {}).get("meta", {}).get("kind")
+    decoded = _decoded_facts(params.get("iim") or {}) if kind_of_cfg == "iim-decoded" else {}
     if kind_of_cfg in NO_CAMERA_KINDS:  # `iimdepth decode`'s views, or a light field written from arrays
         what = ("views decoded from an integral-imaging capture carry" if kind_of_cfg == "iim-decoded"
                 else "a scene written without camera parameters carries")
@@ -316,8 +317,34 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
                          f"{lf.size[1]}x{lf.size[0]}; depth takes them as a crop of that sensor (its pixel size); "
                          f"if they were resized, correct image_resolution_x_px / _y_px")
     return LoadedInput(lightfield=lf, kind=kind, source=str(p), optics=optics,
-                       info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
+                       info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels, **decoded,
                              **({"warnings": notes} if notes else {})})
+
+
+def _decoded_facts(iim: dict) -> dict:
+    """What `iimdepth decode` recorded of the capture in its cfg's ``[iim]`` section, in the keys a capture's
+    load info uses: the views per lens (the depth's view step) and the lattice pitch."""
+    n = iim.get("views_per_lens")
+    facts: dict = {"decoded_capture": True}
+    if isinstance(n, int) and n >= 1:
+        facts["views_per_lens"] = [n, n]
+    pitch = {k: iim[f"{k}_px"] for k in ("pitch_x", "pitch_y") if isinstance(iim.get(f"{k}_px"), (int, float))}
+    if pitch:
+        facts["lattice"] = pitch
+    return facts
+
+
+def is_decoded_capture(path: Path) -> bool:
+    """Whether `path` holds the views `iimdepth decode` wrote from a capture (``[meta] kind = iim-decoded``):
+    the same data as the capture, so `run` gives it the capture's default method and search range. A cfg
+    that cannot be read is left to the load stage to report."""
+    cfg = Path(path) / "parameters.cfg"
+    if not cfg.is_file():
+        return False
+    try:
+        return read_cfg(cfg).get("meta", {}).get("kind") == "iim-decoded"
+    except InputError:
+        return False
 
 
 def _capture_optics(spec: Any, base: Path):
@@ -444,8 +471,10 @@ def view_step_px(loaded: LoadedInput, optics: Any) -> float:
     The decoder samples ``n`` views evenly over one lens pitch, so a view step is ``pitch / n``; taking the
     pitch from the optics makes depth ``-d * f_MLA * n * n_medium / M^2``, independent of the relay
     magnification. A measured lattice pitch that disagrees with the optics by more than 3 % is reported.
+    The views `iimdepth decode` wrote from a capture carry its views per lens and pitch, and get the same.
     """
-    if loaded.kind != "capture" or getattr(optics, "kind", "") != "iim":
+    from_capture = loaded.kind == "capture" or loaded.info.get("decoded_capture")
+    if not from_capture or getattr(optics, "kind", "") != "iim" or "views_per_lens" not in loaded.info:
         return loaded.view_step_px
     n = loaded.info["views_per_lens"][1]
     measured = loaded.info.get("lattice", {}).get("pitch_x")
@@ -623,6 +652,7 @@ class Clouds:
     dark_field: bool
     signal: np.ndarray | None = None  # the pixels that carry signal (the mask before the confidence)
     low_confidence: int = 0  # pixels left out by ``min_confidence`` only
+    no_depth: int = 0  # pixels kept by the masks whose depth is not finite (beyond the optics' range)
 
     @property
     def background(self) -> tuple[int, int, int]:
@@ -646,11 +676,16 @@ def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, u
             raise InputError(f"--min-confidence {settings.min_confidence:g} leaves no pixel for the point cloud "
                              f"(the confidence reaches {float(confidence[kept].max()) if kept.any() else 0:.3f}); "
                              f"lower it")
+    finite = np.isfinite(xyz).all(axis=-1)
+    kept = np.ones(finite.shape, bool) if mask is None else mask
+    if not (kept & finite).any():  # refused, not an empty cloud
+        raise InputError("no pixel has a finite depth: the optics put every estimated disparity behind the camera "
+                         "(check the optics, e.g. baseline and focus distance, or give --optics)")
     colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
     cloud = point_cloud(xyz, colours, mask=mask, unit=unit)
     dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=unit)
     return Clouds(cloud=cloud, dense=dense, mask=mask, min_signal=min_signal, dark_field=dark_field, signal=signal,
-                  low_confidence=low)
+                  low_confidence=low, no_depth=int((kept & ~finite).sum()))
 
 
 def render(clouds: Clouds, settings: RunSettings) -> tuple[dict[str, np.ndarray], float]:
@@ -748,24 +783,26 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
                method_info: dict, interval: int, settings: RunSettings, wmf_radius: int, optics: Any,
                optics_source: str, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray, clouds: Clouds,
                z_exaggeration: float, metrics: dict, gt_metrics: dict | None, outputs: dict[str, Path], out: Path,
-               stale: int, consistency: dict | None = None, confidence: dict | None = None) -> dict[str, Any]:
+               stale: int, consistency: dict | None = None, confidence: dict | None = None,
+               fingerprint: str | None = None) -> dict[str, Any]:
     """The content of ``metrics.json`` (its one schema; ``timings_s`` is added by `run`)."""
     return {
         "status": "complete",
         "iimdepth_version": __version__,
         "input": {"path": str(source), "kind": loaded.kind, "bundled_default": bundled,
-                  "view_step_px": view_step, **loaded.info},
+                  "view_step_px": view_step, **loaded.info, "fingerprint": fingerprint},
         "method": {**method_info, "interval": int(interval), "n_views": settings.n_views,
                    "options": to_jsonable(settings.method_options)},
         "compute": method_compute(method),
         "wmf": {"applied": settings.wmf, "radius": wmf_radius, "sigma": settings.wmf_sigma},
         "optics": {"source": optics_source, "unit": optics.unit, **to_jsonable(optics.to_dict()),
-                   "derived": to_jsonable(optics.derived())},
+                   "derived": to_jsonable(optics.derived(view_step_px=view_step))},
         "disparity_px": {"raw": _stats(raw), "filtered": _stats(disp)},
         "depth": {"unit": optics.unit, **_stats(depth)},
         "point_cloud": {"points": len(clouds.cloud), "dense_points": len(clouds.dense),
                         "min_signal": clouds.min_signal, "dark_field": clouds.dark_field,
-                        "pixels_left_out": int(0 if clouds.mask is None else (~clouds.mask).sum()),
+                        "pixels_left_out": int((0 if clouds.mask is None else (~clouds.mask).sum()) + clouds.no_depth),
+                        "pixels_without_depth": clouds.no_depth,
                         "densify_ratio": round(len(clouds.dense) / max(len(clouds.cloud), 1), 3),
                         "densify_levels": settings.densify_levels,
                         "render_z_exaggeration": z_exaggeration},
@@ -791,10 +828,31 @@ def legacy_result_entries(out_dir: Path) -> set[str] | None:
     return {*outputs, *(f"{o}.json" for o in outputs), METRICS_NAME, "report.html"}  # + 16-bit PNGs' scales
 
 
-def is_finished(out_dir: str | os.PathLike, settings: dict | None = None) -> bool:
+def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: str | None = None) -> str:
+    """A digest of the names, sizes and modification times of the files a run of `path` reads (every
+    file under a folder input, and the white and dark frames given): a batch rerun redoes an input whose
+    files changed (`is_finished`). Costs one ``stat`` per file."""
+    import hashlib
+
+    p = Path(path)
+    files = [p] if p.is_file() else sorted(Path(root) / name for root, _, names in os.walk(p) for name in names)
+    files += [Path(f) for f in (white, dark) if f]
+    h = hashlib.sha256()
+    for f in files:
+        try:
+            st = f.stat()
+        except OSError:
+            continue  # a dangling link: the load stage reports what it cannot read
+        h.update(f"{f.relative_to(p) if f.is_relative_to(p) else f}\0{st.st_size}\0{st.st_mtime_ns}\n".encode(
+            "utf-8", "surrogateescape"))
+    return h.hexdigest()[:16]
+
+
+def is_finished(out_dir: str | os.PathLike, settings: dict | None = None, fingerprint: str | None = None) -> bool:
     """True when `out_dir` holds the ``metrics.json`` of a complete run, and, where `settings` (a
     `RunSettings.to_dict`) are given, one made with those settings (progress bars aside): a batch rerun
-    with another method or options redoes its inputs instead of keeping results of the old ones."""
+    with another method or options redoes its inputs instead of keeping results of the old ones. Where
+    `fingerprint` (`input_fingerprint`) is given, the input's files must be those of that run too."""
     p = Path(out_dir) / METRICS_NAME
     if not p.is_file():
         return False
@@ -803,6 +861,8 @@ def is_finished(out_dir: str | os.PathLike, settings: dict | None = None) -> boo
     except (ValueError, OSError):
         return False
     if not isinstance(record, dict) or record.get("status") != "complete":
+        return False
+    if fingerprint is not None and (record.get("input") or {}).get("fingerprint") != fingerprint:
         return False
     if settings is None:
         return True
@@ -838,17 +898,20 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                          f"makes one)")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
+    fingerprint = input_fingerprint(src, settings.white, settings.dark)  # of the files as this run finds them
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
     check_result_dir(out, legacy=legacy_result_entries)
     # Check what can be checked before any work (the input first: choosing a method may import torch).
     kind = single_input_kind(src, settings.pattern)
     user_optics = load_optics(settings.optics) if settings.optics else None
-    method, method_info = choose_method(settings.method, settings.method_options, kind=kind,
+    method, method_info = choose_method(settings.method, settings.method_options,
+                                        kind="capture" if kind == "capture" or is_decoded_capture(src) else kind,
                                         n_views=settings.n_views)
     if settings.min_confidence is not None and not hasattr(method, "estimate_with_confidence"):
         raise InputError(f"--min-confidence: method {method_info['name']} gives no confidence map (methods that "
                          f"do: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st)")
 
+    claim = Claim(out)  # a second process running into the same folder is refused, not silently replaced
     stages = _Stages(src.name or str(src), settings.progress)
     t_start = time.perf_counter()
     try:
@@ -859,7 +922,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                 why = unscored_ground_truth(lf.disparity, source=str(src))
                 if why is not None:
                     loaded.info.setdefault("warnings", []).append(f"{why}; the depth is made without scores")
-                    lf = dataclasses.replace(lf, disparity=None)
+                    lf = dataclasses.replace(lf, disparity=None, depth=None)
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
         note = ground_truth_beyond_range(lf, method)
@@ -874,6 +937,11 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
             clouds = reconstruct(xyz, centre, settings, unit=optics.unit, confidence=confidence)
+            if clouds.no_depth > 0.05 * (len(clouds.cloud) + clouds.no_depth):
+                loaded.info.setdefault("warnings", []).append(
+                    f"{100 * clouds.no_depth / (len(clouds.cloud) + clouds.no_depth):.1f} % of the pixels have no "
+                    f"depth (the optics put their disparity behind the camera) and are left out of depth.tif and "
+                    f"the point clouds: check the optics")
         with stages("render"):
             renders, z_exaggeration = render(clouds, settings)
         with stages("metrics"):
@@ -893,7 +961,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                 wmf_radius=wmf_radius, optics=optics, optics_source=optics_source, raw=raw,
                                 disp=disp, depth=depth, clouds=clouds, z_exaggeration=z_exaggeration,
                                 metrics=metrics, gt_metrics=gt_metrics, outputs=outputs, out=tmp, stale=stale,
-                                consistency=consistency, confidence=confidence_info)
+                                consistency=consistency, confidence=confidence_info, fingerprint=fingerprint)
             with stages("report"):
                 result["timings_s"] = {**stages.timings, "report": None}
                 write_report(tmp / "report.html", result, tmp)
@@ -901,6 +969,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             write_text_atomic(tmp / METRICS_NAME, json.dumps(result, indent=2, allow_nan=False))
     finally:
         stages.close()
+        claim.release()
     return RunResult(out_dir=out, metrics=result, disparity_raw=raw, disparity=disp, depth=depth,
                      confidence=confidence)
 

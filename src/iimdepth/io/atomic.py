@@ -185,6 +185,63 @@ def _pid_alive(pid: int) -> bool:
     return True
 
 
+_PART_RE = r"(?:(\d+)(-old)?-)?[a-z0-9_]{8}\.part"  # mkdtemp names: PREFIX + 8 of [a-z0-9_] + SUFFIX
+
+
+def other_writers(target: str | os.PathLike) -> list[int]:
+    """PIDs of other live processes that hold a temporary sibling of `target` (a `claim` or an
+    `atomic_dir` at work): they are making a result for the same place."""
+    import re
+
+    target = Path(target)
+    if not target.parent.is_dir():
+        return []
+    pattern = re.compile(re.escape(f".{target.name}.") + _PART_RE)
+    pids = set()
+    for e in target.parent.iterdir():
+        m = pattern.fullmatch(e.name)
+        if m and m.group(1) and int(m.group(1)) != os.getpid() and _pid_alive(int(m.group(1))):
+            pids.add(int(m.group(1)))
+    return sorted(pids)
+
+
+class Claim:
+    """This process's hold on an output `target` for the length of a job that ends by writing it (a run):
+    an empty hidden ``.NAME.PID-*.part`` sibling, which `other_writers` finds and `clean_stale_parts`
+    removes once the process is gone. A second process that finds a live one is refused, rather than
+    both working and the first result silently replaced by the second. `release` removes it."""
+
+    def __init__(self, target: str | os.PathLike) -> None:
+        self.target = _followed(Path(target))
+        self.path: Path | None = None
+        made = [d for d in [self.target.parent, *self.target.parent.parents] if not d.exists()]
+        self._refuse_if_taken()
+        self.target.parent.mkdir(parents=True, exist_ok=True)
+        self._made = made  # removed again on release where still empty (nothing was written)
+        self.path = Path(tempfile.mkdtemp(prefix=_part_name(self.target), suffix=".part", dir=self.target.parent))
+        try:
+            self._refuse_if_taken()  # two starting at once: each sees the other and neither goes on
+        except InputError:
+            self.release()
+            raise
+
+    def _refuse_if_taken(self) -> None:
+        pids = other_writers(self.target)
+        if pids:
+            raise InputError(f"{self.target}: another process (PID {pids[0]}) is writing a result there; "
+                             f"wait for it to finish or choose another output folder")
+
+    def release(self) -> None:
+        if self.path is not None:
+            with contextlib.suppress(OSError):
+                self.path.rmdir()
+            self.path = None
+        for d in self._made:  # innermost first
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only if empty
+        self._made = []
+
+
 def clean_stale_parts(target: str | os.PathLike) -> int:
     """Remove the temporary siblings (``.NAME.PID-*.part``) that killed writers of `target` left; return
     how many. A kill in the middle of the fallback swap leaves `target` absent and the earlier result as
@@ -197,8 +254,7 @@ def clean_stale_parts(target: str | os.PathLike) -> int:
     if not parent.is_dir():
         return 0
     n = 0
-    # mkdtemp names: PREFIX + 8 of [a-z0-9_] + SUFFIX (the older form had no PID)
-    pattern = re.compile(re.escape(f".{target.name}.") + r"(?:(\d+)(-old)?-)?[a-z0-9_]{8}\.part")
+    pattern = re.compile(re.escape(f".{target.name}.") + _PART_RE)  # (the older form had no PID)
     for e in sorted(parent.iterdir()):
         m = pattern.fullmatch(e.name)
         if not m or (m.group(1) and _pid_alive(int(m.group(1)))):

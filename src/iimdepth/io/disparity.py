@@ -42,9 +42,15 @@ def write_tiff_float(path: str | os.PathLike, a: np.ndarray) -> Path:
 
 
 def write_png16(path: str | os.PathLike, a: np.ndarray, *, value_range: tuple[float, float] | None = None) -> Path:
-    """16-bit PNG of a real-valued map; writes ``<path>.json`` with offset/scale (NaN -> 0, recorded)."""
+    """16-bit PNG of a real-valued map; writes ``<path>.json`` with offset/scale (NaN -> 0, recorded).
+
+    The file is data, not a figure: a `value_range` narrower than the map is widened to its finite
+    values, so every pixel reads back to within scale / 2 (a colour figure's percentile range clipped
+    the brightest 0.5 % of a map by up to 0.6 px)."""
     a = _check_map(a, "map")
-    lo, hi = value_range or finite_range(a)
+    lo, hi = finite_range(a)
+    if value_range is not None:
+        lo, hi = min(lo, float(value_range[0])), max(hi, float(value_range[1]))
     scale = (hi - lo) / 65534.0  # 0 is kept for non-finite pixels
     q = np.where(np.isfinite(a), np.rint((np.clip(a, lo, hi) - lo) / scale) + 1, 0).astype(np.uint16)
     info = {"offset": lo - scale, "scale": scale, "nodata": 0,
@@ -253,6 +259,6 @@ def write_disparity_outputs(
     return {
         "pfm": write_pfm(out / f"{stem}.pfm", d),
         "tiff": write_tiff_float(out / f"{stem}.tif", d),
-        "png16": write_png16(out / f"{stem}.png", d, value_range=value_range),
+        "png16": write_png16(out / f"{stem}.png", d),  # its own full range: data, not a figure
         "colour": write_colour_png(out / f"{stem}_colour.png", d, value_range=value_range, label=label),
     }

@@ -183,11 +183,33 @@ def read_hci(path: str | os.PathLike) -> LightField:
         return a
 
     meta = {"source": str(folder), "format": "hci", "params": params}
+    depth = gt(GT_DEPTH)
+    unit = _depth_unit(folder, params)
+    if depth is not None and unit:  # without a unit the GT depth is kept but not scored (run compares units)
+        meta["depth_unit"] = unit
     if missing:
         present = np.zeros((n_v, n_u), bool)
         present.flat[sorted(cams)] = True
         meta["views_present"] = present
-    return LightField(views=views, disparity=gt(GT_DISP), depth=gt(GT_DEPTH), meta=meta)
+    return LightField(views=views, disparity=gt(GT_DISP), depth=depth, meta=meta)
+
+
+def _depth_unit(folder: Path, params: dict) -> str | None:
+    """The unit of ``gt_depth_lowres.pfm``: ``[meta] depth_unit`` of the cfg (`write_hci`), else the
+    ``depth_unit`` of the ``scene.json`` that `iimdepth synth` writes beside it; None when neither says."""
+    unit = params.get("meta", {}).get("depth_unit")
+    if isinstance(unit, str) and unit:
+        return unit
+    desc = folder / "scene.json"
+    if desc.is_file():
+        import json
+
+        try:
+            unit = json.loads(desc.read_text(encoding="utf-8")).get("depth_unit")
+        except (ValueError, OSError, AttributeError):
+            return None
+        return unit if isinstance(unit, str) and unit else None
+    return None
 
 
 def write_hci(
@@ -212,6 +234,8 @@ def write_hci(
         for sec, k in lacking:
             params[sec][k] = 0.0
         params.setdefault("meta", {}).setdefault("kind", "no-camera")
+    if lf.depth is not None and isinstance(lf.meta.get("depth_unit"), str):  # read back by read_hci
+        params.setdefault("meta", {})["depth_unit"] = lf.meta["depth_unit"]
     with atomic_dir(target, overwrite=overwrite) as tmp:
         present = lf.views_present
         for v in range(n_v):

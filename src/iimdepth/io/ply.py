@@ -74,7 +74,8 @@ def write_ply(path: str | os.PathLike, cloud: PointCloud, *, comment: str | None
     for n, t in names:
         header.append(f"property {'float' if t == '<f4' else 'uchar'} {n}")
     header.append("end_header")
-    data = ("\n".join(header) + "\n").encode("ascii") + rec.tobytes()
+    # a PLY header is ASCII: a scene or optics name such as "20×/0.5 µ-lens" is kept as \xd7 escapes
+    data = ("\n".join(header) + "\n").encode("ascii", "backslashreplace") + rec.tobytes()
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return Path(path)
@@ -91,7 +92,8 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
         raise InputError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
     body_start = raw.index(b"\n", end) + 1
     lines = raw[:end].decode("ascii", "replace").splitlines()
-    fmt, n, props, unit, in_vertex = None, 0, [], "", False
+    fmt, unit = None, ""
+    elements: list[list] = []  # [name, count, [(property, type) or (property, None) for a list]]
     for line in lines:
         tok = line.split()
         if not tok:
@@ -100,21 +102,38 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
             fmt = tok[1]
         elif tok[0] == "comment" and len(tok) >= 3 and tok[1] == "unit":
             unit = tok[2]
-        elif tok[0] == "element":
-            in_vertex = tok[1] == "vertex"
-            if in_vertex:
-                n = int(tok[2])
-        elif tok[0] == "property" and in_vertex:
-            if tok[1] == "list" or tok[1] not in _PLY_TYPES:
-                raise InputError(f"{path}: unsupported vertex property {' '.join(tok[1:])}")
-            props.append((tok[2], _PLY_TYPES[tok[1]]))
+        elif tok[0] == "element" and len(tok) >= 3:
+            try:
+                elements.append([tok[1], int(tok[2]), []])
+            except ValueError:
+                raise InputError(f"{path}: bad element line {line!r}") from None
+        elif tok[0] == "property" and elements and len(tok) >= 3:
+            kind = None if tok[1] == "list" else _PLY_TYPES.get(tok[1], "?")
+            elements[-1][2].append((tok[-1], kind))
+    which = [i for i, e in enumerate(elements) if e[0] == "vertex"]
+    if not which:
+        raise InputError(f"{path}: no vertex element in the PLY header")
+    before, (_, n, props) = elements[: which[0]], elements[which[0]]
+    for prop, kind in props:
+        if kind is None or kind == "?":
+            raise InputError(f"{path}: unsupported vertex property {prop!r} (a list or an unknown type)")
     if fmt == "binary_little_endian":
+        # elements before the vertices (a camera, say) are skipped; their size is known unless they hold lists
+        offset = body_start
+        for name, count, eprops in before:
+            if any(kind in (None, "?") for _, kind in eprops):
+                raise InputError(f"{path}: the element {name!r} before the vertices holds a list or an unknown "
+                                 f"type; only fixed-size elements can come before them")
+            offset += count * np.dtype([(f"p{i}", "<" + kind) for i, (_, kind) in enumerate(eprops)]).itemsize
         dt = np.dtype([(name, "<" + t) for name, t in props])
-        if len(raw) - body_start < n * dt.itemsize:
+        if len(raw) - offset < n * dt.itemsize:
             raise InputError(f"{path}: truncated PLY ({n} vertices of {dt.itemsize} bytes declared)")
-        rec = np.frombuffer(raw, dtype=dt, count=n, offset=body_start)
+        rec = np.frombuffer(raw, dtype=dt, count=n, offset=offset)
     elif fmt == "ascii":
-        table = np.loadtxt(raw[body_start:].decode("ascii").splitlines()[:n], ndmin=2)
+        skip = sum(count for _, count, _ in before)  # one line per item of each element before the vertices
+        table = np.loadtxt(raw[body_start:].decode("ascii").splitlines()[skip : skip + n], ndmin=2)
+        if table.shape[0] < n:
+            raise InputError(f"{path}: truncated PLY ({n} vertices declared, {table.shape[0]} found)")
         rec = {name: table[:, i] for i, (name, _) in enumerate(props)}
     else:
         raise InputError(f"{path}: unsupported PLY format {fmt!r}")
