@@ -212,3 +212,18 @@ def test_the_package_offers_its_entry_points_lazily():
                        env=dict(os.environ, PYTHONPATH=str(SRC)))
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "True True True LightField(3x3 views of 4x5 px, 1 channel(s))"
+
+
+def test_info_names_a_view_grid_in_an_unknown_naming_and_reads_it_with_pattern(tmp_path):
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.io.images import write_image
+
+    for v in range(3):
+        for u in range(4):
+            write_image(tmp_path / f"img-{v}-{u}.png", np.full((6, 8), 0.1 * (v + u), np.float32))
+    r = CliRunner().invoke(cli, ["info", str(tmp_path)])
+    assert r.exit_code == 0 and "form a 3x4 view grid" in r.output and "--pattern 'img-{v}-{u}.png'" in r.output
+    r = CliRunner().invoke(cli, ["info", str(tmp_path), "--pattern", "img-{v}-{u}.png"])
+    assert r.exit_code == 0 and "views: 3 x 4" in r.output

@@ -471,8 +471,9 @@ def test_a_cfg_of_another_image_size_is_warned_about(inputs, tmp_path):
 
 
 def test_views_named_otherwise_run_with_pattern_and_a_failed_batch_of_them_says_so(inputs, tmp_path):
-    """Views named img-V-U.png are no layout run detects: as a folder of images they fail as captures, and
-    run says --pattern would read them; with --pattern they are one light field."""
+    """Views named img-V-U.png are no layout run detects: as a folder of images named like a grid whose
+    first holds no lens lattice, run refuses it before any capture runs and names the --pattern that
+    reads it (each image failed its lattice fit before); with --pattern they are one light field."""
     import shutil
 
     folder = tmp_path / "odd"
@@ -480,8 +481,8 @@ def test_views_named_otherwise_run_with_pattern_and_a_failed_batch_of_them_says_
     for i in range(81):
         shutil.copy(inputs["hci"] / f"input_Cam{i:03d}.png", folder / f"img-{i // 9}-{i % 9}.png")
     r = CliRunner().invoke(cli, ["run", str(folder), "--out", str(tmp_path / "b"), *_RUN])
-    assert r.exit_code == 1
-    assert "--pattern 'img-{v}-{u}.png'" in r.stderr
+    assert r.exit_code == 2 and not (tmp_path / "b").exists()
+    assert "--pattern 'img-{v}-{u}.png'" in r.stderr and "9x9 light field" in r.stderr
     r = CliRunner().invoke(cli, ["run", str(folder), "--pattern", "img-{v}-{u}.png", "--out", str(tmp_path / "o"),
                                  *_RUN])
     assert r.exit_code == 0, r.output

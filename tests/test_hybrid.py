@@ -143,3 +143,26 @@ def test_window_options_are_checked(scene):
         NetworkCostVolume(window=0, passes=[], net_method=_Offset(0, 0))
     with pytest.raises(InputError, match="spans"):
         windowed_argmin(StarCostVolume(), scene, np.full(scene.size, 1e4, np.float32) * (scene.disparity > 0), 0.6, 0.1)
+
+
+def test_network_and_searches_run_at_one_interval_within_the_networks_range():
+    """On a 17x17 grid with no known disparity range the network would leave its +-3 px training range at
+    interval 2; the hybrid picks the network's interval once and its searches use the same."""
+    from iimdepth.models.inference import CNNMethod
+
+    seen = []
+
+    class _Net(_Offset):
+        star_step_limit = CNNMethod.star_step_limit
+
+        def estimate(self, lf, *, interval=None):
+            seen.append(interval)
+            return np.zeros(lf.size, np.float32)
+
+    lf = LightField(np.random.default_rng(0).random((17, 17, 24, 24, 1), dtype=np.float32))
+    m = NetworkCostVolume(net_method=_Net(0, 0))
+    assert m.star_step_limit == 3.0
+    m.estimate(lf)
+    assert seen == [1]
+    m.estimate(lf, interval=2)
+    assert seen[-1] == 2

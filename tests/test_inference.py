@@ -140,7 +140,13 @@ def test_method_errors(net):
 
     lf = LightField(rng.random((17, 17, 16, 16, 3), dtype=np.float32))
     on_star = predict_star(net, star_tensor(lf.star(interval=2)), precision="fp32")
-    np.testing.assert_allclose(m.estimate(lf), on_star / 2, atol=1e-6)  # default: the largest interval, 2
+    np.testing.assert_allclose(m.estimate(lf, interval=2), on_star / 2, atol=1e-6)
+    # by default the interval keeps a known disparity bound within the +-3 px per star step of training:
+    # 1 where none is known, the largest that fits (2) for a capture's +-1 px
+    at_1 = predict_star(net, star_tensor(lf.star(interval=1)), precision="fp32")
+    np.testing.assert_allclose(m.estimate(lf), at_1, atol=1e-6)
+    capture = LightField(lf.views, meta={"disparity_bound": 1.0})
+    np.testing.assert_allclose(m.estimate(capture), on_star / 2, atol=1e-6)
 
 
 # -- the shipped model ----------------------------------------------------------------------------------

@@ -140,3 +140,21 @@ def test_dihedral_element_must_be_an_integer():
         with pytest.raises(InputError, match="integer in 0..7"):
             dihedral_inverse_map(np.zeros((4, 4)), g)
     assert dihedral(views, None, np.int64(5))[0].shape == views.shape
+
+
+def test_an_automatic_interval_keeps_a_limited_method_within_its_range():
+    # a plane sweep takes the longest baseline; a method that reads at most 3 px per star step (a network)
+    # takes the interval that keeps the input's known disparity within it, and 1 where nothing is known
+    views = np.zeros((25, 25, 4, 4, 1), np.float32)
+    unknown = LightField(views)
+    assert unknown.disparity_bound is None
+    assert unknown.star_interval(9) == 3 and unknown.star_interval(9, step_limit=3.0) == 1
+    hci = LightField(views, meta={"params": {"meta": {"disp_min": -1.4, "disp_max": 0.9}}})
+    assert hci.disparity_bound == pytest.approx(1.4)
+    assert hci.star_interval(9, step_limit=3.0) == 2  # 2 x 1.4 = 2.8 <= 3
+    capture = LightField(views, meta={"disparity_bound": 1.0})
+    assert capture.star_interval(9, step_limit=3.0) == 3  # capped by the grid
+    assert capture.star_interval(9, 1, step_limit=3.0) == 1  # a given interval is kept
+    wide = LightField(views, meta={"params": {"meta": {"disp_min": -6.0, "disp_max": 5.0}}})
+    assert wide.star_interval(9, step_limit=3.0) == 1
+    assert wide.star(9, None, step_limit=3.0).interval == 1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from iimdepth.errors import InputError
+from iimdepth.lightfield import LightField
 from iimdepth.optics import PRESETS
 from iimdepth.batch import run_batch
 from iimdepth.io.inputs import default_input, detect_input
@@ -316,6 +317,99 @@ def test_pixels_without_depth_are_counted_and_warned(tmp_path):
     assert any("have no depth" in w for w in res.metrics["input"]["warnings"])
 
 
+def test_the_interval_is_chosen_per_method_on_a_large_grid(tmp_path):
+    """17x17 views: the plane sweep at the longest baseline that fits (2), the structure tensor at the
+    interval that keeps the cfg's disparity range within its +-3.5 px per star step (1: it aliased at 2)."""
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+
+    scene = write_hci(generate(1, size=40, views=17, disparity_range=(-2.5, 2.5)), tmp_path / "s")
+    got = {}
+    for method in ("cost-volume", "epi-st"):
+        m = run(scene, tmp_path / method, RunSettings(method=method, wmf=False, progress=False)).metrics
+        got[method] = m["method"]["interval"]
+        assert len(m["consistency"]["per_view"]) == 17 * 17 - 33  # the held-out views follow that interval
+    assert got == {"cost-volume": 2, "epi-st": 1}
+    from iimdepth.methods import get_method, method_interval, star_step_limit
+    from iimdepth.io.hci import read_hci
+
+    lf = read_hci(scene)
+    assert star_step_limit(get_method("cost-volume")) is None
+    assert method_interval(get_method("epi-st"), lf) == 1 and method_interval(get_method("cost-volume"), lf) == 2
+
+
+def test_a_small_grid_is_refused_with_a_command_that_works(tmp_path):
+    # following the first hint (--views 5) with the default method was a second refusal
+    lf = LightField(np.random.default_rng(0).random((5, 5, 20, 20, 1), dtype=np.float32))
+    with pytest.raises(InputError, match=r"e\.g\. --method cost-volume --views 5"):
+        lf.star_interval(9)
+    with pytest.raises(InputError, match=r"\(cost-volume, epi-st, occlusion-cv, refined-cv\), e\.g\. --method "
+                                         r"cost-volume --views 5"):
+        choose_method("cnn3d2d-cv", n_views=5)
+
+
+def test_a_folder_of_views_in_an_unknown_naming_is_refused_before_any_capture_runs(tmp_path):
+    # img-V-U.png views: every image was tried as a raw capture (a lattice fit each) before the hint
+    from iimdepth.io.images import write_image
+    from iimdepth.io.views import view_grid_pattern
+    from iimdepth.synth import generate
+
+    lf = generate(3, size=32, views=5)
+    folder = tmp_path / "gen"
+    folder.mkdir()
+    for v in range(5):
+        for u in range(5):
+            write_image(folder / f"img-{v + 1}-{u + 1}.png", lf.views[v, u])
+    files = sorted(folder.iterdir())
+    assert view_grid_pattern(files) == ("img-{v}-{u}.png", 5, 5)
+    assert view_grid_pattern(files[:-1]) is None  # an incomplete grid is no view grid
+    with pytest.raises(InputError, match=r"named like the views of a 5x5 light field .* --pattern 'img-\{v\}-\{u\}\.png'"):
+        run_batch(folder, tmp_path / "out", RunSettings(method="cost-volume", progress=False))
+    assert not (tmp_path / "out").exists()
+    res = run(folder, tmp_path / "one", RunSettings(method="cost-volume", n_views=5, pattern="img-{v}-{u}.png",
+                                                    progress=False))
+    assert res.metrics["input"]["grid"] == [5, 5]
+
+
+def test_a_series_of_captures_named_like_a_grid_is_still_a_batch(tmp_path):
+    from iimdepth.batch import _refuse_a_view_grid
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+    from iimdepth.synth import generate
+
+    eia = simulate_capture(generate(1, size=16, views=9), seed=0).eia
+    eia = eia / eia.max()
+    files = []
+    for t in range(3):
+        for z in range(3):
+            files.append(tmp_path / f"t{t}_z{z}.png")
+            write_image(files[-1], eia)
+    _refuse_a_view_grid(tmp_path, files)  # the first image holds a lens lattice: no refusal
+
+
+def test_an_estimate_piled_at_the_search_ends_is_warned_without_ground_truth():
+    from iimdepth.methods import get_method
+    from iimdepth.pipeline import estimate_at_range_edge
+
+    cv = get_method("cost-volume")  # -3.5 .. 3.5 in 71 labels
+    d = np.zeros((20, 20), np.float32)
+    assert estimate_at_range_edge(d, cv, 1) is None
+    d[:4] = 3.5  # 20 % at the upper end
+    assert "20 % of the estimate sits at the ends of the searched -3.5 .. 3.5" in estimate_at_range_edge(d, cv, 1)
+    background = np.ones((20, 20), bool)
+    background[:4] = False  # ... but those are pixels without signal (a dark-field background): no warning
+    assert estimate_at_range_edge(d, cv, 1, background) is None
+
+    class Net:
+        star_step_limit = 3.0
+        model = None
+
+    d = np.full((10, 10), 1.0, np.float32)
+    d[:2] = 2.0  # at interval 2: 4 px per star step, beyond the network's 3
+    assert estimate_at_range_edge(d, Net(), 1) is None
+    assert "20 % of the estimate lies beyond the +-3 px per star step" in estimate_at_range_edge(d, Net(), 2)
+
+
 def test_a_cloud_without_any_depth_is_refused():
     from iimdepth.pipeline import reconstruct
 
@@ -390,6 +484,12 @@ def test_decoded_views_of_a_capture_get_its_method_range_and_view_step(tmp_path)
     step = 27.47 / 27  # the sample's lens pitch over its views per lens
     assert m["input"]["view_step_px"] == pytest.approx(step, rel=0.01)
     assert m["optics"]["derived"]["depth_um_per_px_disparity"] == pytest.approx(-218.4, rel=0.002)
+    # the result folder itself is its views (its contact sheet and lens overlay are no captures to run), and
+    # the optics decode recorded for the capture come with them
+    assert detect_input(tmp_path / "dec") == "hci"
+    own = run(tmp_path / "dec", tmp_path / "out2", RunSettings(progress=False)).metrics
+    assert own["optics"]["name"] == m["optics"]["name"] and "decode.json" in own["optics"]["source"]
+    assert own["optics"]["derived"]["depth_um_per_px_disparity"] == pytest.approx(-218.4, rel=0.002)
 
 
 @pytest.mark.parametrize(

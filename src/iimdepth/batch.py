@@ -138,6 +138,29 @@ def _guard_hint() -> str:
             f"`if __name__ == \"__main__\":`: each worker process imports the script again)")
 
 
+def _refuse_a_view_grid(folder: Path, items: list[Path]) -> None:
+    """Refuse, before any work, a folder of images named like the views of one light field whose first
+    image holds no lens lattice: it is a view folder in a naming the readers do not know, not a series of
+    captures (each would fail its lattice fit, 117 of them for a 9x13 grid, before the hint)."""
+    from iimdepth.io.views import view_grid_pattern
+
+    grid = view_grid_pattern(items) if all(i.is_file() for i in items) else None
+    if grid is None:
+        return
+    from iimdepth.iim.grid import estimate_lattice
+    from iimdepth.io.images import read_raw
+
+    try:
+        estimate_lattice(read_raw(items[0]), trim_dark=False, name=items[0].name)
+        return  # a capture after all (a series named by two numbers)
+    except InputError:
+        pass
+    pattern, n_v, n_u = grid
+    raise InputError(f"{folder}: its {len(items)} images are named like the views of a {n_v}x{n_u} light field and "
+                     f"{items[0].name} holds no lens lattice (no raw capture); read them as one light field with "
+                     f"--pattern '{pattern}'")
+
+
 def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: RunSettings | None = None, *,
               workers: int = 2, force: bool = False, scheduler: str = DEFAULT_SCHEDULER,
               local_cluster_options: dict | None = None) -> dict:
@@ -178,6 +201,8 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration), ignored=ignored)
     if not items:
         raise InputError(f"{folder}: no inputs (image files or folders) to process")
+    if settings.white is None and own_white is None:
+        _refuse_a_view_grid(folder, items)
     names = [i.stem if i.is_file() else i.name for i in items]
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:

@@ -149,6 +149,13 @@ class NetworkCostVolume:
         """The compute path of the network inside (`iimdepth.models.inference.CNNMethod.compute`)."""
         return self.net.compute
 
+    @property
+    def star_step_limit(self) -> float | None:
+        """The network's (`iimdepth.methods.star_step_limit`): the searches run at its interval."""
+        from iimdepth.methods import star_step_limit
+
+        return star_step_limit(self.net)
+
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity (H, W) float32, pixels per step of ``lf``'s view grid."""
         return self._refine(lf, interval)[0]
@@ -166,6 +173,9 @@ class NetworkCostVolume:
         from iimdepth.classical.cost_volume import subpixel_argmin
         from iimdepth.refine import weighted_median
 
+        from iimdepth.methods import method_interval
+
+        interval = method_interval(self, lf, interval)  # once, so that the network and the searches agree
         d = np.asarray(self.net.estimate(lf, interval=interval), np.float32)
         guide = lf.centre_view
 

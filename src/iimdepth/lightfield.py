@@ -207,22 +207,47 @@ class LightField:
         """Views per direction of the largest star that fits the grid (at interval 1; below 3: none)."""
         return 2 * self._reach() + 1
 
-    def star_interval(self, n_views: int = 9, interval: int | None = None) -> int:
+    @property
+    def disparity_bound(self) -> float | None:
+        """The largest |disparity| (px per view step) this input is known to hold, or None: ``meta
+        ['disparity_bound']`` (a decoded microscope capture: the optics' +-1), else the ``[meta]
+        disp_min`` / ``disp_max`` of an HCI ``parameters.cfg`` (inputs of the benchmark protocol)."""
+        bound = self.meta.get("disparity_bound")
+        if isinstance(bound, (int, float)) and bound > 0:
+            return float(bound)
+        cfg = (self.meta.get("params") or {}).get("meta", {})
+        lo, hi = cfg.get("disp_min"), cfg.get("disp_max")
+        if isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and np.isfinite([lo, hi]).all():
+            bound = max(abs(lo), abs(hi))
+            return float(bound) if bound > 0 else None
+        return None
+
+    def star_interval(self, n_views: int = 9, interval: int | None = None, *,
+                      step_limit: float | None = None) -> int:
         """The view interval of a star of `n_views` per direction: `interval` checked against the grid, or
-        the largest that fits (`max_star_interval`) when None. An `InputError` says why none fits."""
+        when None the largest that fits (`max_star_interval`) -- for a method that reads at most
+        `step_limit` px of disparity per *star* step (a network: its training range), the largest that
+        keeps `disparity_bound` x interval within it, and 1 where the bound is unknown (a longer
+        baseline helps a plane sweep, but moves a point beyond such a method's range: 17x17 grids at
+        interval 2 scored MSE x100 40.9 against 3.6 at interval 1 with the paper's network). An
+        `InputError` says why no star fits."""
         _check_n_views(n_views)
         if interval is not None and (not isinstance(interval, (int, np.integer)) or interval < 1):
             raise InputError(f"interval must be a positive integer, got {interval!r}")
         k_max = self.max_star_interval(n_views)
         if k_max < 1:
             side = self.largest_star()
-            hint = f" (--views {side} reads a star that fits, with methods that take it)" if side >= 3 else ""
+            hint = (f" (--views {side} reads a star that fits, with a method that takes it, e.g. --method "
+                    f"cost-volume --views {side})" if side >= 3 else "")
             raise InputError(
                 f"a star of {n_views} views per direction needs a view grid of at least "
                 f"{n_views}x{n_views}, but this light field has {self.grid[0]}x{self.grid[1]} views{hint}"
             )
         if interval is None:
             interval = k_max
+            if step_limit is not None:
+                bound = self.disparity_bound
+                interval = 1 if bound is None else max(1, min(k_max, int(step_limit // bound)))
         if interval > k_max:
             span = (n_views - 1) * interval + 1
             raise InputError(
@@ -231,12 +256,12 @@ class LightField:
             )
         return int(interval)
 
-    def star(self, n_views: int = 9, interval: int | None = 1) -> "StarStack":
+    def star(self, n_views: int = 9, interval: int | None = 1, *, step_limit: float | None = None) -> "StarStack":
         """Select the paper's star: `n_views` views in each of the four `DIRECTIONS`, `interval` apart.
 
-        ``interval=None`` picks the largest interval that fits (`star_interval`).
+        ``interval=None`` picks one (`star_interval`, with `step_limit`).
         """
-        interval = self.star_interval(n_views, interval)
+        interval = self.star_interval(n_views, interval, step_limit=step_limit)
         offsets = star_offsets(n_views, interval)
         vc, uc = self.centre_index
         vi = offsets[..., 0] + vc

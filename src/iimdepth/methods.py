@@ -85,19 +85,33 @@ def star_views(method: Any) -> int | None:
     return n if isinstance(n, int) else None
 
 
+def star_step_limit(method: Any) -> float | None:
+    """The largest |disparity| per *star* step `method` reads (its ``star_step_limit``: a network's
+    training range), None where it has none (a plane sweep searches per view step at any interval)."""
+    limit = getattr(method, "star_step_limit", None)
+    return float(limit) if isinstance(limit, (int, float)) and not isinstance(limit, bool) else None
+
+
+def method_interval(method: Any, lf: LightField, interval: int | None = None, n_views: int | None = None) -> int:
+    """The star interval `method` runs at on `lf`: `interval` checked against the grid, or the one it picks
+    (`LightField.star_interval` with its `star_step_limit`)."""
+    n = n_views or star_views(method) or 9
+    return lf.star_interval(n, interval, step_limit=star_step_limit(method))
+
+
 def views_read(method: DepthMethod, lf: LightField, *, interval: int | None = None) -> np.ndarray:
     """(K, 2) int array of the (v, u) views of `lf` that `method` reads at `interval` (module doc).
 
-    ``interval=None`` is the interval the method picks itself (the largest that fits its star).
+    ``interval=None`` is the interval the method picks itself (`method_interval`).
     """
     if hasattr(method, "views_read"):
         return np.asarray(method.views_read(lf, interval=interval), np.int64).reshape(-1, 2)
     from iimdepth.lightfield import star_offsets
 
     n = star_views(method) or 9
-    k = lf.max_star_interval(n) if interval is None else int(interval)
-    if k < 1:
+    if lf.max_star_interval(n) < 1:
         raise InputError(f"a star of {n} views per direction does not fit a {lf.grid[0]}x{lf.grid[1]} view grid")
+    k = method_interval(method, lf, interval, n)
     return (star_offsets(n, k) + np.array(lf.centre_index)).reshape(-1, 2)
 
 

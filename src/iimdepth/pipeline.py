@@ -52,12 +52,12 @@ from iimdepth import __version__
 from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError, InputWarning, naming
 from iimdepth.iim import grid
-from iimdepth.iim.decode import balance_views, decode, roi
+from iimdepth.iim.decode import IIM_DISPARITY_BOUND, balance_views, decode, roi
 from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
 from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
-from iimdepth.io.hci import NO_CAMERA_KINDS, read_cfg
+from iimdepth.io.hci import NO_CAMERA_KINDS, decoded_views_folder, read_cfg
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import default_input, detect_input
 from iimdepth.io.ome import lateral_sampling_um, write_ome_map
@@ -65,7 +65,7 @@ from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import LightField
-from iimdepth.methods import accepts, available, get_method, star_views
+from iimdepth.methods import accepts, available, get_method, star_step_limit, star_views
 from iimdepth.methods import estimate as method_estimate
 from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
                               unscored_ground_truth)
@@ -101,9 +101,9 @@ DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
 METRICS_NAME = "metrics.json"
 
 #: Candidate disparities (px per view step) for methods that take a ``disparity_range``, on decoded
-#: microscope captures: a point beyond +-1 px per view step moves by more than a lens per view and lies
-#: far outside the depth of field of the views (the methods' defaults are for +-3.5 px benchmark scenes).
-IIM_DISPARITY_RANGE = (-1.0, 1.0)
+#: microscope captures (`iimdepth.iim.decode.IIM_DISPARITY_BOUND`; the methods' defaults are for +-3.5 px
+#: benchmark scenes).
+IIM_DISPARITY_RANGE = (-IIM_DISPARITY_BOUND, IIM_DISPARITY_BOUND)
 #: Default `RunSettings.min_signal` for dark-field (fluorescence) inputs, whose black, textureless
 #: background has no depth: pixels below this fraction of the way from the background level (1st
 #: percentile of the centre view) to its 99th percentile are left out of the point clouds.
@@ -304,11 +304,17 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     params = lf.meta.get("params")
     kind_of_cfg = (params or {}).get("meta", {}).get("kind")
     decoded = _decoded_facts(params.get("iim") or {}) if kind_of_cfg == "iim-decoded" else {}
-    if kind_of_cfg in NO_CAMERA_KINDS:  # `iimdepth decode`'s views, or a light field written from arrays
+    if decoded and lf.disparity_bound is None:  # the capture's bound, for the interval of a star method
+        lf = dataclasses.replace(lf, meta={**lf.meta, "disparity_bound": IIM_DISPARITY_BOUND})
+    if decoded:  # the optics the capture had, as decode recorded them beside its views
+        optics, optics_file = _decode_summary_optics(p)
+        if optics is not None:
+            decoded["optics_file"] = optics_file
+    if optics is None and kind_of_cfg in NO_CAMERA_KINDS:  # decode's views without optics, or arrays written
         what = ("views decoded from an integral-imaging capture carry" if kind_of_cfg == "iim-decoded"
                 else "a scene written without camera parameters carries")
         notes.append(f"{p}: {what} no optics; depth is in disparity pixels (give --optics for micrometres)")
-    elif params:  # invalid cfg values are an error naming the cfg, never depth in pixels in silence
+    elif params and kind_of_cfg not in NO_CAMERA_KINDS:  # invalid cfg values: an error naming the cfg
         optics = optics_from_hci_params(params, source=str(p / "parameters.cfg"))
         intr = params.get("intrinsics", {})
         cfg_size = (intr.get("image_resolution_y_px"), intr.get("image_resolution_x_px"))
@@ -319,6 +325,24 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     return LoadedInput(lightfield=lf, kind=kind, source=str(p), optics=optics,
                        info={"grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels, **decoded,
                              **({"warnings": notes} if notes else {})})
+
+
+def _decode_summary_optics(path: Path) -> tuple[Any, str | None]:
+    """(optics, where they came from) that `iimdepth decode` recorded in its summary (``decode.json``) for the
+    capture whose views `path` holds (the result folder or its ``views/``), (None, None) where it has none."""
+    from iimdepth.io.hci import DECODE_SUMMARY
+
+    for summary in (Path(path) / DECODE_SUMMARY, Path(path).parent / DECODE_SUMMARY):
+        if summary.is_file():
+            try:
+                data = json.loads(summary.read_text(encoding="utf-8")).get("optics")
+            except (ValueError, OSError, AttributeError):
+                return None, None
+            if not isinstance(data, dict):
+                return None, None
+            fields = {k: v for k, v in data.items() if k != "file"}
+            return optics_from_dict(fields, source=f"{summary}: optics"), str(summary)
+    return None, None
 
 
 def _decoded_facts(iim: dict) -> dict:
@@ -338,7 +362,7 @@ def is_decoded_capture(path: Path) -> bool:
     """Whether `path` holds the views `iimdepth decode` wrote from a capture (``[meta] kind = iim-decoded``):
     the same data as the capture, so `run` gives it the capture's default method and search range. A cfg
     that cannot be read is left to the load stage to report."""
-    cfg = Path(path) / "parameters.cfg"
+    cfg = (decoded_views_folder(path) or Path(path)) / "parameters.cfg"
     if not cfg.is_file():
         return False
     try:
@@ -523,6 +547,43 @@ def ground_truth_beyond_range(lf: LightField, method: Any) -> str | None:
             f"step) lies outside the searched {lo:g} .. {hi:g}: widen it with -o disparity_range=[a, b]")
 
 
+def estimate_at_range_edge(raw: np.ndarray, method: Any, interval: int, signal: np.ndarray | None = None) -> str | None:
+    """A warning where more than 5 % of an estimate (of the pixels with `signal`, `signal_mask`: a dark-field
+    background is textureless and lands anywhere) sits at the edge of what the method can return: the
+    ends of its searched ``disparity_range`` (within half a label), or, for a network alone, beyond its
+    ``star_step_limit`` per star step (its training range). The scene then likely holds larger disparities than were
+    looked for, and nothing else would say so without ground truth. None otherwise."""
+    d = raw[np.isfinite(raw) & (True if signal is None else signal)]
+    if d.size == 0:
+        return None
+    rng = getattr(method, "disparity_range", None)
+    if rng is not None:
+        lo, hi = float(rng[0]), float(rng[1])
+        n = getattr(method, "n_labels", None)
+        half = 0.5 * (hi - lo) / (n - 1) if isinstance(n, int) and n > 1 else 0.025 * (hi - lo)
+        edge = float(np.mean((d <= lo + half) | (d >= hi - half)))
+        if edge > 0.05:
+            return (f"{100 * edge:.0f} % of the estimate sits at the ends of the searched {lo:g} .. {hi:g} px per "
+                    f"view step: the scene's disparity likely exceeds them; widen them with -o disparity_range=[a, b]")
+        return None
+    limit = star_step_limit(method)
+    if limit is not None and hasattr(method, "model"):  # a network alone (a hybrid's searches reach further)
+        beyond = float(np.mean(np.abs(d) * interval > limit))
+        if beyond > 0.05:
+            return (f"{100 * beyond:.0f} % of the estimate lies beyond the +-{limit:g} px per star step the method "
+                    f"was trained on (interval {interval}): its depth there is unreliable; a plane sweep "
+                    f"(--method cost-volume -o disparity_range=[a, b]) searches any range")
+    return None
+
+
+def _takes_n_views(name: str) -> bool:
+    """Whether method `name` takes an ``n_views`` option (False where it cannot even be inspected)."""
+    try:
+        return accepts(name, "n_views")
+    except (IimdepthError, OSError, ImportError):
+        return False
+
+
 def choose_method(name: str | None, options: dict | None = None, *, kind: str | None = None,
                   n_views: int | None = None) -> tuple[Any, dict]:
     """Instantiate `name`, or the first default that can be built (`DEFAULT_CAPTURE_METHODS` for raw
@@ -546,9 +607,10 @@ def choose_method(name: str | None, options: dict | None = None, *, kind: str | 
         method = get_method(candidate, **opts)
         reads = views_read(method)
         if n_views is not None and reads is not None and reads != n_views:
+            takers = [m for m in available() if _takes_n_views(m)]
             raise InputError(f"{candidate}: reads a star of {reads} views per direction (fixed by its network), "
                              f"not --views {n_views}; --views applies to methods with an n_views option "
-                             f"(cost-volume, epi-st)")
+                             f"({', '.join(takers)}), e.g. --method {takers[0]} --views {n_views}")
         return method, extra
 
     if name is not None:
@@ -612,7 +674,7 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
     (H, W) in 0..1 or None where it gives none): `method` on `lf` at ``settings.interval``, or the
     largest interval a star of ``settings.n_views`` fits."""
     try:
-        interval = lf.star_interval(settings.n_views, settings.interval)
+        interval = lf.star_interval(settings.n_views, settings.interval, step_limit=star_step_limit(method))
         if min(lf.size) < 2:  # checked before the work: the point cloud is a surface of pixel quads
             raise InputError(f"views of {lf.size[1]}x{lf.size[0]} px; run needs at least 2x2 px per view "
                              f"(predict writes the disparity of thinner views)")
@@ -930,6 +992,10 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             loaded.info.setdefault("warnings", []).append(note)
         with stages("estimate"):
             raw, interval, confidence = estimate(method, lf, settings, source=str(src))
+        note = estimate_at_range_edge(raw, method, interval,
+                                      signal_mask(lf.centre_view.mean(axis=2), settings.min_signal)[0])
+        if note and not ground_truth_beyond_range(lf, method):  # the GT's own warning says it more exactly
+            loaded.info.setdefault("warnings", []).append(note)
         centre = lf.centre_view
         with stages("refine"):
             disp, wmf_radius = refine(raw, lf, settings)

@@ -23,20 +23,21 @@ def grey(views: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(views @ LUMA)
 
 
-def check_lightfield(lf, n_views: int, interval: int | None) -> int:
-    """Check the input of an estimator and return the star interval to use."""
+def check_lightfield(lf, n_views: int, interval: int | None, *, step_limit: float | None = None) -> int:
+    """Check the input of an estimator and return the star interval to use (`interval`, or when None the
+    one `LightField.star_interval` picks for a method reading at most `step_limit` px per star step)."""
     if not isinstance(lf, LightField):
         raise InputError(f"expected a LightField, got {type(lf).__name__}")
     if interval is not None and (isinstance(interval, bool) or not isinstance(interval, (int, np.integer))
                                  or interval < 1):
         raise InputError(f"interval must be a positive whole number of views, got {interval!r}")
     if interval is None:
-        interval = lf.max_star_interval(n_views)
-        if interval < 1:
+        if lf.max_star_interval(n_views) < 1:
             raise InputError(
                 f"a star of {n_views} views per direction needs at least {n_views}x{n_views} views, "
                 f"this light field has {lf.grid[0]}x{lf.grid[1]}"
             )
+        interval = lf.star_interval(n_views, None, step_limit=step_limit)
     return int(interval)
 
 

@@ -75,6 +75,11 @@ class StarCostVolume:
         Per direction, keep the better of its two arms (True) or average all views (False).
     arm_radius : int
         Radius of the box over which the two arms are compared (0: per pixel).
+    colour : bool
+        Colour views: per-channel absolute differences and a colour guide (True, the default), or the
+        channel mean's differences and a grey guide (False; better on the six validation scenes, MSE x100
+        249.4 against 294.6, BadPix(0.07) 35.5 against 40.4 %: docs/evaluation.md). Grey views are the
+        same either way.
 
     Examples
     --------
@@ -91,6 +96,7 @@ class StarCostVolume:
     eps: float = 1e-4
     occlusion_aware: bool = True
     arm_radius: int = 3
+    colour: bool = True
     name: str = "cost-volume"
 
     def __post_init__(self) -> None:
@@ -105,6 +111,8 @@ class StarCostVolume:
             raise InputError(f"eps must be a positive number, got {self.eps!r}")
         if not isinstance(self.n_views, int) or self.n_views < 3 or self.n_views % 2 == 0:
             raise InputError(f"n_views must be an odd integer >= 3, got {self.n_views!r}")
+        if not isinstance(self.colour, bool):
+            raise InputError(f"colour must be true or false, got {self.colour!r}")
 
     @property
     def labels(self) -> np.ndarray:
@@ -139,9 +147,11 @@ class StarCostVolume:
         k = check_lightfield(lf, self.n_views, interval)
         star = lf.star(self.n_views, k)
         views = star.views  # (4, N, H, W, C)
+        if not self.colour and views.shape[-1] > 1:
+            views = views.mean(axis=-1, keepdims=True, dtype=np.float32)
         n = self.n_views
         half = (n - 1) // 2
-        centre = np.ascontiguousarray(star.centre_view)
+        centre = np.ascontiguousarray(views[0, half])
         h, w = lf.size
         offsets = star.indices - np.array(lf.centre_index)  # (4, N, 2) (dv, du) in original steps
         guide = np.ascontiguousarray(centre if centre.shape[-1] == 3 else centre[..., 0])

@@ -120,6 +120,9 @@ class EPIStructureTensor:
     outer_sigma: float = 2.0
     select_sigma: float = 0.0
     name: str = "epi-st"
+    #: |disparity| per star step beyond which its EPIs alias (the default range at interval 1): on a 17x17
+    #: scene of +-2.8 px per view step, interval 2 scored MSE x100 346 against 84 at interval 1
+    star_step_limit = 3.5
 
     def __post_init__(self) -> None:
         self.disparity_range = check_range(self.disparity_range)
@@ -134,7 +137,7 @@ class EPIStructureTensor:
 
     def estimate_with_confidence(self, lf: LightField, *, interval: int | None = None):
         """(disparity, coherence), both (H, W) float32; disparity per original view step."""
-        k = check_lightfield(lf, self.n_views, interval)
+        k = check_lightfield(lf, self.n_views, interval, step_limit=self.star_step_limit)
         star = lf.star(self.n_views, k)
         g = grey(star.views)  # (4, N, H, W)
         n = self.n_views

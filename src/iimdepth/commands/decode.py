@@ -41,7 +41,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     from iimdepth.iim.grid import Lattice
     from iimdepth.io.atomic import atomic_dir, check_output_dir, clean_stale_parts, write_json_atomic
     from iimdepth.io.capture import read_capture
-    from iimdepth.io.hci import write_hci
+    from iimdepth.io.hci import DECODE_SUMMARY, write_hci
     from iimdepth.io.images import write_image
 
     out_dir = check_output_dir(out_dir, what="--out folder")
@@ -95,7 +95,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     with atomic_dir(out_dir, overwrite=True) as tmp:
         write_hci(kept.with_views(np.ascontiguousarray(kept.views)), tmp / "views", params=params, bits=int(bits))
         lat.save(tmp / "lattice.json")
-        write_json_atomic(tmp / "decode.json", summary)
+        write_json_atomic(tmp / DECODE_SUMMARY, summary)
         sheet, _ = view_grid_sheet(kept)
         write_image(tmp / "contact_sheet.png", sheet)
         write_image(tmp / "lens_overlay.png", lens_overlay(frame, lat))

@@ -43,8 +43,9 @@ def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
     return lines
 
 
-def describe(path: Path) -> list[str]:
-    """Lines describing `path`; raises InputError for what cannot be read."""
+def describe(path: Path, pattern: str | None = None) -> list[str]:
+    """Lines describing `path` (a folder of views named by `pattern`, where given); raises InputError for
+    what cannot be read."""
     from iimdepth.errors import InputError
 
     if not path.exists():
@@ -71,20 +72,28 @@ def describe(path: Path) -> list[str]:
         from iimdepth.io.views import read_lightfield
         from iimdepth.io.inputs import detect_input
 
-        kind = detect_input(path)
+        kind = "views" if pattern else detect_input(path)
         if kind == "capture":
             return lines + _describe_capture(path)
         if kind == "batch":  # counted as run_batch counts them: the folder's own white/dark frames are no inputs
             from iimdepth.io.capture import folder_frames
             from iimdepth.io.inputs import batch_items
 
-            own = folder_frames(path)
-            n = len(batch_items(path, exclude=tuple(own.calibration)))
-            shared = ", ".join(f.name for f in own.calibration)
-            return lines + [f"kind: a folder of {n} input{'s' * (n != 1)} (`iimdepth run` runs it as a batch)"
-                            + (f"; calibration frames shared by its images: {shared}" if shared else "")]
+            from iimdepth.io.views import view_grid_pattern
 
-        lf = read_lightfield(path)
+            own = folder_frames(path)
+            items = batch_items(path, exclude=tuple(own.calibration))
+            n = len(items)
+            shared = ", ".join(f.name for f in own.calibration)
+            lines.append(f"kind: a folder of {n} input{'s' * (n != 1)} (`iimdepth run` runs it as a batch)"
+                         + (f"; calibration frames shared by its images: {shared}" if shared else ""))
+            grid = view_grid_pattern(items) if items and all(i.is_file() for i in items) else None
+            if grid:
+                lines.append(f"its names form a {grid[1]}x{grid[2]} view grid: if they are the views of one light "
+                             f"field, --pattern '{grid[0]}' reads them so (info and run)")
+            return lines
+
+        lf = read_lightfield(path, pattern=pattern)
         (n_v, n_u), (h, w) = lf.grid, lf.size
         lines += [
             f"kind: light field ({lf.meta.get('format')})",
@@ -246,14 +255,15 @@ def describe_compute() -> list[str]:
 
 @click.command("info")
 @click.argument("path", type=click.Path(path_type=Path), required=False)
-def command(path: Path | None) -> None:
+@click.option("--pattern", default=None, help="View file pattern for non-HCI folders, e.g. 'img-{v}-{u}.png'.")
+def command(path: Path | None, pattern: str | None) -> None:
     """Describe what PATH holds: a light-field folder, a raw capture (image or folder), a run's result
     folder or metrics.json, an image, a PFM, 16-bit PNG or OME-TIFF map, a .ply cloud or network weights.
 
     Without PATH: the version and the compute path (device, precision, CPU instruction set) that the
     networks use on this machine; with PATH it ends with the compute line."""
     if path is not None:
-        for line in describe(path):
+        for line in describe(path, pattern):
             click.echo(line)
         from iimdepth.compute import compute_path, describe as describe_path
 

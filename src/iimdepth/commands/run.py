@@ -26,19 +26,6 @@ def _parse_option(text: str):
     return key, parsed
 
 
-def _pattern_hint(name: str) -> str:
-    """A --pattern for a view file name: its first two numbers as {v} and {u} (e.g. img-3-4.png ->
-    img-{v}-{u}.png), or the generic example where it has fewer."""
-    import re
-
-    parts = re.split(r"(\d+)", name)
-    numbers = [i for i, part in enumerate(parts) if part.isdigit()]
-    if len(numbers) < 2:
-        return "*_{v}_{u}.png"
-    parts[numbers[0]], parts[numbers[1]] = "{v}", "{u}"
-    return "".join(parts)
-
-
 @click.command("run")
 @click.argument("input_path", metavar="[INPUT]", required=False, type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path),
@@ -96,6 +83,7 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
     """
     from iimdepth.batch import run_batch
     from iimdepth.io.inputs import detect_input
+    from iimdepth.io.views import pattern_from_name
     from iimdepth.pipeline import RunSettings, run
 
     opts = dict(_parse_option(t) for t in method_options)
@@ -116,7 +104,7 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
         failed_files = [Path(r["input"]) for r in summary["failed"] if Path(r["input"]).is_file()]
         if len(failed_files) >= 4 and not summary["complete"] and len(failed_files) == len(summary["failed"]):
             click.echo(f"iimdepth: hint: if the {len(failed_files)} images of {input_path} are the views of one light "
-                       f"field, name them with --pattern (e.g. --pattern '{_pattern_hint(failed_files[0].name)}')",
+                       f"field, name them with --pattern (e.g. --pattern '{pattern_from_name(failed_files[0].name)}')",
                        err=True)
         if summary["failed"]:
             raise SystemExit(1)

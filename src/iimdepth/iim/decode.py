@@ -27,6 +27,12 @@ from iimdepth.lightfield import LightField
 ROI_THRESHOLD = 0.5
 
 
+
+#: |disparity| (px per view step) a decoded microscope capture holds at most: a point beyond +-1 px per
+#: view step moves by more than a lens per view and lies far outside the depth of field of the views.
+#: `run` searches this range on captures; `LightField.disparity_bound` lets a star method's interval use it.
+IIM_DISPARITY_BOUND = 1.0
+
 def _views_per_lens(lattice, views_per_lens) -> tuple[int, int]:
     if views_per_lens is None:
         n_u = int(math.floor(lattice.pitch_x + 1e-3))
@@ -288,6 +294,7 @@ def decode(
         "star_interval": int(star_interval),
         "n_star": int(n_star),
         "saturation": sat_info,
+        "disparity_bound": IIM_DISPARITY_BOUND,
     }
     for key in ("optics", "lattice_truth"):
         if key in capture.meta:

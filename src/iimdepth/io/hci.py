@@ -49,9 +49,23 @@ def star_cams(n_v: int, n_u: int) -> set[int]:
     return {v * n_u + u for v in range(n_v) for u in range(n_u) if v == c or u == c or v == u or v + u == 2 * c}
 
 
+#: The summary `iimdepth decode` writes beside its ``views/`` folder (and its figures).
+DECODE_SUMMARY = "decode.json"
+
+
+def decoded_views_folder(path: str | os.PathLike) -> Path | None:
+    """The ``views/`` folder of an `iimdepth decode` result folder, or None: such a folder is read as its
+    views (its contact sheet and lens overlay are figures, not captures to run)."""
+    p = Path(path)
+    views = p / "views"
+    if (p / DECODE_SUMMARY).is_file() and views.is_dir() and any(VIEW_PATTERN.match(f.name) for f in views.iterdir()):
+        return views
+    return None
+
+
 def is_hci_folder(path: str | os.PathLike) -> bool:
     p = Path(path)
-    return p.is_dir() and any(VIEW_PATTERN.match(f.name) for f in p.iterdir())
+    return p.is_dir() and (any(VIEW_PATTERN.match(f.name) for f in p.iterdir()) or decoded_views_folder(p) is not None)
 
 
 def _number(text: str) -> int | float | str:
@@ -118,6 +132,7 @@ def read_hci(path: str | os.PathLike) -> LightField:
         raise InputError(f"{folder}: no such folder")
     if not folder.is_dir():
         raise InputError(f"{folder}: not a folder (an HCI scene is a folder of input_CamNNN.png views)")
+    folder = decoded_views_folder(folder) or folder
     cams = {}
     for f in folder.iterdir():
         m = VIEW_PATTERN.match(f.name)

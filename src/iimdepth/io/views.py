@@ -54,6 +54,41 @@ def match_views(folder: Path, pattern: str) -> dict[tuple[int, int], Path]:
     return found
 
 
+def pattern_from_name(name: str) -> str:
+    """A pattern for a view file name: its first two numbers as {v} and {u} (e.g. img-3-4.png ->
+    img-{v}-{u}.png), or the generic example where it has fewer."""
+    parts = re.split(r"(\d+)", name)
+    numbers = [i for i, part in enumerate(parts) if part.isdigit()]
+    if len(numbers) < 2:
+        return "*_{v}_{u}.png"
+    parts[numbers[0]], parts[numbers[1]] = "{v}", "{u}"
+    return "".join(parts)
+
+
+def view_grid_pattern(files: list[Path]) -> tuple[str, int, int] | None:
+    """``(pattern, n_v, n_u)`` where the image `files` are named like the views of one complete grid of at
+    least 3x3 (the pattern of the first name matches every name, once per index pair of the rectangle);
+    else None. A hint, not a reader: a series of captures could be named so too."""
+    files = [Path(f) for f in files]
+    if len(files) < 9:
+        return None
+    pattern = pattern_from_name(files[0].name)
+    if "{v}" not in pattern:
+        return None
+    rx = pattern_to_regex(pattern)
+    keys = set()
+    for f in files:
+        m = rx.match(f.name)
+        if not m:
+            return None
+        keys.add((int(m.group("v")), int(m.group("u"))))
+    vs, us = {v for v, _ in keys}, {u for _, u in keys}
+    n_v, n_u = max(vs) - min(vs) + 1, max(us) - min(us) + 1
+    if n_v < 3 or n_u < 3 or len(keys) != len(files) or len(keys) != n_v * n_u:
+        return None
+    return pattern, n_v, n_u
+
+
 def read_view_folder(path: str | os.PathLike, *, pattern: str | None = None) -> LightField:
     """Read a folder of views named by `pattern` into a `LightField` (no ground truth)."""
     folder = Path(path)

@@ -307,6 +307,10 @@ class CNNMethod:
         field (each mapped back), 8x the work (its scores: docs/model_card_cnn3d2d.md).
     """
 
+    #: The largest |disparity| per star step the networks were trained on (-3..3 px, the synthetic
+    #: training scenes at interval 1): an automatic interval keeps a known scene within it.
+    star_step_limit = 3.0
+
     def __init__(self, *, name: str | None = "cnn3d2d", weights: str | os.PathLike | None = None,
                  precision: str = "auto", tile: int = 512, device: str = "auto", progress: bool = False,
                  tta: bool = False, model: Any = None) -> None:
@@ -348,7 +352,7 @@ class CNNMethod:
                 f"the network reads a star of {n} views per direction, which needs a view grid of at least "
                 f"{n}x{n}; this light field has {lf.grid[0]}x{lf.grid[1]} views"
             )
-        star = lf.star(n_views=n, interval=interval)
+        star = lf.star(n_views=n, interval=interval, step_limit=self.star_step_limit)
         if not np.isfinite(star.views).all():  # only the star is read (a star-only folder's other views are NaN)
             bad = int((~np.isfinite(star.views)).sum())
             raise InputError(f"the light field's star views contain {bad} NaN or infinite value(s)")
