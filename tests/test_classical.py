@@ -119,3 +119,16 @@ def test_confidence_output(rng):
     d, conf = get_method("epi-st").estimate_with_confidence(lf)
     assert d.shape == conf.shape == (32, 32)
     assert np.all((conf >= 0) & (conf <= 1.0001))
+
+
+def test_grey_costs_option_equals_the_sweep_of_the_grey_views():
+    from iimdepth.methods import get_method
+    from iimdepth.synth import generate
+
+    lf = generate(3, size=40, views=9)
+    grey = LightField(np.ascontiguousarray(lf.views.mean(axis=-1, keepdims=True)), disparity=lf.disparity)
+    a = get_method("cost-volume", colour=False, n_labels=21).estimate(lf)
+    np.testing.assert_allclose(a, get_method("cost-volume", n_labels=21).estimate(grey), atol=1e-5)
+    assert not np.allclose(a, get_method("cost-volume", n_labels=21).estimate(lf), atol=1e-3)  # colour differs
+    with pytest.raises(InputError, match="colour must be true or false"):
+        get_method("cost-volume", colour="no")

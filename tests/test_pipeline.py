@@ -477,6 +477,9 @@ def test_decoded_views_of_a_capture_get_its_method_range_and_view_step(tmp_path)
     assert r.exit_code == 0, r.output
     views = tmp_path / "dec" / "views"
     assert detect_input(views) == "hci"
+    from iimdepth.io.hci import read_hci
+
+    assert read_hci(views).disparity_bound == 1.0  # every reader (evaluate too) knows the capture's bound
     res = run(views, tmp_path / "out", RunSettings(optics="antleg", progress=False))
     m = res.metrics
     assert m["method"]["name"] == "cost-volume" and m["input"]["decoded_capture"] is True
@@ -848,3 +851,13 @@ def test_run_settings_check_types_and_take_numpy_numbers():
     assert (type(s.n_views), type(s.interval), type(s.min_signal)) == (int, int, float)
     with pytest.raises(InputError, match="settings must be a RunSettings"):
         run(None, "unused_out", {"method": "cost-volume"})
+
+
+def test_the_dense_cloud_is_capped_unless_levels_are_given():
+    from iimdepth.pipeline import MAX_DENSE_POINTS, dense_levels
+
+    assert dense_levels(512 * 512) == 2  # a benchmark scene: about 4.2 million points
+    assert dense_levels(1500 * 1500) == 1  # 36 million at 2 levels (a 940 MB PLY): one level
+    assert dense_levels(MAX_DENSE_POINTS // 16) == 2 and dense_levels(MAX_DENSE_POINTS // 16 + 1) == 1
+    with pytest.raises(InputError, match="densify_levels"):
+        RunSettings(densify_levels=0)

@@ -59,6 +59,11 @@ def _check_map(name: str, a: np.ndarray | None, hw: tuple[int, int]) -> np.ndarr
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
+#: |disparity| (px per view step) a decoded microscope capture holds at most: a point beyond +-1 px per
+#: view step moves by more than a lens per view and lies far outside the depth of field of the views.
+#: `run` searches this range on captures; `LightField.disparity_bound` lets a star method's interval use it.
+IIM_DISPARITY_BOUND = 1.0
+
 #: Float views must lie in 0..1; a little outside is rounding or a bright highlight, far outside is data
 #: on another scale (0..255 floats), which every method would read as blown out. Shared with the readers.
 VIEW_VALUE_LIMITS = (-0.5, 1.5)
@@ -210,12 +215,15 @@ class LightField:
     @property
     def disparity_bound(self) -> float | None:
         """The largest |disparity| (px per view step) this input is known to hold, or None: ``meta
-        ['disparity_bound']`` (a decoded microscope capture: the optics' +-1), else the ``[meta]
-        disp_min`` / ``disp_max`` of an HCI ``parameters.cfg`` (inputs of the benchmark protocol)."""
+        ['disparity_bound']`` (a decoded microscope capture: `IIM_DISPARITY_BOUND`), the same for the views
+        `iimdepth decode` wrote (``[meta] kind = iim-decoded``), else the ``[meta] disp_min`` / ``disp_max``
+        of an HCI ``parameters.cfg`` (inputs of the benchmark protocol)."""
         bound = self.meta.get("disparity_bound")
         if isinstance(bound, (int, float)) and bound > 0:
             return float(bound)
         cfg = (self.meta.get("params") or {}).get("meta", {})
+        if cfg.get("kind") == "iim-decoded":  # the views `iimdepth decode` wrote from a capture
+            return IIM_DISPARITY_BOUND
         lo, hi = cfg.get("disp_min"), cfg.get("disp_max")
         if isinstance(lo, (int, float)) and isinstance(hi, (int, float)) and np.isfinite([lo, hi]).all():
             bound = max(abs(lo), abs(hi))

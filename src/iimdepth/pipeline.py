@@ -52,7 +52,7 @@ from iimdepth import __version__
 from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError, InputWarning, naming
 from iimdepth.iim import grid
-from iimdepth.iim.decode import IIM_DISPARITY_BOUND, balance_views, decode, roi
+from iimdepth.iim.decode import balance_views, decode, roi
 from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
 from iimdepth.io.capture import read_capture
@@ -64,7 +64,7 @@ from iimdepth.io.ome import lateral_sampling_um, write_ome_map
 from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
-from iimdepth.lightfield import LightField
+from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 from iimdepth.methods import accepts, available, get_method, star_step_limit, star_views
 from iimdepth.methods import estimate as method_estimate
 from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
@@ -167,8 +167,9 @@ class RunSettings:
     min_confidence : float, optional
         Pixels whose confidence (`iimdepth.methods.estimate`) is below this value (0..1) are left out of
         the point clouds and renders too; needs a method that gives a confidence. None: keep them.
-    densify_levels : int
-        Surface-subdivision levels of the dense cloud (2 -> ~16x points).
+    densify_levels : int, optional
+        Surface-subdivision levels of the dense cloud (2 -> ~16x points). None: 2, or 1 where 2 would make
+        more than `MAX_DENSE_POINTS` points (a 1500x1500 map: 36 million, a 940 MB PLY).
     render_size : int
         Render height and width in pixels.
     progress : bool
@@ -192,7 +193,7 @@ class RunSettings:
     interval: int | None = None
     min_signal: float | None = None
     min_confidence: float | None = None
-    densify_levels: int = 2
+    densify_levels: int | None = None
     render_size: int = 480
     progress: bool = True
     pattern: str | None = None
@@ -232,7 +233,8 @@ class RunSettings:
             raise InputError(f"n_views (--views) must be an odd integer >= 3, got {self.n_views!r}")
         if self.interval is not None and (not isinstance(self.interval, int) or self.interval < 1):
             raise InputError(f"interval (--interval) must be a positive integer, got {self.interval!r}")
-        if not isinstance(self.densify_levels, int) or not 1 <= self.densify_levels <= 3:
+        if self.densify_levels is not None and (not isinstance(self.densify_levels, int)
+                                                or not 1 <= self.densify_levels <= 3):
             raise InputError(f"densify_levels (--densify-levels) must be 1, 2 or 3, got {self.densify_levels!r}")
         if not isinstance(self.render_size, int) or not 64 <= self.render_size <= 4096:
             raise InputError(f"render_size (--render-size) must be an integer from 64 to 4096, got {self.render_size!r}")
@@ -304,8 +306,6 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     params = lf.meta.get("params")
     kind_of_cfg = (params or {}).get("meta", {}).get("kind")
     decoded = _decoded_facts(params.get("iim") or {}) if kind_of_cfg == "iim-decoded" else {}
-    if decoded and lf.disparity_bound is None:  # the capture's bound, for the interval of a star method
-        lf = dataclasses.replace(lf, meta={**lf.meta, "disparity_bound": IIM_DISPARITY_BOUND})
     if decoded:  # the optics the capture had, as decode recorded them beside its views
         optics, optics_file = _decode_summary_optics(p)
         if optics is not None:
@@ -715,6 +715,7 @@ class Clouds:
     signal: np.ndarray | None = None  # the pixels that carry signal (the mask before the confidence)
     low_confidence: int = 0  # pixels left out by ``min_confidence`` only
     no_depth: int = 0  # pixels kept by the masks whose depth is not finite (beyond the optics' range)
+    dense_levels: int = 2  # the subdivision levels the dense cloud was made with
 
     @property
     def background(self) -> tuple[int, int, int]:
@@ -745,9 +746,21 @@ def reconstruct(xyz: np.ndarray, centre: np.ndarray, settings: RunSettings, *, u
                          "(check the optics, e.g. baseline and focus distance, or give --optics)")
     colours = _stretch(centre) if dark_field else centre  # dim fluorescence: visible colours
     cloud = point_cloud(xyz, colours, mask=mask, unit=unit)
-    dense = subdivide(xyz, colours, mask=mask, levels=settings.densify_levels, unit=unit)
+    levels = settings.densify_levels or dense_levels(len(cloud))
+    dense = subdivide(xyz, colours, mask=mask, levels=levels, unit=unit)
     return Clouds(cloud=cloud, dense=dense, mask=mask, min_signal=min_signal, dark_field=dark_field, signal=signal,
-                  low_confidence=low, no_depth=int((kept & ~finite).sum()))
+                  low_confidence=low, no_depth=int((kept & ~finite).sum()), dense_levels=levels)
+
+
+#: The most points the automatic densification makes (about 220 MB of PLY with normals and colours).
+MAX_DENSE_POINTS = 8_000_000
+
+
+def dense_levels(points: int) -> int:
+    """Subdivision levels for a cloud of `points` when none are given: 2 (about 16x, the paper's 10-20x for
+    small microscope views), or 1 where 2 would exceed `MAX_DENSE_POINTS` (large views need no
+    densifying to look dense, and 16x of a megapixel map is a file most viewers choke on)."""
+    return 2 if points * 16 <= MAX_DENSE_POINTS else 1
 
 
 def render(clouds: Clouds, settings: RunSettings) -> tuple[dict[str, np.ndarray], float]:
@@ -866,7 +879,8 @@ def run_record(*, source: Path, bundled: bool, loaded: LoadedInput, view_step: f
                         "pixels_left_out": int((0 if clouds.mask is None else (~clouds.mask).sum()) + clouds.no_depth),
                         "pixels_without_depth": clouds.no_depth,
                         "densify_ratio": round(len(clouds.dense) / max(len(clouds.cloud), 1), 3),
-                        "densify_levels": settings.densify_levels,
+                        "densify_levels": clouds.dense_levels,
+                        "densify_choice": "given" if settings.densify_levels else "auto",
                         "render_z_exaggeration": z_exaggeration},
         "metrics": metrics,
         "consistency": consistency,

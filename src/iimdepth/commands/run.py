@@ -53,8 +53,9 @@ def _parse_option(text: str):
 @click.option("--min-confidence", type=float,
               help="Also leave pixels whose confidence (confidence.tif, 0..1) is below this out of the clouds "
                    "(methods that give one: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st).")
-@click.option("--densify-levels", type=int, default=2, show_default=True,
-              help="Surface-subdivision levels of the dense cloud (2: about 16x the points).")
+@click.option("--densify-levels", type=int, default=None,
+              help="Surface-subdivision levels of the dense cloud, 1-3 (2: about 16x the points). Default: 2, or 1 "
+                   "where 2 would make more than 8 million points.")
 @click.option("--render-size", type=int, default=480, show_default=True, help="Render size in px.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Processes for a folder of captures.")
 @click.option("--scheduler", default="processes", show_default=True, metavar="processes|dask|tcp://HOST:PORT",

@@ -21,17 +21,12 @@ from dataclasses import replace
 import numpy as np
 
 from iimdepth.errors import InputError
-from iimdepth.lightfield import LightField
+from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
 #: Views whose white level (relative to the centre view) is at least this are "usable" (the ROI).
 ROI_THRESHOLD = 0.5
 
 
-
-#: |disparity| (px per view step) a decoded microscope capture holds at most: a point beyond +-1 px per
-#: view step moves by more than a lens per view and lies far outside the depth of field of the views.
-#: `run` searches this range on captures; `LightField.disparity_bound` lets a star method's interval use it.
-IIM_DISPARITY_BOUND = 1.0
 
 def _views_per_lens(lattice, views_per_lens) -> tuple[int, int]:
     if views_per_lens is None:
