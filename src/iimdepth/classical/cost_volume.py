@@ -76,9 +76,9 @@ class StarCostVolume:
     arm_radius : int
         Radius of the box over which the two arms are compared (0: per pixel).
     colour : bool
-        Colour views: per-channel absolute differences and a colour guide (True, the default, with which
-        the documented tables were measured), or the channel mean's differences and a grey guide (False:
-        better on the validation scenes and antinous, docs/evaluation.md). Grey views: the same either way.
+        Colour views: per-channel absolute differences and a colour guide (True, the default), or the
+        channel mean's differences and a grey guide (False: a lower MSE, but BadPix and the confidence's
+        ranking mixed; docs/evaluation.md). Grey views: the same either way.
 
     Examples
     --------
