@@ -138,6 +138,15 @@ def is_capture(path: str | os.PathLike) -> bool:
     return Path(path).exists() and detect_input(path) == "capture"
 
 
+def runs_as_capture(path: str | os.PathLike) -> bool:
+    """A raw capture (`is_capture`), or the views `iimdepth decode` wrote from one: both run through
+    ``iimdepth run``'s stages with its capture defaults (method options, +-1 px search, WMF radius,
+    signal mask), so `evaluate` and `run` agree on them."""
+    from iimdepth.pipeline import is_decoded_capture
+
+    return is_capture(path) or (Path(path).is_dir() and is_decoded_capture(Path(path)))
+
+
 class _CapturePath:
     """How `evaluate` runs a raw capture: the pipeline's stages with the settings of ``iimdepth run``
     (decode, ROI and balance; each method built as `run` builds it for captures, e.g. the IIM disparity
@@ -341,7 +350,7 @@ def evaluate(
     captures = _CapturePath(list(methods), method_options, interval, wopts)
     # built before any work (a bad option fails now); only captures: only as run builds them for captures
     # (the view-folder objects would load every network a second time)
-    is_cap = {name: not isinstance(src, LightField) and is_capture(src) for name, src in items}
+    is_cap = {name: not isinstance(src, LightField) and runs_as_capture(src) for name, src in items}
     if all(is_cap.values()):
         objs = _unique(captures.methods(list(methods)))
     else:
