@@ -204,3 +204,49 @@ def test_heldout_score_ranks_disturbed_maps_and_sparsification_is_drawn(tmp_path
     assert "Held-out-view score against the truth" in md and "| s | 4 | 1.000 | 1.000 |" in md
     data = json.loads(written["json"].read_text())
     assert [r for r in data["rows"] if r["method"] == "c"][0]["sparsification"]["ause_badpix"] >= 0
+
+
+def test_scene_names_that_sanitise_alike_get_their_own_figures_and_a_bar_is_escaped(rng, tmp_path):
+    # "a b" and "a_b" both became figure_a_b.png: the second figure replaced the first
+    ev = evaluate([("a b", _lf(rng, size=32)), ("a_b", _lf(rng, size=32)), ("c|d", _lf(rng, size=32))],
+                  [Offset("exact", 0.0)], wmf=False, progress=False)
+    written = write_results(ev, tmp_path / "out")
+    figures = sorted(p.name for p in (tmp_path / "out").glob("figure_*.png"))
+    assert figures == ["figure_a_b-2.png", "figure_a_b.png", "figure_c_d.png"] and len(written) >= 6
+    assert "| c\\|d | exact |" in markdown_table(ev.rows)
+
+
+def test_cli_reads_views_by_pattern_and_refuses_a_second_writer(rng, tmp_path):
+    import subprocess
+    import sys
+
+    from iimdepth.cli import cli
+    from iimdepth.io.images import write_image
+
+    lf = _lf(rng, size=32)
+    folder = tmp_path / "gen"
+    folder.mkdir()
+    for v in range(9):
+        for u in range(9):
+            write_image(folder / f"img-{v}-{u}.png", lf.views[v, u])
+    runner = CliRunner()
+    r = runner.invoke(cli, ["evaluate", str(folder), "--pattern", "img-{v}-{u}.png", "--methods", "cost-volume",
+                            "--option", "cost-volume.n_labels=9", "--no-wmf", "--no-figures", "--out", str(tmp_path / "e")])
+    assert r.exit_code == 0, r.output
+    assert "| gen | cost-volume | no |" in r.output
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / f".busy.{other.pid}-abcdefgh.part").mkdir()
+        for args in (["evaluate", str(folder), "--pattern", "img-{v}-{u}.png"], ["predict", str(folder), "--pattern",
+                                                                                 "img-{v}-{u}.png"]):
+            r = runner.invoke(cli, [*args, "--out", str(tmp_path / "busy")])
+            assert r.exit_code == 2 and f"another process (PID {other.pid})" in r.output, r.output
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_a_bad_method_option_names_the_option(rng):
+    with pytest.raises(InputError, match=r"--option cost-volume\.n_labels: n_labels must be an integer"):
+        evaluate([("s", _lf(rng, size=32))], ["cost-volume"], method_options={"cost-volume": {"n_labels": "abc"}},
+                 wmf=False, progress=False)

@@ -107,3 +107,18 @@ def test_png_size_and_bad_input(tmp_path):
     with pytest.raises(InputError, match="dict"):
         build_report(["not", "a", "dict"])
     assert {name for name, _ in FIGURES} >= {"centre_view.png", "render_side.png", "disparity_colour.png"}
+
+
+def test_report_names_the_compute_path_depth_stats_and_what_a_run_without_optics_shows(tmp_path):
+    r = _result()
+    r["depth"].update(mean=12.5, median=11.25)
+    r["compute"] = {"network": True, "device": "cpu", "precision": "fp32", "isa": "AVX2", "threads": 2,
+                    "weights": {"file": "cnn3d2d.safetensors"}}
+    r["consistency"] = {"heldout_views_mae": None, "pixels": 9216, "reason": "reads every view"}
+    html = build_report(r)
+    assert "cpu, fp32, ISA AVX2, 2 thread(s); weights cnn3d2d.safetensors" in html
+    assert "12.5" in html and "11.25" in html
+    assert "pixels scored" not in html  # no score, so no count of scored pixels beside it
+    _png(tmp_path / "depth_colour.png", 30, 30)
+    r["optics"] = {"kind": "pixels", "unit": "px", "name": "uncalibrated (pixels)", "source": "none"}
+    assert "Depth without optics: the negated disparity [px]" in build_report(r, tmp_path)

@@ -41,6 +41,7 @@ import numpy as np
 
 from iimdepth import metrics as M
 from iimdepth.errors import InputError, naming
+from iimdepth.refine import default_radius
 from iimdepth.lightfield import LightField
 
 #: (key in Row.metrics, Markdown header, format)
@@ -120,14 +121,15 @@ def scene_names(paths) -> list[str]:
             depth[i] += 1
 
 
-def load_scene(path: str | os.PathLike) -> LightField:
-    """Read a scene folder: HCI format (`iimdepth.io.hci.read_hci`) or a generic view folder."""
+def load_scene(path: str | os.PathLike, pattern: str | None = None) -> LightField:
+    """Read a scene folder: HCI format (`iimdepth.io.hci.read_hci`) or a generic view folder (named by
+    `pattern`, where given)."""
     from iimdepth.io.views import read_lightfield
 
     p = Path(path)
     if not p.exists():
         raise InputError(f"{p}: no such scene folder")
-    return read_lightfield(p)
+    return read_lightfield(p, pattern=pattern)
 
 
 def is_capture(path: str | os.PathLike) -> bool:
@@ -261,7 +263,18 @@ def score(
 def _method_objects(methods: Sequence[Any], options: dict[str, dict] | None):
     from iimdepth.methods import get_method
 
-    objs = [get_method(m, **(options or {}).get(m, {})) if isinstance(m, str) else m for m in methods]
+    objs = []
+    for m in methods:
+        if not isinstance(m, str):
+            objs.append(m)
+            continue
+        given = (options or {}).get(m, {})
+        try:
+            objs.append(get_method(m, **given))
+        except InputError as exc:  # name the options it came from (a bare "n_labels must be ..." did not)
+            if not given:
+                raise
+            raise InputError(f"--option {m}.{'/'.join(sorted(given))}: {exc}") from None
     return _unique(objs)
 
 
@@ -284,6 +297,7 @@ def evaluate(
     border: int = M.HCI_BORDER,
     keep_maps: bool = True,
     progress: bool = True,
+    pattern: str | None = None,
 ) -> Evaluation:
     """Run every method on every scene and score the results.
 
@@ -298,7 +312,7 @@ def evaluate(
         runtime includes the method's).
     wmf_options : dict, optional
         Keyword options of `iimdepth.refine.weighted_median` (radius, sigma, weight); without a radius,
-        7 on view folders and `run`'s (`iimdepth.refine.default_radius`) on captures.
+        `run`'s (`iimdepth.refine.default_radius`: 7 for views of 112 px and more, less on smaller ones).
     method_options : dict, optional
         ``{method name: {option: value}}`` passed to the registry factories.
     interval : int, optional
@@ -363,7 +377,7 @@ def evaluate(
             if capture:
                 lf = captures.load(src)
             else:
-                lf = src if isinstance(src, LightField) else load_scene(src)
+                lf = src if isinstance(src, LightField) else load_scene(src, pattern)
             if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
                 M.check_ground_truth(lf.disparity, border=border, source=str(src if not isinstance(src, LightField)
                                                                               else name))
@@ -414,7 +428,8 @@ def evaluate(
                                 sparsification=curve))
                 if wmf:
                     c2 = time.process_time()
-                    f, ft = captures.refine(d, lf) if capture else refine_wmf(d, lf, **{"radius": 7, **wopts})
+                    f, ft = (captures.refine(d, lf) if capture
+                             else refine_wmf(d, lf, **{"radius": default_radius(lf.size), **wopts}))
                     c3 = time.process_time()
                     metrics, curve = scored(f, m, conf, used=used)
                     rows.append(Row(name, mname, True, dt + ft, metrics, f if keep_maps else None,
@@ -452,7 +467,7 @@ def markdown_table(rows: Sequence[Row]) -> str:
     head = ["Scene", "Method", "WMF"] + [h for _, h, _ in METRIC_COLUMNS] + ["Runtime (s)", "CPU (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["---:"] * (len(head) - 3)) + "|"]
     for r in rows:
-        cells = [r.scene, r.method, "yes" if r.wmf else "no"]
+        cells = [r.scene.replace("|", "\\|"), r.method, "yes" if r.wmf else "no"]  # a | in a name splits the row
         cells += [_fmt(r.metrics.get(k), f) for k, _, f in METRIC_COLUMNS]
         cells.append(_fmt(r.runtime_s, "{:.2f}"))
         cells.append(_fmt(r.cpu_s, "{:.2f}"))
@@ -685,8 +700,9 @@ def write_results(
     md = "# Evaluation\n\n" + markdown_table(ev.rows)
     md += (
         f"\nMetrics ignore a {ev.settings.get('border')} px border. MSE x100, RMSE and BadPix need ground "
-        "truth; DE (bits) and PSD are of the 8-bit depth image. Runtime: wall-clock seconds of the method "
-        "(plus the WMF for WMF rows); CPU: process CPU seconds over all threads (less sensitive to other "
+        "truth; DE (bits) and PSD are of the 8-bit disparity map (for microscope captures the same as of the "
+        "depth map, which is linear in disparity; run's metrics.json gives the depth map's). Runtime: "
+        "wall-clock seconds of the method (plus the WMF for WMF rows); CPU: process CPU seconds over all threads (less sensitive to other "
         "load on the machine). held-out MAE: `iimdepth.consistency` (no ground truth), the mean absolute "
         "difference to the centre view of the views the method did not read, warped with its map (the "
         "ground-truth row: with the first method's star). BadPix 0.07, 80 % most confident: of the pixels "
@@ -701,10 +717,15 @@ def write_results(
         written["csv"] = write_text_atomic(tmp / "results.csv", csv_text(ev.rows))
         written["json"] = write_text_atomic(tmp / "results.json", json_text(ev))
         if figures:
+            used: set[str] = set()
             for name, lf in ev.scenes.items():
                 maps = [(r.label, r.disparity) for r in ev.rows
                         if r.scene == name and r.method != GT_ROW and r.disparity is not None]
-                safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+                safe = base = "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+                k = 2
+                while safe in used:  # "a b" and "a_b" would share a figure file, the second one replacing it
+                    safe, k = f"{base}-{k}", k + 1
+                used.add(safe)
                 written[f"figure:{name}"] = figure_grid(lf, maps, tmp / f"figure_{safe}.png", title=name, dpi=dpi)
                 curves = [r for r in ev.rows if r.scene == name and r.sparsification]
                 if curves:

@@ -109,6 +109,18 @@ def _img_tag(path: Path, caption: str, *, min_width: int = 256, max_width: int =
             f"<figcaption>{_esc(caption)}</figcaption></figure>")
 
 
+def _compute_line(compute: dict) -> str:
+    """metrics.json's ``compute`` in one line: where a network ran (device, precision, ISA, threads, its
+    weights file), or the CPU of a method without one."""
+    if not compute:
+        return "–"
+    if not compute.get("network"):
+        return f"no network; CPU {compute.get('cpu', '')} ({', '.join(compute.get('cpu_flags') or [])})"
+    w = compute.get("weights") or {}
+    return (f"{compute.get('device', '')}, {compute.get('precision', '')}, ISA {compute.get('isa', '')}, "
+            f"{compute.get('threads', '')} thread(s); weights {w.get('file', '')}")
+
+
 def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> str:
     """The HTML page for one run.
 
@@ -146,6 +158,9 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
             ("optics", f"{optics.get('name', optics.get('kind', ''))} ({optics.get('source', '')})"),
             (f"depth range [{unit}]", f"{_fmt(result.get('depth', {}).get('min'))} .. "
                                       f"{_fmt(result.get('depth', {}).get('max'))}"),
+            (f"depth mean / median [{unit}]", f"{_fmt(result.get('depth', {}).get('mean'))} / "
+                                              f"{_fmt(result.get('depth', {}).get('median'))}"),
+            ("compute", _compute_line(result.get("compute") or {})),
             ("points / dense points", f"{_fmt(pc.get('points'))} / {_fmt(pc.get('dense_points'))} "
                                       f"({_fmt(pc.get('densify_ratio'))}x)"),
             ("render depth exaggeration", pc.get("render_z_exaggeration")),
@@ -156,7 +171,8 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
         fd = Path(figure_dir)
         for name, caption in FIGURES:
             if name == "depth_colour.png":
-                caption = f"{caption} [{unit}]"
+                caption = (f"{caption} [{unit}]" if optics.get("kind") != "pixels" else
+                           "Depth without optics: the negated disparity [px] (give --optics for micrometres)")
             if name.startswith("render_"):
                 caption = f"{caption} (depth x{_fmt(pc.get('render_z_exaggeration', 1))})"
             if (fd / name).is_file():
@@ -184,7 +200,7 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
         rows = [("held-out views MAE (filtered disparity)", cons.get("heldout_views_mae")),
                 ("held-out views MAE (method output)", cons.get("heldout_views_mae_raw")),
                 ("views read / held out", f"{_fmt(cons.get('views_read'))} / {_fmt(cons.get('views_held_out'))}"),
-                ("pixels scored", cons.get("pixels")),
+                *([("pixels scored", cons.get("pixels"))] if cons.get("heldout_views_mae") is not None else []),
                 ("fraction hidden by the map (occlusion)", cons.get("occluded_fraction"))]
         if cons.get("reason"):
             rows.append(("not scored because", cons["reason"]))

@@ -42,20 +42,22 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.option("--wmf/--no-wmf", default=True, show_default=True,
               help="Also score every map after the weighted median filter.")
 @click.option("--wmf-radius", type=int, default=None,
-              help="WMF window radius (px); default 7 on view folders, run's (views' side // 16, 2..7) on captures.")
+              help="WMF window radius (px); default run's: the views' shorter side // 16, within 2..7.")
 @click.option("--wmf-sigma", type=float, default=25.5, show_default=True, help="WMF guide sigma (8-bit levels).")
 @click.option("--interval", type=int, default=None, help="Star interval (default: each method's choice).")
 @click.option("--border", type=int, default=15, show_default=True, help="Pixels ignored on each side.")
 @click.option("--option", "options", multiple=True, metavar="METHOD.KEY=VALUE",
               help="A method option, e.g. cost-volume.n_labels=41 (repeatable).")
 @click.option("--out", "out_dir", required=True, type=OutFolder(path_type=str), help="Output folder.")
+@click.option("--pattern", default=None, help="View file pattern for non-HCI view folders, e.g. 'img-{v}-{u}.png'.")
 @click.option("--no-figures", is_flag=True, help="Skip the figure grids.")
 @click.option("--dpi", type=click.IntRange(20, 300), default=80, show_default=True, help="Figure resolution.")
-def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, no_figures, dpi):
+def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, pattern, no_figures,
+            dpi):
     """Score depth methods on scene folders (HCI format or view folders) and raw IIM captures.
 
     Per scene and method: MSE x100, RMSE, BadPix(0.07/0.03/0.01) where the scene has ground truth, the
-    discrete entropy and PSD of the 8-bit depth image, the held-out-view score (no GT needed) and the
+    discrete entropy and PSD of the 8-bit disparity map, the held-out-view score (no GT needed) and the
     runtime; for methods that give a confidence, BadPix(0.07) of the 80 % most confident pixels and the
     sparsification curve. Writes results.md (with the rank correlation of the held-out score and the GT
     errors), results.csv, results.json, figure_<scene>.png and sparsification_<scene>.png into --out.
@@ -78,12 +80,18 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     if wmf_radius is not None and wmf_radius < 1:
         raise InputError(f"--wmf-radius must be >= 1, got {wmf_radius}")
     check_result_dir(out_dir, what="--out folder")
-    ev = evaluate(
-        scenes, names, wmf=wmf,
-        wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
-        method_options=opts, interval=interval, border=border,
-    )
-    written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
+    from iimdepth.io.atomic import Claim
+
+    claim = Claim(out_dir)  # held over the whole evaluation: a second one into --out is refused up front
+    try:
+        ev = evaluate(
+            scenes, names, wmf=wmf,
+            wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
+            method_options=opts, interval=interval, border=border, pattern=pattern,
+        )
+        written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
+    finally:
+        claim.release()
     click.echo(markdown_table(ev.rows), nl=False)
     for key, path in written.items():
         click.echo(f"wrote {path}")

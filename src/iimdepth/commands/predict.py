@@ -33,15 +33,38 @@ from iimdepth.commands import OutFolder
 def command(input_path: Path, out_dir: Path, weights: str, interval: int | None, precision: str, tile: int,
             device: str, pattern: str | None, tta: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""
-    from iimdepth.errors import InputError, naming
-    from iimdepth.io.atomic import atomic_dir, check_result_dir
-    from iimdepth.io.disparity import write_disparity_outputs
-    from iimdepth.io.views import read_lightfield
-    from iimdepth.models.inference import CNNMethod
+    from iimdepth.errors import InputError
+    from iimdepth.io.atomic import Claim, check_result_dir
 
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
     check_result_dir(out_dir, what="--out folder")
+    claim = Claim(out_dir)  # a second process predicting into the same folder is refused, not replaced
+    try:
+        d, dt, used, method, lf, paths = _predict(input_path, out_dir, weights, interval, precision, tile, device,
+                                                  pattern, tta)
+    finally:
+        claim.release()
+    w = method.compute["weights"]
+    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
+               f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star interval {used}"
+               f"{', 8-fold TTA' if tta else ''}); wrote "
+               + ", ".join(str(p) for p in paths.values()))
+    if lf.disparity is not None:
+        from iimdepth.metrics import error_metrics
+
+        m = error_metrics(d, lf.disparity)
+        click.echo("vs GT (15 px border): " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
+
+
+def _predict(input_path, out_dir, weights, interval, precision, tile, device, pattern, tta):
+    """The work of `command` once --out is claimed: (disparity, seconds, interval, method, light field, paths)."""
+    from iimdepth.errors import InputError, naming
+    from iimdepth.io.atomic import atomic_dir
+    from iimdepth.io.disparity import write_disparity_outputs
+    from iimdepth.io.views import read_lightfield
+    from iimdepth.models.inference import CNNMethod
+
     if pattern is None and Path(input_path).exists():
         from iimdepth.io.inputs import detect_input
 
@@ -63,20 +86,15 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
         if why is not None:
             click.echo(f"iimdepth: warning: {why}; the depth is made without scores", err=True)
             lf = dataclasses.replace(lf, disparity=None)
+    from iimdepth.methods import method_interval
+
     t0 = time.perf_counter()
     try:
-        d = method.estimate(lf, interval=interval)
+        used = method_interval(method, lf, interval)
+        d = method.estimate(lf, interval=used)
     except InputError as exc:  # e.g. a view grid too small for the network's star: name the input
         raise naming(input_path, exc) from None
     dt = time.perf_counter() - t0
     with atomic_dir(out_dir, overwrite=True, manifest=True) as tmp:  # the folder is the result, whole
         paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(d, tmp).items()}
-    w = method.compute["weights"]
-    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
-               f"{d.min():.3f} .. {d.max():.3f} px in {dt:.2f} s ({method.precision}{', 8-fold TTA' if tta else ''}); wrote "
-               + ", ".join(str(p) for p in paths.values()))
-    if lf.disparity is not None:
-        from iimdepth.metrics import error_metrics
-
-        m = error_metrics(d, lf.disparity)
-        click.echo("vs GT (15 px border): " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    return d, dt, used, method, lf, paths
