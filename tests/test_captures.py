@@ -269,26 +269,31 @@ def test_synth_preset_writes_a_capture_with_its_gt(tmp_path):
     np.testing.assert_array_equal(again.disparity, cap.disparity)
 
 
+def _evaluate_and_run(src, tmp_path):
+    """(evaluate's rows by (method, wmf), run's result, the evaluation) of cost-volume on `src`."""
+    from iimdepth.evaluate import evaluate
+    from iimdepth.pipeline import RunSettings, run
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ev = evaluate([src], ["cost-volume"], progress=False)
+        res = run(src, tmp_path / "run", RunSettings(method="cost-volume", progress=False, render_size=64))
+    return {(r.method, r.wmf): r for r in ev.rows}, res, ev
+
+
 def test_evaluate_runs_decoded_views_as_run_does(tmp_path):
     """The views `iimdepth decode` wrote are the capture's data: evaluate scores them as run does (the
     capture defaults; it used the +-3.5 px and WMF radius of view folders, so the two disagreed)."""
     from click.testing import CliRunner
 
     from iimdepth.cli import cli
-    from iimdepth.evaluate import evaluate
-    from iimdepth.pipeline import RunSettings, run
 
     cap, _ = simulate_real_capture(_small_traits("specimen", 9203))
     folder = write_capture(cap, tmp_path / "cap")
     r = CliRunner().invoke(cli, ["decode", str(folder), "--out", str(tmp_path / "dec")])
     assert r.exit_code == 0, r.output
-    views = tmp_path / "dec" / "views"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ev = evaluate([views], ["cost-volume"], progress=False)
-        res = run(views, tmp_path / "run", RunSettings(method="cost-volume", progress=False, render_size=64))
+    rows, res, ev = _evaluate_and_run(tmp_path / "dec" / "views", tmp_path)
     assert ev.settings["scene_kinds"] == {"views": "capture"}
-    rows = {(r.method, r.wmf): r for r in ev.rows}
     np.testing.assert_allclose(rows[("cost-volume", False)].disparity, res.disparity_raw, atol=1e-6)
     np.testing.assert_allclose(rows[("cost-volume", True)].disparity, res.disparity, atol=1e-6)
     assert np.abs(res.disparity_raw).max() <= 1.0 + 1e-6  # the capture's +-1 px
@@ -296,16 +301,11 @@ def test_evaluate_runs_decoded_views_as_run_does(tmp_path):
 
 def test_evaluate_runs_a_capture_through_the_run_stages(tmp_path):
     from iimdepth.evaluate import evaluate
-    from iimdepth.pipeline import RunSettings, run
 
     cap, _ = simulate_real_capture(_small_traits("specimen", 9203))
     folder = write_capture(cap, tmp_path / "cap")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        ev = evaluate([folder], ["cost-volume"], progress=False)
-        res = run(folder, tmp_path / "run", RunSettings(method="cost-volume", progress=False, render_size=64))
+    rows, res, ev = _evaluate_and_run(folder, tmp_path)
     assert ev.settings["scene_kinds"] == {"cap": "capture"}
-    rows = {(r.method, r.wmf): r for r in ev.rows}
     raw, filt = rows[("cost-volume", False)], rows[("cost-volume", True)]
     gt = res.metrics["ground_truth"]
     for key in ("mse_x100", "badpix_0.07", "badpix_0.03"):  # the same numbers as `run` on the capture
