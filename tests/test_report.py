@@ -122,3 +122,5 @@ def test_report_names_the_compute_path_depth_stats_and_what_a_run_without_optics
     _png(tmp_path / "depth_colour.png", 30, 30)
     r["optics"] = {"kind": "pixels", "unit": "px", "name": "uncalibrated (pixels)", "source": "none"}
     assert "Depth without optics: the negated disparity [px]" in build_report(r, tmp_path)
+    r["timings_s"] = {"load": 1.25, "estimate": 2.5, "report": None}  # as run writes it: no total yet
+    assert "total of the stages above" in build_report(r) and "3.75" in build_report(r)

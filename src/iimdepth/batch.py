@@ -3,10 +3,11 @@ Dask ``LocalCluster``, or an existing Dask cluster (``tcp://HOST:PORT``, e.g. on
 dask-jobqueue on an HPC system).
 
 Finished outputs made with the same settings from the same input files (`iimdepth.pipeline.is_finished`)
-are skipped, a failing input is reported while the others go on, and ``batch.json`` in the output root lists what was complete,
-skipped, failed and ignored (entries that cannot be followed, e.g. a symbolic link loop: left out with a
-warning). Exit codes of ``iimdepth run`` on a batch: 0 when every input is complete or skipped, 1 when
-some failed (the others still finish), 2 when the batch itself is refused before any input runs. Each
+are skipped, a failing input is reported while the others go on, and ``batch.json`` in the output root
+lists what was complete, skipped, failed and ignored (entries that cannot be followed, e.g. a symbolic
+link loop: left out with a warning). Exit codes of ``iimdepth run`` on a batch: 0 when every input is
+complete or skipped, 1 when some failed (the others still finish), 2 when the batch itself is refused
+before any input runs. Each
 scheduler is a `concurrent.futures.Executor` (Dask's through ``Client.get_executor``,
 `batch_executor`), so the batch submits, collects and reports the same way on all of them. Worker
 processes keep their module state between captures, which is what lets a series share one lens-lattice
@@ -141,7 +142,7 @@ def _guard_hint() -> str:
 def _refuse_a_view_grid(folder: Path, items: list[Path]) -> None:
     """Refuse, before any work, a folder of images named like the views of one light field whose first
     image holds no lens lattice: it is a view folder in a naming the readers do not know, not a series of
-    captures (each would fail its lattice fit, 117 of them for a 9x13 grid, before the hint)."""
+    captures (each would fail its lattice fit before the hint)."""
     from iimdepth.io.views import view_grid_pattern
 
     grid = view_grid_pattern(items) if all(i.is_file() for i in items) else None

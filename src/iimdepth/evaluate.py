@@ -702,9 +702,10 @@ def write_results(
         f"\nMetrics ignore a {ev.settings.get('border')} px border. MSE x100, RMSE and BadPix need ground "
         "truth; DE (bits) and PSD are of the 8-bit disparity map (for microscope captures the same as of the "
         "depth map, which is linear in disparity; run's metrics.json gives the depth map's). Runtime: "
-        "wall-clock seconds of the method (plus the WMF for WMF rows); CPU: process CPU seconds over all threads (less sensitive to other "
-        "load on the machine). held-out MAE: `iimdepth.consistency` (no ground truth), the mean absolute "
-        "difference to the centre view of the views the method did not read, warped with its map (the "
+        "wall-clock seconds of the method (plus the WMF for WMF rows); CPU: process CPU seconds over all "
+        "threads (less sensitive to other load on the machine). held-out MAE: `iimdepth.consistency` (no "
+        "ground truth), the mean absolute difference to the centre view of the views the method did not "
+        "read, warped with its map (the "
         "ground-truth row: with the first method's star). BadPix 0.07, 80 % most confident: of the pixels "
         "whose confidence is in the top 80 % (methods that give one).\n"
     )

@@ -139,8 +139,7 @@ class NetworkCostVolume:
         cost = dict(cost or {})
         cost.setdefault("n_views", getattr(getattr(self.net, "model", None), "n_views", 9))
         # per-channel costs and a colour guide: around the network's estimate they keep more pixels within
-        # 0.07 px than grey ones (six validation scenes: BadPix(0.07) 38.04 against 38.52 %; docs/evaluation.md),
-        # whatever the plain sweep's default
+        # 0.07 px than grey ones (docs/evaluation.md, "Grey costs for the plain sweep"), whatever the sweep's default
         cost.setdefault("colour", True)
         try:
             self.cv = StarCostVolume(**cost)

@@ -236,9 +236,8 @@ class LightField:
         when None the largest that fits (`max_star_interval`) -- for a method that reads at most
         `step_limit` px of disparity per *star* step (a network: its training range), the largest that
         keeps `disparity_bound` x interval within it, and 1 where the bound is unknown (a longer
-        baseline helps a plane sweep, but moves a point beyond such a method's range: 17x17 grids at
-        interval 2 scored MSE x100 40.9 against 3.6 at interval 1 with the paper's network). An
-        `InputError` says why no star fits."""
+        baseline helps a plane sweep, but moves a point beyond such a method's range; measured in
+        docs/evaluation.md, "The star interval per method"). An `InputError` says why no star fits."""
         _check_n_views(n_views)
         if interval is not None and (not isinstance(interval, (int, np.integer)) or interval < 1):
             raise InputError(f"interval must be a positive integer, got {interval!r}")

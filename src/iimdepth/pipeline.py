@@ -169,7 +169,7 @@ class RunSettings:
         the point clouds and renders too; needs a method that gives a confidence. None: keep them.
     densify_levels : int, optional
         Surface-subdivision levels of the dense cloud (2 -> ~16x points). None: 2, or 1 where 2 would make
-        more than `MAX_DENSE_POINTS` points (a 1500x1500 map: 36 million, a 940 MB PLY).
+        more than `MAX_DENSE_POINTS` points (docs/pipeline.md).
     render_size : int
         Render height and width in pixels.
     progress : bool

@@ -224,7 +224,10 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
             parts.append(_table(extras))
     timings = result.get("timings_s", {})
     parts.append("<h2>Timings (s)</h2>")
-    parts.append(_table([(k, v) for k, v in timings.items() if v is not None], head=("stage", "seconds")))
+    rows = [(k, v) for k, v in timings.items() if v is not None]
+    if "total" not in timings and rows:  # the report is written before the run's total is known
+        rows.append(("total of the stages above (metrics.json: the whole run)", round(sum(v for _, v in rows), 4)))
+    parts.append(_table(rows, head=("stage", "seconds")))
     parts.append("<h2>Optics</h2>")
     parts.append(_table([(k, v) for k, v in optics.items() if k != "derived"]
                         + [(f"derived: {k}", v) for k, v in (optics.get("derived") or {}).items()]))

@@ -120,8 +120,8 @@ class EPIStructureTensor:
     outer_sigma: float = 2.0
     select_sigma: float = 0.0
     name: str = "epi-st"
-    #: |disparity| per star step beyond which its EPIs alias (the default range at interval 1): on a 17x17
-    #: scene of +-2.8 px per view step, interval 2 scored MSE x100 346 against 84 at interval 1
+    #: |disparity| per star step beyond which its EPIs alias (its default range at interval 1; measured in
+    #: docs/evaluation.md, "The star interval per method")
     star_step_limit = 3.5
 
     def __post_init__(self) -> None:

@@ -47,8 +47,8 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
         claim.release()
     w = method.compute["weights"]
     click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
-               f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star interval {used}"
-               f"{', 8-fold TTA' if tta else ''}); wrote "
+               f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star "
+               f"interval {used}{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
     if lf.disparity is not None:
         from iimdepth.metrics import error_metrics
