@@ -227,3 +227,21 @@ def test_info_names_a_view_grid_in_an_unknown_naming_and_reads_it_with_pattern(t
     assert r.exit_code == 0 and "form a 3x4 view grid" in r.output and "--pattern 'img-{v}-{u}.png'" in r.output
     r = CliRunner().invoke(cli, ["info", str(tmp_path), "--pattern", "img-{v}-{u}.png"])
     assert r.exit_code == 0 and "views: 3 x 4" in r.output
+
+
+def test_ctrl_c_exits_130_without_the_interpreter_teardown(tmp_path):
+    # an interrupted tiled inference aborted in the teardown (134) in 2 of 13 trials; main leaves with
+    # os._exit(130) once the command has cleaned up (atexit handlers do not run: the marker stays absent)
+    code = (
+        "import atexit, sys, click\n"
+        "from iimdepth import cli\n"
+        f"atexit.register(lambda: open({str(tmp_path / 'teardown')!r}, 'w').close())\n"
+        "@cli.cli.command('interrupt-me')\n"
+        "def _c():\n"
+        "    raise KeyboardInterrupt\n"
+        "cli.main(['interrupt-me'])\n"
+    )
+    env = dict(os.environ, PYTHONPATH=str(SRC) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert r.returncode == 130 and "iimdepth: interrupted" in r.stderr
+    assert not (tmp_path / "teardown").exists()

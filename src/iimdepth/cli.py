@@ -8,6 +8,7 @@ one message and exit with code 2, without a traceback.
 from __future__ import annotations
 
 import importlib
+import os
 import pkgutil
 import sys
 import warnings
@@ -66,7 +67,16 @@ def main(argv: list[str] | None = None) -> None:
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
     warnings.showwarning = _show_warning
-    cli.main(args=argv, prog_name="iimdepth")
+    try:
+        cli.main(args=argv, prog_name="iimdepth")
+    except SystemExit as exc:
+        if exc.code == 130:  # Ctrl-C, after the command has cleaned up (outputs are atomic, claims released):
+            # leave without the interpreter's teardown, in which torch's worker threads of an interrupted
+            # tiled inference aborted the process ("terminate called without an active exception", 134)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(130)
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover
