@@ -113,10 +113,11 @@ def test_report_names_the_compute_path_depth_stats_and_what_a_run_without_optics
     r = _result()
     r["depth"].update(mean=12.5, median=11.25)
     r["compute"] = {"network": True, "device": "cpu", "precision": "fp32", "isa": "AVX2", "threads": 2,
-                    "weights": {"file": "cnn3d2d.safetensors"}}
+                    "bf16_kernels": False, "bf16_fast": False, "forced_fp32": False, "torch": "2.13.0+cpu",
+                    "weights": {"file": "cnn3d2d.safetensors"}}  # as metrics.json records it
     r["consistency"] = {"heldout_views_mae": None, "pixels": 9216, "reason": "reads every view"}
     html = build_report(r)
-    assert "cpu, fp32, ISA AVX2, 2 thread(s); weights cnn3d2d.safetensors" in html
+    assert "cpu, fp32, ISA AVX2 (bf16: no kernels), 2 thread(s), torch 2.13.0+cpu; weights cnn3d2d.safetensors" in html
     assert "12.5" in html and "11.25" in html
     assert "pixels scored" not in html  # no score, so no count of scored pixels beside it
     _png(tmp_path / "depth_colour.png", 30, 30)

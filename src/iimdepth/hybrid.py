@@ -174,9 +174,8 @@ class NetworkCostVolume:
     def _refine(self, lf: LightField, interval: int | None):
         """(disparity, the last residual cost volume or None): the steps of the module doc."""
         from iimdepth.classical.cost_volume import subpixel_argmin
-        from iimdepth.refine import weighted_median
-
         from iimdepth.methods import method_interval
+        from iimdepth.refine import weighted_median
 
         interval = method_interval(self, lf, interval)  # once, so that the network and the searches agree
         d = np.asarray(self.net.estimate(lf, interval=interval), np.float32)

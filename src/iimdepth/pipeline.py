@@ -65,7 +65,7 @@ from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
-from iimdepth.methods import accepts, available, get_method, star_step_limit, star_views
+from iimdepth.methods import accepts, available, get_method, method_interval, star_step_limit, star_views
 from iimdepth.methods import estimate as method_estimate
 from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
                               unscored_ground_truth)
@@ -101,7 +101,7 @@ DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
 METRICS_NAME = "metrics.json"
 
 #: Candidate disparities (px per view step) for methods that take a ``disparity_range``, on decoded
-#: microscope captures (`iimdepth.iim.decode.IIM_DISPARITY_BOUND`; the methods' defaults are for +-3.5 px
+#: microscope captures (`iimdepth.lightfield.IIM_DISPARITY_BOUND`; the methods' defaults are for +-3.5 px
 #: benchmark scenes).
 IIM_DISPARITY_RANGE = (-IIM_DISPARITY_BOUND, IIM_DISPARITY_BOUND)
 #: Default `RunSettings.min_signal` for dark-field (fluorescence) inputs, whose black, textureless
@@ -551,8 +551,8 @@ def estimate_at_range_edge(raw: np.ndarray, method: Any, interval: int, signal: 
     """A warning where more than 5 % of an estimate (of the pixels with `signal`, `signal_mask`: a dark-field
     background is textureless and lands anywhere) sits at the edge of what the method can return: the
     ends of its searched ``disparity_range`` (within half a label), or, for a network alone, beyond its
-    ``star_step_limit`` per star step (its training range). The scene then likely holds larger disparities than were
-    looked for, and nothing else would say so without ground truth. None otherwise."""
+    ``star_step_limit`` per star step (its training range). The scene then likely holds larger disparities
+    than were looked for, and nothing else would say so without ground truth. None otherwise."""
     d = raw[np.isfinite(raw) & (True if signal is None else signal)]
     if d.size == 0:
         return None
@@ -672,9 +672,9 @@ def estimate(method: Any, lf: LightField, settings: RunSettings, *, source: str 
              ) -> tuple[np.ndarray, int, np.ndarray | None]:
     """(disparity (H, W) float32 of the centre view, the star interval used, the method's confidence
     (H, W) in 0..1 or None where it gives none): `method` on `lf` at ``settings.interval``, or the
-    largest interval a star of ``settings.n_views`` fits."""
+    interval it picks for a star of ``settings.n_views`` (`iimdepth.methods.method_interval`)."""
     try:
-        interval = lf.star_interval(settings.n_views, settings.interval, step_limit=star_step_limit(method))
+        interval = method_interval(method, lf, settings.interval, settings.n_views)
         if min(lf.size) < 2:  # checked before the work: the point cloud is a surface of pixel quads
             raise InputError(f"views of {lf.size[1]}x{lf.size[0]} px; run needs at least 2x2 px per view "
                              f"(predict writes the disparity of thinner views)")
@@ -1001,15 +1001,11 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                     lf = dataclasses.replace(lf, disparity=None, depth=None)
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
-        note = ground_truth_beyond_range(lf, method)
-        if note:
-            loaded.info.setdefault("warnings", []).append(note)
+        gt_note = ground_truth_beyond_range(lf, method)
+        if gt_note:
+            loaded.info.setdefault("warnings", []).append(gt_note)
         with stages("estimate"):
             raw, interval, confidence = estimate(method, lf, settings, source=str(src))
-        note = estimate_at_range_edge(raw, method, interval,
-                                      signal_mask(lf.centre_view.mean(axis=2), settings.min_signal)[0])
-        if note and not ground_truth_beyond_range(lf, method):  # the GT's own warning says it more exactly
-            loaded.info.setdefault("warnings", []).append(note)
         centre = lf.centre_view
         with stages("refine"):
             disp, wmf_radius = refine(raw, lf, settings)
@@ -1017,6 +1013,10 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
             depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
             clouds = reconstruct(xyz, centre, settings, unit=optics.unit, confidence=confidence)
+            # on the pixels with signal (`clouds.signal`); the GT's own warning, where there is one, says it exactly
+            edge_note = None if gt_note else estimate_at_range_edge(raw, method, interval, clouds.signal)
+            if edge_note:
+                loaded.info.setdefault("warnings", []).append(edge_note)
             if clouds.no_depth > 0.05 * (len(clouds.cloud) + clouds.no_depth):
                 loaded.info.setdefault("warnings", []).append(
                     f"{100 * clouds.no_depth / (len(clouds.cloud) + clouds.no_depth):.1f} % of the pixels have no "

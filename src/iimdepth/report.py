@@ -110,15 +110,15 @@ def _img_tag(path: Path, caption: str, *, min_width: int = 256, max_width: int =
 
 
 def _compute_line(compute: dict) -> str:
-    """metrics.json's ``compute`` in one line: where a network ran (device, precision, ISA, threads, its
-    weights file), or the CPU of a method without one."""
+    """metrics.json's ``compute`` in one line: where a network ran (`iimdepth.compute.describe`) and its
+    weights file, or the CPU of a method without one."""
+    from iimdepth.compute import describe
+
     if not compute:
         return "–"
     if not compute.get("network"):
         return f"no network; CPU {compute.get('cpu', '')} ({', '.join(compute.get('cpu_flags') or [])})"
-    w = compute.get("weights") or {}
-    return (f"{compute.get('device', '')}, {compute.get('precision', '')}, ISA {compute.get('isa', '')}, "
-            f"{compute.get('threads', '')} thread(s); weights {w.get('file', '')}")
+    return f"{describe(compute)}; weights {(compute.get('weights') or {}).get('file', '')}"
 
 
 def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> str:

@@ -3,6 +3,10 @@ the command function so that `iimdepth --help` starts fast."""
 
 import click
 
+#: ``--pattern`` of the commands that read a folder of views (`iimdepth.io.views`).
+VIEW_PATTERN_HELP = ("View file pattern of a folder of views not in HCI or NAME_RR_CC.png naming, e.g. "
+                     "'img-{v}-{u}.png' ({v} row, {u} column, * any text).")
+
 
 class OutFolder(click.Path):
     """``--out``: a path that is not empty (``--out ''`` from an unset shell variable would write into the

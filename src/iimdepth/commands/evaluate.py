@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import click
 
-from iimdepth.commands import OutFolder
+from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder
 from iimdepth.methods import available
 
 
@@ -49,7 +49,7 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.option("--option", "options", multiple=True, metavar="METHOD.KEY=VALUE",
               help="A method option, e.g. cost-volume.n_labels=41 (repeatable).")
 @click.option("--out", "out_dir", required=True, type=OutFolder(path_type=str), help="Output folder.")
-@click.option("--pattern", default=None, help="View file pattern for non-HCI view folders, e.g. 'img-{v}-{u}.png'.")
+@click.option("--pattern", default=None, help=VIEW_PATTERN_HELP)
 @click.option("--no-figures", is_flag=True, help="Skip the figure grids.")
 @click.option("--dpi", type=click.IntRange(20, 300), default=80, show_default=True, help="Figure resolution.")
 def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, pattern, no_figures,
@@ -82,16 +82,13 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     check_result_dir(out_dir, what="--out folder")
     from iimdepth.io.atomic import Claim
 
-    claim = Claim(out_dir)  # held over the whole evaluation: a second one into --out is refused up front
-    try:
+    with Claim(out_dir):  # held over the whole evaluation: a second one into --out is refused up front
         ev = evaluate(
             scenes, names, wmf=wmf,
             wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
             method_options=opts, interval=interval, border=border, pattern=pattern,
         )
         written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
-    finally:
-        claim.release()
     click.echo(markdown_table(ev.rows), nl=False)
     for key, path in written.items():
         click.echo(f"wrote {path}")

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import click
 
+from iimdepth.commands import VIEW_PATTERN_HELP
+
 
 def _range(a) -> str:
     import numpy as np
@@ -255,7 +257,7 @@ def describe_compute() -> list[str]:
 
 @click.command("info")
 @click.argument("path", type=click.Path(path_type=Path), required=False)
-@click.option("--pattern", default=None, help="View file pattern for non-HCI folders, e.g. 'img-{v}-{u}.png'.")
+@click.option("--pattern", default=None, help=VIEW_PATTERN_HELP)
 def command(path: Path | None, pattern: str | None) -> None:
     """Describe what PATH holds: a light-field folder, a raw capture (image or folder), a run's result
     folder or metrics.json, an image, a PFM, 16-bit PNG or OME-TIFF map, a .ply cloud or network weights.

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from iimdepth.commands import OutFolder
+from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder
 
 
 @click.command("predict")
@@ -26,7 +26,7 @@ from iimdepth.commands import OutFolder
 @click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
 @click.option("--tile", type=int, default=512, show_default=True, help="Output tile side (bounds memory).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
-@click.option("--pattern", default=None, help="View file pattern for non-HCI folders, e.g. '*_{v}_{u}.png'.")
+@click.option("--pattern", default=None, help=VIEW_PATTERN_HELP)
 @click.option("--tta", is_flag=True, default=False,
               help="Average the 8 rotations/transposes of the light field (8x the time; its scores: "
                    "docs/model_card_cnn3d2d.md).")
@@ -39,12 +39,9 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
     if tile < 16:
         raise InputError(f"--tile must be >= 16, got {tile}")
     check_result_dir(out_dir, what="--out folder")
-    claim = Claim(out_dir)  # a second process predicting into the same folder is refused, not replaced
-    try:
+    with Claim(out_dir):  # a second process predicting into the same folder is refused, not replaced
         d, dt, used, method, lf, paths = _predict(input_path, out_dir, weights, interval, precision, tile, device,
                                                   pattern, tta)
-    finally:
-        claim.release()
     w = method.compute["weights"]
     click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
                f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star "

@@ -209,7 +209,8 @@ class Claim:
     """This process's hold on an output `target` for the length of a job that ends by writing it (a run):
     an empty hidden ``.NAME.PID-*.part`` sibling, which `other_writers` finds and `clean_stale_parts`
     removes once the process is gone. A second process that finds a live one is refused, rather than
-    both working and the first result silently replaced by the second. `release` removes it."""
+    both working and the first result silently replaced by the second. `release` (or leaving a ``with``
+    block) removes it."""
 
     def __init__(self, target: str | os.PathLike) -> None:
         self.target = _followed(Path(target))
@@ -224,6 +225,12 @@ class Claim:
         except InputError:
             self.release()
             raise
+
+    def __enter__(self) -> "Claim":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
 
     def _refuse_if_taken(self) -> None:
         pids = other_writers(self.target)
