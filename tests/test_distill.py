@@ -157,3 +157,113 @@ def test_shipped_slim_network_is_the_paper_architecture_at_half_width():
     net = load_weights(SLIM_WEIGHTS)
     assert isinstance(net, CNN3D2D) and net.width == 0.5 and net.weights_info["model"] == "cnn3d2d"
     assert net.weights_info["distilled_from"] == "cnn3d2d.safetensors"
+
+
+def _star_only_folder(tmp_path: Path, seed: int = 7, size: int = 48) -> tuple[Path, np.ndarray]:
+    """A synthetic scene written as an HCI folder without GT; returns the folder and the GT kept aside."""
+    from iimdepth.io.hci import write_hci
+    from iimdepth.synth import generate
+
+    lf = generate(seed, size=size, views=9)
+    write_hci(dataclasses.replace(lf, disparity=None), tmp_path / f"nogt{seed}")
+    return tmp_path / f"nogt{seed}", lf.disparity
+
+
+def test_method_targets_keep_the_most_confident_pixels_and_are_cached(tmp_path, monkeypatch):
+    """Pseudo-labels: a method's estimate of a folder without GT becomes its target on the `keep`
+    fraction of highest confidence; those pixels are closer to the truth than the rest; the second
+    load reads the cache instead of running the method again."""
+    from iimdepth import methods
+    from iimdepth.io.hci import read_hci
+    from iimdepth.train import distill
+    from iimdepth.train.data import hci_scene
+
+    folder, gt = _star_only_folder(tmp_path)
+    scene = hci_scene(folder, cache=tmp_path / "cache", require_gt=False)
+    assert np.isnan(scene.disparity).all()
+    got = distill.with_method_targets(scene, folder, "cost-volume", {}, keep=0.7, cache=tmp_path / "cache")
+    want, conf = methods.estimate(methods.get_method("cost-volume"), read_hci(folder))
+    assert np.array_equal(got.disparity, want)
+    assert got.mask.mean() == pytest.approx(0.7, abs=0.02)
+    assert conf[got.mask].min() >= conf[~got.mask].max()  # the most confident, no other
+    err = np.abs(want - gt)
+    assert err[got.mask].mean() < err[~got.mask].mean()
+    monkeypatch.setattr(methods, "get_method", lambda *a, **k: (_ for _ in ()).throw(AssertionError("run twice")))
+    again = distill.with_method_targets(scene, folder, "cost-volume", {}, keep=1.0, cache=tmp_path / "cache")
+    assert np.array_equal(again.disparity, want) and again.mask.all()  # another keep needs no new estimate
+    # other options are another cache entry (here: the method would have to run, and is refused above)
+    with pytest.raises(AssertionError, match="run twice"):
+        distill.with_method_targets(scene, folder, "cost-volume", {"colour": False}, keep=1.0, cache=tmp_path / "cache")
+
+
+def test_method_targets_need_a_confidence(tmp_path, monkeypatch):
+    from iimdepth import methods
+    from iimdepth.train import distill
+    from iimdepth.train.data import hci_scene
+
+    folder, _ = _star_only_folder(tmp_path, size=32)
+    scene = hci_scene(folder, cache=tmp_path / "cache", require_gt=False)
+    monkeypatch.setattr(methods, "estimate", lambda m, lf, **k: (np.zeros(lf.size, np.float32), None))
+    with pytest.raises(InputError, match="gives no confidence"):
+        distill.with_method_targets(scene, folder, "cost-volume", {}, keep=0.8, cache=tmp_path / "cache")
+
+
+def test_sources_with_method_targets_and_weights_load_and_train(tmp_path):
+    """A config with a pseudo-labelled star-only source beside a synthetic one: its scene carries the
+    mask and the weight, the sampler draws it in proportion to area x weight, and a training step runs."""
+    from iimdepth.train.config import config_from_dict
+    from iimdepth.train.data import PatchSampler, load_scenes
+    from iimdepth.train.loop import train
+
+    folder, _ = _star_only_folder(tmp_path, size=48)
+    raw = {"model": {"width": 0.125},
+           "data": {"cache": str(tmp_path / "cache"), "patch": 16, "patches_per_epoch": 8,
+                    "sources": [{"kind": "hci", "paths": [str(folder)], "targets": "cost-volume", "keep": 0.5,
+                                 "weight": 3.0},
+                                {"kind": "synthetic", "count": 1, "seed": 11, "size": 48}]},
+           "train": {"epochs": 1, "batch_size": 4, "out": str(tmp_path / "run"), "bf16": False, "threads": 1}}
+    cfg = config_from_dict(raw, base=tmp_path)
+    pseudo, synth = load_scenes(cfg.data, progress=False)
+    assert pseudo.weight == 3.0 and synth.weight == 1.0
+    assert pseudo.mask.mean() == pytest.approx(0.5, abs=0.02) and np.isfinite(pseudo.disparity).all()
+    sampler = PatchSampler([pseudo, synth], cfg.data, cfg.augment, seed=0)
+    drawn = np.array([sampler._next_origin()[0] for _ in range(4000)])
+    assert (drawn == 0).mean() == pytest.approx(0.75, abs=0.03)  # equal areas, weights 3 : 1
+    _, _, masks = sampler.batch(16)
+    assert 0 < masks.mean() < 1  # the left-out pixels do not count in the loss
+    assert train(cfg, progress=False, max_steps=1)["global_step"] == 1
+
+
+@pytest.mark.parametrize("source, message", [
+    ({"kind": "synthetic", "count": 1, "targets": "cost-volume"}, "belong to an hci source"),
+    ({"kind": "hci", "paths": ["x"], "targets": "no-such"}, "targets must be a method"),
+    ({"kind": "hci", "paths": ["x"], "targets": "cost-volume", "target_options": {"bogus": 1}}, "bogus are not options"),
+    ({"kind": "hci", "paths": ["x"], "targets": "cost-volume", "keep": 0.0}, "keep must be in"),
+    ({"kind": "hci", "paths": ["x"], "targets": "cost-volume", "keep": 1.5}, "keep must be in"),
+    ({"kind": "hci", "paths": ["x"], "keep": 0.5}, "belong to an hci source"),
+    ({"kind": "hci", "paths": ["x"], "weight": 0.0}, "weight must be > 0"),
+])
+def test_bad_method_target_settings_are_refused_at_load(tmp_path, source, message):
+    from iimdepth.train.config import config_from_dict
+
+    with pytest.raises(InputError, match=message):
+        config_from_dict({"data": {"sources": [source]}}, base=tmp_path)
+
+
+def test_teacher_and_method_targets_do_not_mix(tmp_path):
+    from iimdepth.train.config import config_from_dict
+
+    with pytest.raises(InputError, match="cannot be combined"):
+        config_from_dict({"data": {"teacher": "t.safetensors", "sources": [
+            {"kind": "hci", "paths": ["x"], "targets": "cost-volume"}]}}, base=tmp_path)
+
+
+def test_the_weights_file_a_method_reads_keys_its_pseudo_labels(tmp_path):
+    """New network weights under the same option give new pseudo-labels (another cache folder)."""
+    from iimdepth.train.distill import method_targets_key
+
+    a, b = tmp_path / "a.safetensors", tmp_path / "b.safetensors"
+    a.write_bytes(b"one")
+    b.write_bytes(b"two")
+    assert method_targets_key("cnn3d2d-cv", {"weights": str(a)}) != method_targets_key("cnn3d2d-cv", {"weights": str(b)})
+    assert method_targets_key("cost-volume", {}) == method_targets_key("cost-volume", {})

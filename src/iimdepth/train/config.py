@@ -44,6 +44,14 @@ class SourceConfig:
     disparity_range: tuple[float, ...] = ()  # (min, max) px per view step; () = the generator's default
     # hci
     paths: tuple[str, ...] = ()
+    # Pseudo-labels for hci folders without GT (`iimdepth.train.distill.with_method_targets`): the name of a
+    # depth method of `iimdepth.methods` whose estimate of the folder is the target, only on the `keep`
+    # fraction of its pixels of highest confidence. "" = the folder's own GT.
+    targets: str = ""
+    target_options: dict = field(default_factory=dict)  # keyword options of that method (e.g. tta = true)
+    keep: float = 1.0
+    # Sampling weight: patches are drawn in proportion to a scene's area times this.
+    weight: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -208,6 +216,27 @@ def _build(cls: type, values: dict, where: str) -> Any:
     return cls(**kwargs)
 
 
+def _check_method_targets(src: SourceConfig, where: str) -> None:
+    """`InputError` unless `src`'s pseudo-label settings make sense (an hci source, a known method, its
+    options, 0 < keep <= 1): at load, not after the scenes are read."""
+    if src.kind != "hci" or not src.targets:
+        raise InputError(f"{where}: targets, target_options and keep belong to an hci source with "
+                         f"targets = '<method>'")
+    from iimdepth import methods
+
+    if src.targets not in methods.available():
+        raise InputError(f"{where}: targets must be a method ({', '.join(methods.available())}), got {src.targets!r}")
+    if not isinstance(src.target_options, dict):
+        raise InputError(f"{where}: target_options must be a table, got {src.target_options!r}")
+    names = methods.option_names(src.targets)
+    bad = sorted(k for k in src.target_options if names is not None and k not in names)
+    if bad:
+        raise InputError(f"{where}: target_options {', '.join(bad)} are not options of {src.targets!r} "
+                         f"({', '.join(names)})")
+    if not (math.isfinite(src.keep) and 0 < src.keep <= 1):
+        raise InputError(f"{where}: keep must be in (0, 1], got {src.keep!r}")
+
+
 def _resolve(base: Path, p: str) -> str:
     q = Path(os.path.expanduser(p))
     return str(q if q.is_absolute() else (base / q).resolve())
@@ -275,14 +304,24 @@ def config_from_dict(
             raise InputError(f"{where} [[data.sources]] #{i + 1}: a synthetic source needs count >= 1")
         if src.disparity_range and (len(src.disparity_range) != 2 or not src.disparity_range[0] < src.disparity_range[1]):
             raise InputError(f"{where} [[data.sources]] #{i + 1}: disparity_range must be [min, max] with min < max")
+        if not (math.isfinite(src.weight) and src.weight > 0):
+            raise InputError(f"{where} [[data.sources]] #{i + 1}: weight must be > 0, got {src.weight!r}")
+        if src.targets or src.keep != 1.0 or src.target_options:
+            _check_method_targets(src, f"{where} [[data.sources]] #{i + 1}")
         if src.kind == "hci":
             if not src.paths:
                 raise InputError(f"{where} [[data.sources]] #{i + 1}: an hci source needs paths = [...]")
             src = dataclasses.replace(src, paths=tuple(_resolve(base, p) for p in src.paths))
+            w = src.target_options.get("weights")
+            if isinstance(w, str) and w not in ("auto", "paper", "slim"):  # a weights file, as the paths
+                src = dataclasses.replace(src, target_options={**src.target_options, "weights": _resolve(base, w)})
         sources.append(src)
     data = _build(DataConfig, data_raw, f"{where} [data]")
     data = dataclasses.replace(data, sources=tuple(sources), cache=_resolve(base, data.cache),
                                teacher=_resolve(base, data.teacher) if data.teacher else "")
+    if data.teacher and any(s.targets for s in data.sources):
+        raise InputError(f"{where} [data]: teacher replaces every scene's target; it cannot be combined with "
+                         f"a source's targets = '<method>'")
     if data.sampling not in ("grid", "random"):
         raise InputError(f"{where} [data]: sampling must be 'grid' or 'random', got {data.sampling!r}")
     if data.patch < 8 or data.stride < 1 or data.context < 0:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +39,7 @@ class Scene:
     views: np.ndarray  # (V, U, H, W, C) uint8 or float32 (memory-mapped)
     disparity: np.ndarray  # (H, W) float32
     mask: np.ndarray | None = None  # (H, W) bool: where the GT counts
+    weight: float = 1.0  # sampling weight per pixel (the source's ``weight``)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -185,9 +187,15 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
     scenes = []
     for kind, src, arg in tqdm(jobs, desc="scenes", unit="scene", disable=not progress, leave=False):
         if kind == "synthetic":
-            scenes.append(synthetic_scene(arg, **synth_kw(src)))
+            scene = synthetic_scene(arg, **synth_kw(src))
         else:
-            scenes.append(hci_scene(arg, cache=data_cfg.cache, require_gt=not data_cfg.teacher))
+            scene = hci_scene(arg, cache=data_cfg.cache, require_gt=not (data_cfg.teacher or src.targets))
+            if src.targets:
+                from iimdepth.train.distill import with_method_targets
+
+                scene = with_method_targets(scene, arg, src.targets, dict(src.target_options), keep=src.keep,
+                                            cache=data_cfg.cache)
+        scenes.append(dataclasses.replace(scene, weight=float(src.weight)))
     for s in scenes:
         V, U = s.views.shape[:2]
         if min(V, U) < views:
@@ -228,7 +236,7 @@ class PatchSampler:
         ]
         self._order: np.ndarray | None = None
         self._pos = 0
-        areas = np.array([s.size[0] * s.size[1] for s in scenes], np.float64)
+        areas = np.array([s.size[0] * s.size[1] * s.weight for s in scenes], np.float64)
         self._p = areas / areas.sum()
 
     @property
@@ -340,7 +348,6 @@ class WorkerBatches(torch.utils.data.IterableDataset):
         self.data, self.aug, self.batch_size, self.seed = data_cfg, aug_cfg, batch_size, seed
 
     def __iter__(self):
-        import dataclasses
         import warnings
 
         info = torch.utils.data.get_worker_info()

@@ -6,6 +6,10 @@ learns to reproduce the teacher (Hinton et al. 2015; here on a regression output
 Scenes without ground truth (the star-only HCI folders) are then usable training data. The maps are
 computed once per scene and cached in ``<cache>/teacher-<hash of the weights file>/<scene>.npy``.
 
+A source's ``targets = "<method>"`` (`with_method_targets`) does the same for one hci source with any
+depth method that gives a confidence, keeping only its most confident pixels: pseudo-labels from an
+estimator more precise than the network being trained (self-training, Lee 2013; Xie et al. 2020).
+
 The student sees the teacher's map of the *unaugmented* scene: the sampler transforms it with the
 views (rotations, rescaling) as it does the ground truth, and photometric changes leave it as it is,
 so the student learns the teacher's answer without its sensitivity to brightness or noise.
@@ -14,12 +18,16 @@ References
 ----------
 .. [1] Hinton, Vinyals, Dean, "Distilling the Knowledge in a Neural Network", NIPS Deep Learning
    Workshop 2014 (arXiv:1503.02531).
+.. [2] Lee, "Pseudo-Label: The Simple and Efficient Semi-Supervised Learning Method for Deep Neural
+   Networks", ICML Workshop on Challenges in Representation Learning 2013.
+.. [3] Xie, Luong, Hovy, Le, "Self-training with Noisy Student improves ImageNet classification", CVPR 2020.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import json
 import os
 from pathlib import Path
 
@@ -78,3 +86,52 @@ def with_teacher_targets(scenes: list, teacher: str | os.PathLike, *, cache: str
             raise InputError(f"{path}: teacher map {d.shape} does not fit scene {s.name} {s.size}; delete it")
         out.append(dataclasses.replace(s, disparity=d, mask=None))
     return out
+
+
+def method_targets_key(method: str, options: dict) -> str:
+    """The cache folder name of a method's pseudo-labels: the method, its options and the bytes of the
+    network weights it reads, if any (new weights or options, new labels)."""
+    from iimdepth import methods
+    from iimdepth.models.inference import choose_weights
+
+    net = ""
+    if methods.accepts(method, "weights"):
+        path, _ = choose_weights(options.get("weights"), options.get("device", "cpu"))
+        net = weights_hash(path) if Path(path).is_file() else str(path)
+    text = json.dumps({"method": method, "options": options, "weights": net}, sort_keys=True)
+    return f"pseudo-{method}-{hashlib.sha256(text.encode()).hexdigest()[:10]}"
+
+
+def with_method_targets(scene, path: str | os.PathLike, method: str, options: dict, *, keep: float,
+                        cache: str | os.PathLike):
+    """`scene` (an hci folder read without GT) with a depth method's estimate of the folder at `path` as its
+    target, counted only on the `keep` fraction of pixels of highest confidence (pseudo-labelling: a
+    precise but slow estimator, e.g. ``cnn3d2d-cv`` with test-time augmentation, teaches the network on
+    real-domain scenes that have no ground truth; its least confident pixels, mostly occlusion edges, are
+    left out). Estimate and confidence are computed once and cached in ``<cache>/<method_targets_key>/``."""
+    from iimdepth import methods
+    from iimdepth.io.atomic import atomic_path
+    from iimdepth.io.hci import read_hci
+
+    folder = Path(cache) / method_targets_key(method, options)
+    folder.mkdir(parents=True, exist_ok=True)
+    d_path, c_path = folder / f"{scene.name}.npy", folder / f"{scene.name}.confidence.npy"
+    if not (d_path.exists() and c_path.exists()):
+        m = methods.get_method(method, **options)
+        d, conf = methods.estimate(m, read_hci(path))
+        if conf is None:
+            raise InputError(f"method {method!r} gives no confidence: it cannot make pseudo-labels (targets)")
+        for p, a in ((c_path, conf), (d_path, d)):  # the map last: its presence means both are whole
+            with atomic_path(p) as tmp:
+                with open(tmp, "wb") as f:
+                    np.save(f, np.asarray(a, np.float32))
+    d, conf = np.load(d_path), np.load(c_path)
+    if d.shape != scene.size or conf.shape != scene.size:
+        raise InputError(f"{d_path}: pseudo-labels {d.shape} do not fit scene {scene.name} {scene.size}; delete them")
+    ok = np.isfinite(d) & np.isfinite(conf)
+    if not ok.any():
+        raise InputError(f"{d_path}: no finite pseudo-label; delete it")
+    mask = ok.copy()
+    if keep < 1:
+        mask &= conf >= np.quantile(conf[ok], 1.0 - keep)
+    return dataclasses.replace(scene, disparity=np.where(ok, d, np.nan).astype(np.float32), mask=mask)
