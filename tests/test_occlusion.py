@@ -147,6 +147,22 @@ def test_star_only_folder(tmp_path, rng):
         read_hci(folder)
 
 
+def test_test_time_augmentation_reads_only_the_star_of_a_star_only_folder(tmp_path, rng):
+    """The network's 8 turned passes on a star-only folder give what they give on the full grid (the star
+    is all they read; the turned light fields carry the map of present views: this raised before)."""
+    import torch
+
+    from iimdepth.models.inference import CNNMethod
+    from iimdepth.models.paper import CNN3D2D
+
+    folder, _ = _star_only(tmp_path, rng, size=24)
+    star_only = read_hci(folder)
+    full = LightField(np.where(np.isnan(star_only.views), 0.5, star_only.views).astype(np.float32))
+    torch.manual_seed(0)
+    net = CNNMethod(name=None, model=CNN3D2D(width=0.125).eval(), precision="fp32", device="cpu", tta=True)
+    assert np.allclose(net.estimate(star_only), net.estimate(full), atol=1e-6)
+
+
 @pytest.mark.slow
 def test_star_only_folder_cli(tmp_path, rng):
     folder, _ = _star_only(tmp_path, rng)

@@ -364,9 +364,13 @@ class CNNMethod:
 
         acc = np.zeros(lf.size, np.float64)
         # transform the whole light field, extract the star, map back
+        present = lf.views_present
         for g in tqdm(range(N_DIHEDRAL), desc="tta", unit="pass", disable=not self.progress, leave=False):
-            views, _, _ = dihedral(lf.views, None, g)
-            s_g = LightField(np.ascontiguousarray(views)).star(n_views=n, interval=star.interval)
+            # the angular axes turn as the spatial ones, so the map of present views (a star-only folder's
+            # others are NaN) turns as a map does
+            views, present_g, _ = dihedral(lf.views, present, g)
+            s_g = LightField(np.ascontiguousarray(views), meta={"views_present": np.ascontiguousarray(present_g)}
+                             ).star(n_views=n, interval=star.interval)
             t = star_tensor(_match_channels(s_g.views, self.model.channels))
             d = predict_star(self.model, t, tile=self.tile, precision=self.precision)
             acc += dihedral_inverse_map(d, g)
