@@ -28,8 +28,9 @@ from iimdepth.commands import OutFolder
 @click.option("--export-from", type=click.Choice(["best", "checkpoint"]), default="best", show_default=True,
               help="Which state --export writes.")
 @click.option("--prepare", is_flag=True,
-              help="Do not train: render the missing scenes and compute the [data] teacher's targets into the "
-                   "cache with every core, then exit (under torchrun rank 0 would do it on one thread).")
+              help="Do not train: render the missing scenes and compute the [data] teacher's targets and the "
+                   "sources' pseudo-labels (targets = '<method>') into the cache with every core, then exit "
+                   "(under torchrun rank 0 would do it on one thread).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes: float | None, out_dir: Path | None,
             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
@@ -65,7 +66,9 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         except InputError as exc:
             raise naming(f"{cfg.path or 'config'} [data]", exc) from None
         click.echo(f"{len(scenes)} scene(s) ready in {cfg.data.cache}"
-                   + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else ""))
+                   + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else "")
+                   + "".join(f", {len(s.paths)} with the pseudo-labels of {s.targets}" for s in cfg.data.sources
+                             if s.targets))
         return
     _check_training(max_steps, cfg.train.out)
     from iimdepth.train.loop import train
