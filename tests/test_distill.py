@@ -253,6 +253,7 @@ def test_bad_method_target_settings_are_refused_at_load(tmp_path, source, messag
 def test_teacher_and_method_targets_do_not_mix(tmp_path):
     from iimdepth.train.config import config_from_dict
 
+    (tmp_path / "t.safetensors").write_bytes(b"")
     with pytest.raises(InputError, match="cannot be combined"):
         config_from_dict({"data": {"teacher": "t.safetensors", "sources": [
             {"kind": "hci", "paths": ["x"], "targets": "cost-volume"}]}}, base=tmp_path)

@@ -146,6 +146,20 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
 
 
+def gives_confidence(name: str) -> bool:
+    """Whether method `name` has ``estimate_with_confidence``, read from its factory (a class, or a
+    function whose return annotation is one) without building it (nothing is loaded)."""
+    import typing
+
+    factory = _factory(name)
+    if not inspect.isclass(factory):
+        try:
+            factory = typing.get_type_hints(factory).get("return")
+        except Exception:  # noqa: BLE001 - an annotation that does not resolve: nothing to read
+            return False
+    return inspect.isclass(factory) and hasattr(factory, "estimate_with_confidence")
+
+
 def _keywords(name: str) -> tuple[list[str], bool] | None:
     """(the keywords the factory of method `name` takes by name, whether it takes any other keyword too),
     read from its signature (nothing is built, so no weights are loaded); None where it has none to read."""

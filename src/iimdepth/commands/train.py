@@ -59,12 +59,20 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
         _export(export_path, lambda: export_weights(cfg.train.out, export_path, which=export_from))
         return
     if prepare:
+        import signal
+
         from iimdepth.train.data import load_scenes
 
+        def _interrupt(*_):  # SIGTERM as Ctrl-C: the render pool is stopped, not left running
+            raise KeyboardInterrupt
+
+        old_term = signal.signal(signal.SIGTERM, _interrupt)
         try:
             scenes = load_scenes(cfg.data, progress=not quiet)
         except InputError as exc:
             raise naming(f"{cfg.path or 'config'} [data]", exc) from None
+        finally:
+            signal.signal(signal.SIGTERM, old_term)
         click.echo(f"{len(scenes)} scene(s) ready in {cfg.data.cache}"
                    + (f", with the targets of {Path(cfg.data.teacher).name}" if cfg.data.teacher else "")
                    + "".join(f", {len(s.paths)} with the pseudo-labels of {s.targets}" for s in cfg.data.sources

@@ -103,8 +103,9 @@ class TrainConfig:
     out: str = "runs/cnn3d2d"
     checkpoint_minutes: float = 5.0
     max_minutes: float = 0.0  # stop (with a checkpoint) after this much wall time in one session; 0 = no limit
-    # total budget over all sessions of a run (the checkpoint's training + validation wall time): a run
-    # split across sessions with --resume stops at the same budget as one uninterrupted run; 0 = no limit
+    # total budget over all sessions of a run (the checkpoint's time in training steps; validation is not
+    # counted): a run split across sessions with --resume stops at the same budget as one uninterrupted
+    # run; 0 = no limit
     budget_minutes: float = 0.0
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
     channels_last: bool = False
@@ -164,7 +165,7 @@ RUNTIME_KEYS = {"data": ("workers",),
 _POSITIVE, _NONNEG = (lambda v: v > 0, "a positive number"), (lambda v: v >= 0, "a number >= 0")
 _TRAIN_RANGES = {"lr": _POSITIVE, "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
                  "lr_decay_every": (lambda v: v >= 1, "an integer >= 1"), "warmup_steps": _NONNEG,
-                 "threads": _NONNEG, "checkpoint_minutes": _POSITIVE, "max_minutes": _NONNEG,
+                 "threads": (lambda v: 0 <= v <= 1024, "an integer in 0..1024"), "checkpoint_minutes": _POSITIVE, "max_minutes": _NONNEG,
                  "budget_minutes": _NONNEG, "grad_clip": _NONNEG}
 _DATA_RANGES = {"patches_per_epoch": _NONNEG}
 _AUGMENT_RANGES = {"scale_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
@@ -195,6 +196,10 @@ def _build(cls: type, values: dict, where: str) -> Any:
     unknown = sorted(set(values) - set(fields))
     if unknown:
         raise InputError(f"{where}: unknown key(s) {', '.join(unknown)}; allowed: {', '.join(sorted(fields))}")
+    missing = sorted(k for k, f in fields.items() if f.default is dataclasses.MISSING
+                     and f.default_factory is dataclasses.MISSING and k not in values)
+    if missing:
+        raise InputError(f"{where}: needs {', '.join(missing)}")
     kwargs = {}
     for k, v in values.items():
         default = fields[k].default if fields[k].default is not dataclasses.MISSING else None
@@ -216,6 +221,15 @@ def _build(cls: type, values: dict, where: str) -> Any:
     return cls(**kwargs)
 
 
+def _synthetic_origin(folder: str) -> tuple[str, str | None, int]:
+    """``(folder, family, seed)`` of a scene that `iimdepth synth` wrote (its scene.json), else family None."""
+    try:
+        scene = json.loads((Path(folder) / "scene.json").read_text()).get("scene", {})
+        return folder, str(scene["family"]), int(scene["seed"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return folder, None, -1
+
+
 def _check_method_targets(src: SourceConfig, where: str) -> None:
     """`InputError` unless `src`'s pseudo-label settings make sense (an hci source, a known method, its
     options, 0 < keep <= 1): at load, not after the scenes are read."""
@@ -235,9 +249,15 @@ def _check_method_targets(src: SourceConfig, where: str) -> None:
                          f"({', '.join(names)})")
     if not (math.isfinite(src.keep) and 0 < src.keep <= 1):
         raise InputError(f"{where}: keep must be in (0, 1], got {src.keep!r}")
+    if not methods.gives_confidence(src.targets):
+        raise InputError(f"{where}: targets = {src.targets!r} gives no confidence, which the pseudo-labels need "
+                         f"(keep its most confident pixels); methods that give one: "
+                         f"{', '.join(n for n in methods.available() if methods.gives_confidence(n))}")
 
 
-def _resolve(base: Path, p: str) -> str:
+def _resolve(base: Path, p: str, where: str = "config") -> str:
+    if not isinstance(p, str) or not p:
+        raise InputError(f"{where}: a path must be a non-empty string, got {p!r}")
     q = Path(os.path.expanduser(p))
     return str(q if q.is_absolute() else (base / q).resolve())
 
@@ -274,6 +294,9 @@ def config_from_dict(
     unknown = sorted(set(raw) - set(_SECTIONS))
     if unknown:
         raise InputError(f"{where}: unknown section(s) {', '.join(unknown)}; allowed: {', '.join(_SECTIONS)}")
+    for sec, value in raw.items():
+        if not isinstance(value, dict):
+            raise InputError(f"{where} [{sec}]: must be a table, got {type(value).__name__}")
     model_raw = dict(raw.get("model", {}))
     name = model_raw.pop("name", "cnn3d2d")
     if not isinstance(name, str):
@@ -302,7 +325,10 @@ def config_from_dict(
             raise InputError(f"{where} [[data.sources]] #{i + 1}: kind must be 'synthetic' or 'hci', got {src.kind!r}")
         if src.kind == "synthetic" and src.count < 1:
             raise InputError(f"{where} [[data.sources]] #{i + 1}: a synthetic source needs count >= 1")
-        if src.disparity_range and (len(src.disparity_range) != 2 or not src.disparity_range[0] < src.disparity_range[1]):
+        if src.disparity_range and (len(src.disparity_range) != 2
+                                    or not all(isinstance(t, (int, float)) and not isinstance(t, bool)
+                                               and math.isfinite(t) for t in src.disparity_range)
+                                    or not src.disparity_range[0] < src.disparity_range[1]):
             raise InputError(f"{where} [[data.sources]] #{i + 1}: disparity_range must be [min, max] with min < max")
         if not (math.isfinite(src.weight) and src.weight > 0):
             raise InputError(f"{where} [[data.sources]] #{i + 1}: weight must be > 0, got {src.weight!r}")
@@ -311,7 +337,8 @@ def config_from_dict(
         if src.kind == "hci":
             if not src.paths:
                 raise InputError(f"{where} [[data.sources]] #{i + 1}: an hci source needs paths = [...]")
-            src = dataclasses.replace(src, paths=tuple(_resolve(base, p) for p in src.paths))
+            src = dataclasses.replace(src, paths=tuple(_resolve(base, p, f"{where} [[data.sources]] #{i + 1} paths")
+                                                       for p in src.paths))
             w = src.target_options.get("weights")
             if isinstance(w, str) and w not in ("auto", "paper", "slim"):  # a weights file, as the paths
                 src = dataclasses.replace(src, target_options={**src.target_options, "weights": _resolve(base, w)})
@@ -319,6 +346,8 @@ def config_from_dict(
     data = _build(DataConfig, data_raw, f"{where} [data]")
     data = dataclasses.replace(data, sources=tuple(sources), cache=_resolve(base, data.cache),
                                teacher=_resolve(base, data.teacher) if data.teacher else "")
+    if data.teacher and not Path(data.teacher).is_file():
+        raise InputError(f"{where} [data]: teacher {data.teacher}: no such weights file")
     if data.teacher and any(s.targets for s in data.sources):
         raise InputError(f"{where} [data]: teacher replaces every scene's target; it cannot be combined with "
                          f"a source's targets = '<method>'")
@@ -335,7 +364,8 @@ def config_from_dict(
     aug = _build(AugmentConfig, raw.get("augment", {}), f"{where} [augment]")
     for k in ("scale_range", "gamma"):
         v = getattr(aug, k)
-        if len(v) != 2 or not all(isinstance(t, (int, float)) and t > 0 for t in v) or v[0] > v[1]:
+        if len(v) != 2 or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
+                                  and t > 0 for t in v) or v[0] > v[1]:
             raise InputError(f"{where} [augment]: {k} must be [low, high] with 0 < low <= high, got {list(v)}")
     aug = dataclasses.replace(aug, scale_range=tuple(float(t) for t in aug.scale_range),
                               gamma=tuple(float(t) for t in aug.gamma))
@@ -349,11 +379,12 @@ def config_from_dict(
         raise InputError(f"{where} [train]: loss must be 'mae', got {train.loss!r}")
     if train.device not in ("auto", "cpu", "cuda"):
         raise InputError(f"{where} [train]: device must be 'auto', 'cpu' or 'cuda', got {train.device!r}")
-    if train.batch_size < 1 or train.epochs < 1 or train.lr <= 0:
-        raise InputError(f"{where} [train]: need batch_size >= 1, epochs >= 1, lr > 0")
+    for key, ok in (("batch_size", train.batch_size >= 1), ("epochs", train.epochs >= 1)):
+        if not ok:
+            raise InputError(f"{where} [train]: {key} must be an integer >= 1, got {getattr(train, key)!r}")
 
     val = _build(ValidationConfig, raw.get("validation", {}), f"{where} [validation]")
-    val = dataclasses.replace(val, scenes=tuple(_resolve(base, p) for p in val.scenes))
+    val = dataclasses.replace(val, scenes=tuple(_resolve(base, p, f"{where} [validation] scenes") for p in val.scenes))
     for section, obj, rules in (("data", data, _DATA_RANGES), ("augment", aug, _AUGMENT_RANGES),
                                 ("train", train, _TRAIN_RANGES), ("validation", val, _VALIDATION_RANGES)):
         for key, (ok, what) in rules.items():
@@ -375,6 +406,9 @@ def config_from_dict(
                                  f"got {src.family!r}")
     train_paths = {Path(p).resolve() for s in data.sources for p in s.paths}
     leaked = sorted(str(p) for p in train_paths & {Path(v).resolve() for v in val.scenes})
+    leaked += [f"{v} (synthetic seed {seed}, {family})" for v, family, seed in map(_synthetic_origin, val.scenes)
+               if any(s.kind == "synthetic" and s.family == family and s.seed <= seed < s.seed + s.count
+                      for s in data.sources)]
     if leaked:
         raise InputError(f"{where}: validation scene(s) {', '.join(leaked)} are also training data; "
                          f"a validation scene must never be trained on")

@@ -17,10 +17,10 @@ transformed location, and costs a fraction of it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,10 +78,22 @@ def _save_scene(folder: Path, lf: LightField, mask: np.ndarray | None, info: dic
     os.replace(tmp, folder)
 
 
+def load_cached_array(path: Path, *, mmap: bool = False) -> np.ndarray:
+    """A cached ``.npy``; `InputError` naming it (and the remedy) where it is truncated or not an array."""
+    try:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(f"{path}: corrupt cache file ({exc}); delete it (or its folder) to rebuild it") from None
+
+
 def _load_scene(folder: Path, name: str) -> Scene:
-    views = np.load(folder / "views.npy", mmap_mode="r")
-    disp = np.load(folder / "disparity.npy")
-    mask = np.load(folder / "mask.npy") if (folder / "mask.npy").exists() else None
+    views = load_cached_array(folder / "views.npy", mmap=True)
+    disp = load_cached_array(folder / "disparity.npy")
+    mask = load_cached_array(folder / "mask.npy") if (folder / "mask.npy").exists() else None
+    if views.ndim != 5 or disp.ndim != 2 or views.shape[2:4] != disp.shape or (
+            mask is not None and mask.shape != disp.shape):
+        raise InputError(f"{folder}: cached views {views.shape}, disparity {disp.shape}"
+                         f"{'' if mask is None else f', mask {mask.shape}'} do not fit together; delete the folder")
     return Scene(name=name, views=views, disparity=disp, mask=mask)
 
 
@@ -132,19 +144,43 @@ def hci_scene(path: str | os.PathLike, *, cache: str | os.PathLike, require_gt: 
     views are stored as 0 and never read by the star)."""
     from iimdepth.io.hci import read_hci
 
+    from iimdepth.pipeline import input_fingerprint
+
     path = Path(path).resolve()
-    stamp = hashlib.sha256(str(path).encode()).hexdigest()[:10]
-    folder = Path(cache) / f"hci-{path.name}-{stamp}"
+    if not path.is_dir():
+        raise InputError(f"{path}: no such scene folder")
+    # The folder's path and its files' names, sizes and times name the cache entry (and the scene, which
+    # names its teacher maps and pseudo-labels): a folder of the same name elsewhere, or one whose files
+    # changed, is another scene.
+    stamp = hashlib.sha256(f"{path}\0{input_fingerprint(path)}".encode()).hexdigest()[:10]
+    key = f"hci-{path.name}-{stamp}"
+    folder = Path(cache) / key
+    need_gt = f"{path}: a training scene needs gt_disp_lowres.pfm (or [data] teacher, or the source's targets)"
     if not (folder / "disparity.npy").exists():
         lf = read_hci(path)
         if lf.disparity is None and require_gt:
-            raise InputError(f"{path}: a training scene needs gt_disp_lowres.pfm (or [data] teacher)")
+            raise InputError(need_gt)
         mask = _lf_mask(lf)  # before the rebuild below, which leaves the metadata behind
         if lf.disparity is None or not lf.views_present.all():
             lf = LightField(np.nan_to_num(lf.views, nan=0.0),
                             disparity=np.full(lf.size, np.nan, np.float32) if lf.disparity is None else lf.disparity)
         _save_scene(folder, lf, mask, {"source": str(path)})
-    return _load_scene(folder, f"hci-{path.name}")
+    scene = _load_scene(folder, key)
+    if require_gt and not np.isfinite(scene.disparity).any():  # cached without GT for targets or a teacher
+        raise InputError(need_gt)
+    return scene
+
+
+def _check_writable(folder: Path) -> None:
+    """`InputError` unless files can be made in `folder` (created if missing): before any work."""
+    import tempfile
+
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise InputError(f"{folder}: the [data] cache folder cannot be written ({exc.strerror or exc})") from None
 
 
 def _render_job(job: tuple) -> None:
@@ -168,6 +204,7 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
                 jobs.append(("hci", src, p))
     if not jobs:
         raise InputError("the config has no training data: add [[data.sources]]")
+    _check_writable(Path(data_cfg.cache))
     views = (data_cfg.n_views - 1) * data_cfg.interval + 1
 
     def synth_kw(src) -> dict:
@@ -179,11 +216,17 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
                                                / "disparity.npy").exists()]
     if data_cfg.workers > 1 and len(missing) > 1:
         import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
 
-        with ProcessPoolExecutor(min(data_cfg.workers, len(missing)), mp_context=mp.get_context("spawn")) as ex:
-            list(tqdm(ex.map(_render_job, missing), total=len(missing), desc="render", unit="scene",
+        pool = mp.get_context("spawn").Pool(min(data_cfg.workers, len(missing)))
+        try:
+            list(tqdm(pool.imap_unordered(_render_job, missing), total=len(missing), desc="render", unit="scene",
                       disable=not progress, leave=False))
+            pool.close()
+        except BaseException:  # an interrupt or a failed render: no worker renders on after this process
+            pool.terminate()
+            raise
+        finally:
+            pool.join()
     scenes = []
     for kind, src, arg in tqdm(jobs, desc="scenes", unit="scene", disable=not progress, leave=False):
         if kind == "synthetic":
@@ -210,6 +253,11 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
 
         scenes = with_teacher_targets(scenes, data_cfg.teacher, cache=data_cfg.cache, interval=data_cfg.interval,
                                       progress=progress)
+    for s in scenes:  # a scene that could only ever add zero to the loss is a mistake, not data
+        valid = np.isfinite(s.disparity) if s.mask is None else (np.isfinite(s.disparity) & s.mask)
+        if not valid.any():
+            raise InputError(f"scene {s.name}: no pixel has a target (its disparity is all NaN or its mask all "
+                             f"false); delete its cache folder in {data_cfg.cache} or the source")
     return scenes
 
 

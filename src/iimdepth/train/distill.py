@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from iimdepth.errors import InputError
+from iimdepth.train.data import load_cached_array
 
 
 def weights_hash(path: str | os.PathLike) -> str:
@@ -81,7 +82,7 @@ def with_teacher_targets(scenes: list, teacher: str | os.PathLike, *, cache: str
             with atomic_path(path) as tmp:
                 with open(tmp, "wb") as f:
                     np.save(f, d.astype(np.float32))
-        d = np.load(path)
+        d = load_cached_array(path)
         if d.shape != s.size:
             raise InputError(f"{path}: teacher map {d.shape} does not fit scene {s.name} {s.size}; delete it")
         out.append(dataclasses.replace(s, disparity=d, mask=None))
@@ -125,9 +126,11 @@ def with_method_targets(scene, path: str | os.PathLike, method: str, options: di
             with atomic_path(p) as tmp:
                 with open(tmp, "wb") as f:
                     np.save(f, np.asarray(a, np.float32))
-    d, conf = np.load(d_path), np.load(c_path)
-    if d.shape != scene.size or conf.shape != scene.size:
-        raise InputError(f"{d_path}: pseudo-labels {d.shape} do not fit scene {scene.name} {scene.size}; delete them")
+    for p in (d_path, c_path):
+        a = load_cached_array(p)
+        if a.shape != scene.size:
+            raise InputError(f"{p}: cached {a.shape} does not fit scene {scene.name} {scene.size}; delete it")
+    d, conf = load_cached_array(d_path), load_cached_array(c_path)
     ok = np.isfinite(d) & np.isfinite(conf)
     if not ok.any():
         raise InputError(f"{d_path}: no finite pseudo-label; delete it")

@@ -143,16 +143,27 @@ def save_state(path: Path, state: dict) -> None:
         torch.save(state, tmp)
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict:
+def load_checkpoint(path: str | os.PathLike, keys: tuple[str, ...] = ("model",)) -> dict:
+    """The dict saved at `path`; `InputError` where it is missing, unreadable, or lacks one of `keys`."""
     import torch
 
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: no checkpoint to resume from")
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        state = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as exc:
         raise InputError(f"{path}: corrupt checkpoint ({type(exc).__name__}: {exc})") from None
+    missing = [k for k in keys if k not in state] if isinstance(state, dict) else None
+    if missing is None or missing:
+        raise InputError(f"{path}: not a checkpoint of `iimdepth train` ("
+                         + (f"a {type(state).__name__}" if missing is None else f"no {', '.join(missing)}") + ")")
+    return state
+
+
+#: What every checkpoint (`_Session.snapshot`) holds: resume and export read them.
+_CHECKPOINT_KEYS = ("model", "optimizer", "epoch", "step_in_epoch", "global_step", "wall_s", "log", "config",
+                    "model_name", "model_options", "config_path", "config_digest")
 
 
 def initial_weights(path: str | os.PathLike, model, *, prune: bool = False) -> dict:
@@ -343,7 +354,7 @@ def _checkpoint_to_resume(cfg: Config, ckpt_path: Path) -> dict:
     settings that do not change the result, and a larger ``epochs``)."""
     from iimdepth.train.config import strip_runtime
 
-    state = load_checkpoint(ckpt_path)
+    state = load_checkpoint(ckpt_path, _CHECKPOINT_KEYS)
     theirs, ours = strip_runtime(state.get("config", {})), cfg.math_dict()
     # more epochs extend a run: the schedule depends on the epoch only, so the history is unchanged
     theirs.get("train", {}).pop("epochs", None)
@@ -576,11 +587,13 @@ def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which
     run_dir = Path(run_dir)
     if which not in ("best", "checkpoint"):
         raise InputError(f"which must be 'best' or 'checkpoint', got {which!r}")
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: no such run folder (the config's [train] out, or --out)")
     if not (run_dir / f"{which}.pt").is_file():
         hint = ("no validation has succeeded in this run (or it has none); --export-from checkpoint exports the "
                 "last state" if which == "best" else "the run has not saved a checkpoint yet")
         raise InputError(f"{run_dir / f'{which}.pt'}: nothing to export: {hint}")
-    st = load_checkpoint(run_dir / f"{which}.pt")
+    st = load_checkpoint(run_dir / f"{which}.pt", _CHECKPOINT_KEYS)
     model = build_model(st["model_name"], **st["model_options"])
     model.load_state_dict(st["model"])
     last = st["log"][-1] if st["log"] else {}

@@ -331,7 +331,7 @@ def train(cfg: RefinerConfig, *, resume: bool = False, progress: bool = True, ma
     step, rows, best, wall0 = 0, [], math.inf, 0.0
     ckpt = out / "checkpoint.pt"
     if resume:
-        st = load_checkpoint(ckpt)
+        st = load_checkpoint(ckpt, ("model", "optimizer", "rng", "torch_rng", "step", "log", "best", "wall_s", "config"))
         if st.get("config") != cfg.math_dict():
             raise InputError(f"{ckpt}: was written by another refiner config; resume it with that one")
         net.load_state_dict(st["model"])
@@ -417,7 +417,7 @@ def export(cfg: RefinerConfig, dest: str | os.PathLike, *, which: str = "best") 
     from iimdepth.train.loop import load_checkpoint
 
     out = Path(cfg.train.out)
-    st = load_checkpoint(out / ("best.pt" if which == "best" else "checkpoint.pt"))
+    st = load_checkpoint(out / ("best.pt" if which == "best" else "checkpoint.pt"), ("model", "step"))
     net = build_net(cfg.model)
     net.load_state_dict(st["model"])
     val = st.get("val") or (st.get("log") or [{}])[-1]
