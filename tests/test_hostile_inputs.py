@@ -389,6 +389,21 @@ CASES = [
                                                  ["w.safetensors: unknown model 'nosuch'"], []), 2),
     ("info-html", lambda i, t: (["info", str(_folder(t / "h", "report.html") / "report.html")],
                                 ["does not describe .html files"], []), 2),
+    ("run-boolean-option-not-true-or-false", lambda i, t: (["run", str(i["hci"]), "--method", "cost-volume", "-o",
+                                                            "colour=maybe", "--out", str(t / "o")],
+                                                           ["option colour must be true or false, got 'maybe'"],
+                                                           [t / "o"]), 2),
+    ("evaluate-boolean-option-not-true-or-false", lambda i, t: (["evaluate", str(i["hci"]), "--methods",
+                                                                 "occlusion-cv", "--option", "occlusion-cv.colour=no",
+                                                                 "--out", str(t / "o")],
+                                                                ["option colour must be true or false, got 'no'"],
+                                                                [t / "o"]), 2),
+    ("run-hybrid-net-method-not-a-method", lambda i, t: (["run", str(i["hci"]), "--method", "cnn3d2d-cv", "-o",
+                                                          "net_method=3", "--out", str(t / "o")],
+                                                         ["net_method must be a depth method or its name"], [t / "o"]), 2),
+    ("run-network-tile-too-small", lambda i, t: (["run", str(i["hci"]), "--method", "cnn3d2d", "-o", "tile=8",
+                                                  "--out", str(t / "o")], ["option tile must be an integer >= 16"],
+                                                 [t / "o"]), 2),
     # synth
     ("synth-one-view", lambda i, t: (["synth", str(t / "v1"), "--size", "16", "--views", "1", "--eia"],
                                      ["--views must be an odd number >= 3"], [t / "v1"]), 2),
@@ -414,7 +429,7 @@ CASES = [
     ("train-section-not-a-table-with-out", lambda i, t: (["train", "--config", str(_toml(t, "train = 5\n")), "--out",
                                                           str(t / "run")], ["[train]: must be a table"], []), 2),
     ("train-export-without-best", lambda i, t: (["train", "--config", str(_toml(t, f"[train]\nout = '{t / 'r'}'\n")),
-                                                 "--export", str(t / "w.safetensors")], ["nothing to export"],
+                                                 "--export", str(t / "w.safetensors")], ["no such run folder"],
                                                 [t / "w.safetensors"]), 2),
     ("train-export-below-a-file", lambda i, t: (["train", "--config", str(i["train_cfg"]), "--export",
                                                  str(i["file"] / "w.safetensors")], ["a_file"], [i["file"]]), 2),
@@ -717,3 +732,52 @@ def test_a_killed_decode_leaves_a_part_folder_the_next_decode_removes(inputs, tm
     r = CliRunner().invoke(cli, ["decode", str(inputs["capture"]), "--out", str(d), "--overwrite"])
     assert r.exit_code == 0, r.output
     assert sorted(x.name for x in tmp_path.iterdir()) == ["d"]
+
+
+def test_a_corrupt_png_gives_one_line_on_the_real_stderr(tmp_path):
+    """OpenCV's decoder logs its own complaints straight to the process's stderr (which CliRunner does not
+    see): the CLI silences them, so a corrupt view gives the one iimdepth line and nothing else."""
+    bad = tmp_path / "garbage.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_LOG_LEVEL"}
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "info", str(bad)], capture_output=True, text=True, env=env)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"iimdepth: error: {bad}: cannot read image (ValueError: not a "
+                                             f"decodable image)"], r.stderr
+
+
+def test_result_folders_are_described_and_not_run_as_batches(tmp_path):
+    """predict's and run's result folders hold PNGs that are maps and figures: info says what they are,
+    run refuses them in one line (it took a predict folder for a batch of three captures)."""
+    from iimdepth.io.images import write_image
+    from iimdepth.io.pfm import write_pfm
+
+    pr = tmp_path / "pr"
+    pr.mkdir()
+    write_pfm(pr / "disparity.pfm", np.linspace(-1, 2, 64, dtype=np.float32).reshape(8, 8))
+    write_image(pr / "disparity_colour.png", np.zeros((8, 8, 3), np.float32))
+    write_image(pr / "disparity.png", np.zeros((8, 8), np.float32))
+    r = CliRunner().invoke(cli, ["info", str(pr)])
+    assert r.exit_code == 0 and "result folder of iimdepth predict" in r.output and "values: -1 .. 2" in r.output
+    r = CliRunner().invoke(cli, ["run", str(pr), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "the result folder of `iimdepth predict`" in r.stderr
+    assert not (tmp_path / "o").exists()
+    (pr / "disparity_colour.png").unlink()
+    (pr / "metrics.json").write_text("{}")
+    r = CliRunner().invoke(cli, ["run", str(pr), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "the result folder of `iimdepth run`" in r.stderr
+
+
+@pytest.mark.parametrize("text, value", [("False", False), ("true", True), ("TRUE", True), ("3", 3), ("0.5", 0.5),
+                                         ("[-1, 1]", [-1, 1]), ('"epinet"', "epinet"), ("epinet", "epinet")])
+def test_option_values_are_read_alike_by_run_and_evaluate(text, value):
+    """One reader for ``run -o`` and ``evaluate --option``: Python's True/False are booleans too (they
+    were strings, which switched a boolean option on whatever they said)."""
+    from iimdepth.commands import parse_option_value
+    from iimdepth.commands.evaluate import _parse_options
+    from iimdepth.commands.run import _parse_option
+
+    assert parse_option_value(text) == value and type(parse_option_value(text)) is type(value)
+    assert _parse_option(f"k={text}") == ("k", value)
+    got = _parse_options((f"m.k={text}",))["m"]["k"]
+    assert got == (tuple(value) if isinstance(value, list) else value)

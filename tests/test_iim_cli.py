@@ -56,6 +56,28 @@ def test_decode_writes_views_lattice_sheet_overlay(capture_dir, tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads((again / "lattice.json").read_text())["offset"] == lat["offset"]
     assert not json.loads((again / "decode.json").read_text())["flat_field"]
+    assert not json.loads((again / "decode.json").read_text())["balanced"]
+    assert _run("decode", capture_dir, "--out", tmp_path / "x", "--no-balance", "--balance", "on").exit_code == 2
+
+
+def test_decode_balances_as_run_does(capture_dir, tmp_path):
+    """`--balance auto` (the default of decode and run): only a capture without a white frame is balanced,
+    so `run` on decode's views reads the views `run` reads from the capture."""
+    from pathlib import Path
+
+    from iimdepth.pipeline import RunSettings, _load_capture
+
+    with_white, without = tmp_path / "w", tmp_path / "n"
+    assert _run("decode", capture_dir, "--out", with_white, "--bits", "16").exit_code == 0
+    assert _run("decode", capture_dir / "eia.png", "--out", without).exit_code == 0
+    assert json.loads((with_white / "decode.json").read_text())["balanced"] is False
+    assert json.loads((without / "decode.json").read_text())["balanced"] is True
+    ran = _load_capture(Path(capture_dir), RunSettings(progress=False)).lightfield  # what run reads
+    decoded = read_hci(with_white / "views")
+    assert ran.grid == decoded.grid and np.abs(ran.views - decoded.views).max() < 1e-4  # 16-bit PNG steps
+    on = tmp_path / "on"
+    assert _run("decode", capture_dir, "--out", on, "--balance", "on").exit_code == 0
+    assert json.loads((on / "decode.json").read_text())["balanced"] is True
 
 
 def test_decode_user_errors_write_nothing(capture_dir, tmp_path):

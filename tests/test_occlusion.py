@@ -147,6 +147,20 @@ def test_star_only_folder(tmp_path, rng):
         read_hci(folder)
 
 
+def test_info_counts_the_views_beyond_the_star(tmp_path, rng):
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    lf = _edge_scene(rng, h=24, w=24)
+    folder = write_hci(LightField(np.repeat(lf.views, 3, axis=-1), disparity=lf.disparity), tmp_path / "s",
+                       params={"intrinsics": {"focal_length_mm": 100.0, "sensor_size_mm": 35.0},
+                               "extrinsics": {"baseline_mm": 60.0, "focus_distance_m": 6.9}})
+    (folder / "input_Cam001.png").unlink()  # not a star view: 80 of 81 left
+    r = CliRunner().invoke(cli, ["info", str(folder)])
+    assert r.exit_code == 0 and "views present: 80 of 81, the star and 47 more" in r.output, r.output
+
+
 def test_test_time_augmentation_reads_only_the_star_of_a_star_only_folder(tmp_path, rng):
     """The network's 8 turned passes on a star-only folder give what they give on the full grid (the star
     is all they read; the turned light fields carry the map of present views: this raised before)."""

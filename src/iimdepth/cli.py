@@ -67,6 +67,9 @@ def main(argv: list[str] | None = None) -> None:
         if hasattr(stream, "reconfigure"):
             stream.reconfigure(errors="backslashreplace")
     warnings.showwarning = _show_warning
+    # OpenCV logs its decoders' complaints about a corrupt image on stderr ("[ERROR:1@0.1] grfmt_png.cpp
+    # ..."), beside the one-line error that names the file: silence it unless the user asked for it
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
     try:
         cli.main(args=argv, prog_name="iimdepth")
     except SystemExit as exc:

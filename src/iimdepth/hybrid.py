@@ -135,6 +135,14 @@ class NetworkCostVolume:
 
             net_method = CNNMethod(weights=weights, precision=precision, tile=tile, device=device, tta=tta,
                                    progress=progress)
+        elif isinstance(net_method, str):  # a method's name, as `-o net_method=epinet` gives it
+            from iimdepth import methods
+
+            if net_method == "cnn3d2d-cv":
+                raise InputError("cnn3d2d-cv: net_method cannot be cnn3d2d-cv itself")
+            net_method = methods.get_method(net_method)
+        if not callable(getattr(net_method, "estimate", None)):
+            raise InputError(f"cnn3d2d-cv: net_method must be a depth method or its name, got {net_method!r}")
         self.net = net_method
         cost = dict(cost or {})
         cost.setdefault("n_views", getattr(getattr(self.net, "model", None), "n_views", 9))

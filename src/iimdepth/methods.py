@@ -140,10 +140,22 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
     if unknown:
         raise InputError(f"{name}: unknown option{'s' * (len(unknown) > 1)} {', '.join(unknown)}; it takes "
                          f"{', '.join(known) or 'none'}")
+    for key, default in _bool_defaults(name).items():  # "False" (a string) would switch the option on
+        if key in options and not isinstance(options[key], (bool, np.bool_)):
+            raise InputError(f"{name}: option {key} must be true or false, got {options[key]!r}")
     try:
         return factory(**options)
     except TypeError as exc:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
+
+
+def _bool_defaults(name: str) -> dict[str, bool]:
+    """The options of method `name` whose default is true or false (read from the factory's signature)."""
+    try:
+        params = inspect.signature(_factory(name)).parameters.values()
+    except (TypeError, ValueError):
+        return {}
+    return {p.name: p.default for p in params if isinstance(p.default, bool)}
 
 
 def gives_confidence(name: str) -> bool:

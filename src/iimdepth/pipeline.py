@@ -52,7 +52,7 @@ from iimdepth import __version__
 from iimdepth.compute import method_compute
 from iimdepth.errors import IimdepthError, InputError, InputWarning, naming
 from iimdepth.iim import grid
-from iimdepth.iim.decode import balance_views, decode, roi
+from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
 from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
 from iimdepth.io.capture import read_capture
@@ -454,7 +454,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         full = decode(capture, lattice=white_lattice, pitch=settings.pitch,
                       n_star=settings.n_views, progress=settings.progress and sys.stderr.isatty())
     lf = roi(full)
-    balanced = settings.balance == "on" or (settings.balance == "auto" and not full.meta.get("flat_field"))
+    balanced = wants_balance(settings.balance, full)
     if balanced:
         lf = balance_views(lf)
     meta = lf.meta

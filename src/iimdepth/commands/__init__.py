@@ -18,3 +18,17 @@ class OutFolder(click.Path):
         if isinstance(value, str) and not value.strip():
             self.fail("an empty path; name the output folder", param, ctx)
         return super().convert(value, param, ctx)
+
+
+def parse_option_value(text: str):
+    """A method option's VALUE as typed on the command line: a TOML value (number, [list], "string",
+    true/false; also True/False, as Python writes them), else the bare text as a string."""
+    import tomllib
+
+    text = text.strip()
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text

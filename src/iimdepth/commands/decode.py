@@ -21,13 +21,15 @@ from iimdepth.errors import InputError
 @click.option("--views", "views_per_lens", type=int, help="Views per lens (default: floor(pitch)).")
 @click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path), help="Output folder.")
 @click.option("--all-views", is_flag=True, help="Keep all views, not only the usable ROI.")
-@click.option("--no-balance", is_flag=True, help="Skip the brightness balance between views.")
+@click.option("--balance", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Brightness balance between views ('auto': only when there is no white frame, as in run).")
+@click.option("--no-balance", is_flag=True, help="The same as --balance off.")
 @click.option("--roi-threshold", type=float, default=0.5, show_default=True,
               help="Usable views keep at least this fraction of the centre view's white level.")
 @click.option("--bits", type=click.Choice(["8", "16"]), default="16", show_default=True, help="View PNG depth.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
-def command(capture, white, dark, pitch, lattice_file, white_level, views_per_lens, out_dir, all_views, no_balance,
-            roi_threshold, bits, overwrite):
+def command(capture, white, dark, pitch, lattice_file, white_level, views_per_lens, out_dir, all_views, balance,
+            no_balance, roi_threshold, bits, overwrite):
     """Decode an elemental image array CAPTURE (image file or capture folder) into orthographic views.
 
     Writes OUT/views (HCI-style folder), OUT/lattice.json, OUT/decode.json, OUT/contact_sheet.png and
@@ -36,7 +38,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     """
     import numpy as np
 
-    from iimdepth.iim.decode import balance_views, decode, roi
+    from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
     from iimdepth.iim.figures import lens_overlay, view_grid_sheet
     from iimdepth.iim.grid import Lattice
     from iimdepth.io.atomic import atomic_dir, check_output_dir, clean_stale_parts, write_json_atomic
@@ -74,11 +76,15 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         f"usable {lf.meta['roi_views']}x{lf.meta['roi_views']}, star interval {lf.meta['star_interval']}",
         err=True,
     )
-    if not no_balance:
+    if no_balance and balance == "on":
+        raise InputError("--no-balance and --balance on contradict each other")
+    balanced = wants_balance("off" if no_balance else balance, lf)
+    if balanced:
         lf = balance_views(lf)
     kept = lf if all_views else roi(lf)
     summary = {k: v for k, v in lf.meta.items() if k not in ("lattice",)}
     summary["written_views"] = list(kept.grid)
+    summary["balanced"] = balanced
     summary["frames"] = {k: cap.meta["source"].get(k) for k in ("eia", "white", "dark")}
     summary["optics"] = ({**optics.to_dict(), "file": optics_file} if optics is not None else None)
     frame = cap.white if cap.white is not None else cap.eia

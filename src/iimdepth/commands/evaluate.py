@@ -14,9 +14,9 @@ from iimdepth.methods import available
 
 
 def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
-    """``METHOD.KEY=VALUE`` items to ``{method: {key: value}}`` (values parsed as JSON when possible)."""
-    import json
-
+    """``METHOD.KEY=VALUE`` items to ``{method: {key: value}}`` (values as `parse_option_value` reads them,
+    as ``run -o`` does)."""
+    from iimdepth.commands import parse_option_value
     from iimdepth.errors import InputError
 
     out: dict[str, dict] = {}
@@ -25,10 +25,7 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
         method, dot, key = left.partition(".")
         if not (eq and dot and method and key):
             raise InputError(f"--option {item!r}: expected METHOD.KEY=VALUE, e.g. cost-volume.n_labels=41")
-        try:
-            parsed = json.loads(value)
-        except json.JSONDecodeError:
-            parsed = value
+        parsed = parse_option_value(value)
         if isinstance(parsed, list):
             parsed = tuple(parsed)
         out.setdefault(method, {})[key] = parsed

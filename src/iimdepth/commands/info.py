@@ -60,6 +60,12 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
         return lines + _describe_metrics(path / METRICS_NAME, folder=True)
     if path.is_file() and path.name == METRICS_NAME:
         return lines + _describe_metrics(path)
+    if path.is_dir():
+        from iimdepth.io.inputs import result_folder
+
+        if result_folder(path) == "predict":  # its disparity map, described as the file is
+            return lines + ["kind: result folder of iimdepth predict"] + [
+                f"disparity.pfm: {line}" for line in describe(path / "disparity.pfm")[1:]]
     if path.is_file() and path.suffix.lower() == ".ply":
         from iimdepth.io.ply import read_ply
 
@@ -105,7 +111,15 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
         ]
         present = lf.views_present
         if not present.all():
-            lines.append(f"views present: {int(present.sum())} of {present.size}, the star only (methods that read "
+            import numpy as np
+
+            from iimdepth.io.hci import star_cams
+
+            star = np.zeros(present.size, bool)
+            star[sorted(star_cams(*present.shape))] = True
+            extra = int((present.ravel() & ~star).sum())
+            which = "the star only" if not extra else f"the star and {extra} more"
+            lines.append(f"views present: {int(present.sum())} of {present.size}, {which} (methods that read "
                          f"the star, or the views present, run on it; photometric checks over every view do not)")
         if lf.disparity is not None:
             lines.append(f"GT disparity: {_range(lf.disparity)} px")

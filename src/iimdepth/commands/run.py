@@ -10,20 +10,15 @@ from iimdepth.commands import OutFolder
 
 
 def _parse_option(text: str):
-    """``KEY=VALUE`` with VALUE a TOML value (number, [list], "string", true) or else a bare string."""
-    import tomllib
-
+    """``KEY=VALUE`` with VALUE as `parse_option_value` reads it."""
+    from iimdepth.commands import parse_option_value
     from iimdepth.errors import InputError
 
     key, sep, value = text.partition("=")
     key = key.strip()
     if not sep or not key.isidentifier():
         raise InputError(f"--method-option must be KEY=VALUE (e.g. disparity_range=[-1,1]), got {text!r}")
-    try:
-        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
-    except tomllib.TOMLDecodeError:
-        parsed = value.strip()
-    return key, parsed
+    return key, parse_option_value(value)
 
 
 @click.command("run")

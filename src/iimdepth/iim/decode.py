@@ -395,6 +395,19 @@ def roi(lf: LightField) -> LightField:
     return lf.crop_views(n) if n < min(lf.grid) else lf
 
 
+#: ``--balance`` of `run` and `decode`: "auto" balances only a capture decoded without a white frame (the
+#: white frame's flat field already evens the views' brightness out). One rule for both commands, so that
+#: `run` on `decode`'s views gives the depth `run` gives on the capture.
+BALANCE_MODES = ("auto", "on", "off")
+
+
+def wants_balance(mode: str, decoded: LightField) -> bool:
+    """Whether ``--balance mode`` balances the views of `decoded` (`decode`'s result)."""
+    if mode not in BALANCE_MODES:
+        raise InputError(f"--balance must be one of {', '.join(BALANCE_MODES)}, got {mode!r}")
+    return mode == "on" or (mode == "auto" and not decoded.meta.get("flat_field"))
+
+
 def balance_views(
     lf: LightField, *, mode: str = "affine", quantiles: tuple[float, float] = (0.02, 0.995), clip: bool = True
 ) -> LightField:

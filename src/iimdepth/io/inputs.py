@@ -17,7 +17,7 @@ from iimdepth.io.hci import is_hci_folder
 from iimdepth.io.images import IMAGE_SUFFIXES
 from iimdepth.io.views import DEFAULT_PATTERNS, match_views
 
-__all__ = ["default_input", "detect_input", "batch_items"]
+__all__ = ["default_input", "detect_input", "batch_items", "result_folder"]
 
 
 def default_input() -> Path:
@@ -53,9 +53,25 @@ def detect_input(path: str | os.PathLike) -> str:
     entries = [e for e in p.iterdir() if not e.name.startswith(".")]
     if not entries:
         raise InputError(f"{p}: empty folder")
+    made_by = result_folder(p)
+    if made_by:  # its PNGs are depth maps and figures, not captures: as a batch each would "share" an output
+        raise InputError(f"{p}: the result folder of `iimdepth {made_by}`, not a light field or capture "
+                         f"(`iimdepth info {p}` describes it)")
     if any(e.is_dir() or e.suffix.lower() in IMAGE_SUFFIXES for e in entries):
         return "batch"
     raise InputError(f"{p}: holds no capture, light-field views, or folders of them")
+
+
+def result_folder(folder: Path) -> str | None:
+    """``"run"`` or ``"predict"`` where `folder` is what that command wrote (its record: metrics.json, or
+    predict's disparity.pfm beside its colour figure), else None."""
+    from iimdepth.pipeline import METRICS_NAME
+
+    if (folder / METRICS_NAME).is_file():
+        return "run"
+    if (folder / "disparity.pfm").is_file() and (folder / "disparity_colour.png").is_file():
+        return "predict"
+    return None
 
 
 def batch_items(folder: Path, exclude: tuple[str | None, ...] = (), *,

@@ -314,6 +314,11 @@ class CNNMethod:
     def __init__(self, *, name: str | None = "cnn3d2d", weights: str | os.PathLike | None = None,
                  precision: str = "auto", tile: int = 512, device: str = "auto", progress: bool = False,
                  tta: bool = False, model: Any = None) -> None:
+        for key, value in (("tta", tta), ("progress", progress)):  # "False", a string, would switch it on
+            if not isinstance(value, (bool, np.bool_)):
+                raise InputError(f"{name or 'network'}: option {key} must be true or false, got {value!r}")
+        if isinstance(tile, bool) or not isinstance(tile, (int, np.integer)) or tile < 16:
+            raise InputError(f"{name or 'network'}: option tile must be an integer >= 16 (px), got {tile!r}")
         self.device = resolve_device(device)
         self.weights_choice = "model given"
         if model is None:
