@@ -59,7 +59,7 @@ from iimdepth.io.capture import read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.hci import NO_CAMERA_KINDS, decoded_views_folder, read_cfg
 from iimdepth.io.images import write_image
-from iimdepth.io.inputs import default_input, detect_input
+from iimdepth.io.inputs import METRICS_NAME, default_input, detect_input
 from iimdepth.io.ome import lateral_sampling_um, write_ome_map
 from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
@@ -97,8 +97,6 @@ DEFAULT_METHODS = ("cnn3d2d-cv", "occlusion-cv", "cost-volume", "epi-st")
 #: nor occlusion-cv meets issue 19's rule for a switch (docs/evaluation.md). `--method cnn3d2d-cv`
 #: still runs it.
 DEFAULT_CAPTURE_METHODS = ("cost-volume", "epi-st")
-
-METRICS_NAME = "metrics.json"
 
 #: Candidate disparities (px per view step) for methods that take a ``disparity_range``, on decoded
 #: microscope captures (`iimdepth.lightfield.IIM_DISPARITY_BOUND`; the methods' defaults are for +-3.5 px

@@ -62,11 +62,13 @@ def detect_input(path: str | os.PathLike) -> str:
     raise InputError(f"{p}: holds no capture, light-field views, or folders of them")
 
 
+#: The record `iimdepth run` writes into its result folder (read by batch reruns, `info`, the tests).
+METRICS_NAME = "metrics.json"
+
+
 def result_folder(folder: Path) -> str | None:
     """``"run"`` or ``"predict"`` where `folder` is what that command wrote (its record: metrics.json, or
     predict's disparity.pfm beside its colour figure), else None."""
-    from iimdepth.pipeline import METRICS_NAME
-
     if (folder / METRICS_NAME).is_file():
         return "run"
     if (folder / "disparity.pfm").is_file() and (folder / "disparity_colour.png").is_file():

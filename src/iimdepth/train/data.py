@@ -30,6 +30,7 @@ import torch
 from iimdepth.epi import crop_with_context, patch_origins, star_views_from_lf
 from iimdepth.errors import InputError
 from iimdepth.lightfield import N_DIHEDRAL, LightField, dihedral, negate
+from iimdepth.train.cache import load_cached_array
 from iimdepth.train import augment as aug
 
 
@@ -76,14 +77,6 @@ def _save_scene(folder: Path, lf: LightField, mask: np.ndarray | None, info: dic
 
         shutil.rmtree(folder)
     os.replace(tmp, folder)
-
-
-def load_cached_array(path: Path, *, mmap: bool = False) -> np.ndarray:
-    """A cached ``.npy``; `InputError` naming it (and the remedy) where it is truncated or not an array."""
-    try:
-        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: corrupt cache file ({exc}); delete it (or its folder) to rebuild it") from None
 
 
 def _load_scene(folder: Path, name: str) -> Scene:

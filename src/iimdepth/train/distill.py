@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from iimdepth.errors import InputError
-from iimdepth.train.data import load_cached_array
+from iimdepth.train.cache import load_cached_array
 
 
 def weights_hash(path: str | os.PathLike) -> str:
