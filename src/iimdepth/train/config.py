@@ -165,8 +165,8 @@ RUNTIME_KEYS = {"data": ("workers",),
 _POSITIVE, _NONNEG = (lambda v: v > 0, "a positive number"), (lambda v: v >= 0, "a number >= 0")
 _TRAIN_RANGES = {"lr": _POSITIVE, "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
                  "lr_decay_every": (lambda v: v >= 1, "an integer >= 1"), "warmup_steps": _NONNEG,
-                 "threads": (lambda v: 0 <= v <= 1024, "an integer in 0..1024"), "checkpoint_minutes": _POSITIVE, "max_minutes": _NONNEG,
-                 "budget_minutes": _NONNEG, "grad_clip": _NONNEG}
+                 "threads": (lambda v: 0 <= v <= 1024, "an integer in 0..1024"), "checkpoint_minutes": _POSITIVE,
+                 "max_minutes": _NONNEG, "budget_minutes": _NONNEG, "grad_clip": _NONNEG}
 _DATA_RANGES = {"patches_per_epoch": _NONNEG}
 _AUGMENT_RANGES = {"scale_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
                    "grey_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
