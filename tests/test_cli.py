@@ -129,6 +129,8 @@ def test_predict_on_a_capture_and_decode_on_views_say_which_command_fits(tmp_pat
     write_image(cap / "white.png", rng.integers(30000, 60000, (40, 40), dtype=np.uint16))
     r = run_cli("predict", cap, "--out", tmp_path / "p")
     assert r.returncode == 2 and "a raw EIA capture, not light-field views" in r.stderr and "iimdepth run" in r.stderr
+    r = run_cli("predict", cap / "light_field.png", "--out", tmp_path / "p")  # one image: said so
+    assert r.returncode == 2 and "one image, which iimdepth reads as a raw EIA capture" in r.stderr
     views = write_hci(generate(1, size=24, views=9), tmp_path / "views")
     r = run_cli("decode", views, "--out", tmp_path / "d")
     assert r.returncode == 2 and "already decoded" in r.stderr and "Traceback" not in r.stderr

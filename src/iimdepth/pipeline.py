@@ -562,7 +562,8 @@ def estimate_at_range_edge(raw: np.ndarray, method: Any, interval: int, signal: 
         edge = float(np.mean((d <= lo + half) | (d >= hi - half)))
         if edge > 0.05:
             return (f"{100 * edge:.0f} % of the estimate sits at the ends of the searched {lo:g} .. {hi:g} px per "
-                    f"view step: the scene's disparity likely exceeds them; widen them with -o disparity_range=[a, b]")
+                    f"view step: the scene's disparity likely exceeds them (widen them with -o disparity_range=[a, b]), "
+                    f"or the method fails on much of the scene (compare another --method)")
         return None
     limit = star_step_limit(method)
     if limit is not None and hasattr(method, "model"):  # a network alone (a hybrid's searches reach further)

@@ -66,8 +66,11 @@ def _predict(input_path, out_dir, weights, interval, precision, tile, device, pa
         from iimdepth.io.inputs import detect_input
 
         if detect_input(input_path) == "capture":
-            raise InputError(f"{input_path}: a raw EIA capture, not light-field views; 'iimdepth run' decodes and "
-                             f"estimates it in one go ('iimdepth decode' writes its views for predict)")
+            what = ("one image, which iimdepth reads as a raw EIA capture" if Path(input_path).is_file()
+                    else "a raw EIA capture")
+            raise InputError(f"{input_path}: {what}, not light-field views (predict reads a folder of views); "
+                             f"'iimdepth run' decodes and estimates a capture in one go ('iimdepth decode' writes "
+                             f"its views for predict)")
     lf = read_lightfield(input_path, pattern=pattern)
     try:
         lf.check_texture()  # before the network is built
