@@ -861,3 +861,15 @@ def test_the_dense_cloud_is_capped_unless_levels_are_given():
     assert dense_levels(MAX_DENSE_POINTS // 16) == 2 and dense_levels(MAX_DENSE_POINTS // 16 + 1) == 1
     with pytest.raises(InputError, match="densify_levels"):
         RunSettings(densify_levels=0)
+
+
+def test_a_filter_window_wider_than_half_the_view_is_warned_about(tmp_path):
+    from iimdepth.io.hci import write_hci
+    from iimdepth.pipeline import RunSettings, run, wide_filter_note
+    from iimdepth.synth import generate
+
+    assert wide_filter_note(9, (32, 40)).startswith("--wmf-radius 9 spans more than half of the 40x32 px views")
+    assert wide_filter_note(8, (32, 40)) is None and wide_filter_note(2, (32, 40)) is None
+    scene = write_hci(generate(1, size=32, views=9), tmp_path / "s")
+    wide = run(scene, tmp_path / "o", RunSettings(method="epi-st", wmf_radius=12, progress=False))
+    assert any("--wmf-radius 12 spans" in w for w in wide.metrics["input"]["warnings"])

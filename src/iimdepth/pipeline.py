@@ -696,6 +696,15 @@ def refine(raw: np.ndarray, lf: LightField, settings: RunSettings) -> tuple[np.n
     return disp, radius
 
 
+def wide_filter_note(radius: int, size: tuple[int, int]) -> str | None:
+    """A warning where the filter's window spans more than half of the views (e.g. ``--wmf-radius 100`` on
+    64 px views: the median of half the view flattens every depth edge), else None."""
+    if 4 * radius <= min(size):
+        return None
+    return (f"--wmf-radius {radius} spans more than half of the {size[1]}x{size[0]} px views (the default here is "
+            f"{default_radius(size)}): the filter flattens depth edges")
+
+
 def to_depth(disp: np.ndarray, optics: Any, view_step: float) -> tuple[np.ndarray, np.ndarray]:
     """(depth (H, W) float32 in the optics' unit, coordinates (H, W, 3)) of a disparity map."""
     depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
@@ -1008,6 +1017,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         centre = lf.centre_view
         with stages("refine"):
             disp, wmf_radius = refine(raw, lf, settings)
+        wmf_note = wide_filter_note(wmf_radius, lf.size) if settings.wmf else None
+        if wmf_note:
+            loaded.info.setdefault("warnings", []).append(wmf_note)
         with stages("depth"):
             depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
