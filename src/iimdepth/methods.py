@@ -140,7 +140,7 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
     if unknown:
         raise InputError(f"{name}: unknown option{'s' * (len(unknown) > 1)} {', '.join(unknown)}; it takes "
                          f"{', '.join(known) or 'none'}")
-    for key, default in _bool_defaults(name).items():  # "False" (a string) would switch the option on
+    for key in _boolean_options(name):  # "False" (a string) would switch the option on
         if key in options and not isinstance(options[key], (bool, np.bool_)):
             raise InputError(f"{name}: option {key} must be true or false, got {options[key]!r}")
     try:
@@ -149,13 +149,9 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
 
 
-def _bool_defaults(name: str) -> dict[str, bool]:
+def _boolean_options(name: str) -> list[str]:
     """The options of method `name` whose default is true or false (read from the factory's signature)."""
-    try:
-        params = inspect.signature(_factory(name)).parameters.values()
-    except (TypeError, ValueError):
-        return {}
-    return {p.name: p.default for p in params if isinstance(p.default, bool)}
+    return [p.name for p in _parameters(name) or () if isinstance(p.default, bool)]
 
 
 def gives_confidence(name: str) -> bool:
@@ -172,12 +168,20 @@ def gives_confidence(name: str) -> bool:
     return inspect.isclass(factory) and hasattr(factory, "estimate_with_confidence")
 
 
+def _parameters(name: str) -> list[inspect.Parameter] | None:
+    """The parameters of the factory of method `name` (nothing is built, so no weights are loaded); None
+    where it has no signature to read (a builtin)."""
+    try:
+        return list(inspect.signature(_factory(name)).parameters.values())
+    except (TypeError, ValueError):
+        return None
+
+
 def _keywords(name: str) -> tuple[list[str], bool] | None:
     """(the keywords the factory of method `name` takes by name, whether it takes any other keyword too),
-    read from its signature (nothing is built, so no weights are loaded); None where it has none to read."""
-    try:
-        params = inspect.signature(_factory(name)).parameters.values()
-    except (TypeError, ValueError):  # no signature to read (a builtin)
+    read from its signature; None where it has none to read."""
+    params = _parameters(name)
+    if params is None:
         return None
     named = [p.name for p in params if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     return named, any(p.kind == p.VAR_KEYWORD for p in params)

@@ -115,9 +115,7 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
 
             from iimdepth.io.hci import star_cams
 
-            star = np.zeros(present.size, bool)
-            star[sorted(star_cams(*present.shape))] = True
-            extra = int((present.ravel() & ~star).sum())
+            extra = len(set(np.flatnonzero(present)) - star_cams(*present.shape))
             which = "the star only" if not extra else f"the star and {extra} more"
             lines.append(f"views present: {int(present.sum())} of {present.size}, {which} (methods that read "
                          f"the star, or the views present, run on it; photometric checks over every view do not)")

@@ -339,8 +339,10 @@ def config_from_dict(
                 raise InputError(f"{where} [[data.sources]] #{i + 1}: an hci source needs paths = [...]")
             src = dataclasses.replace(src, paths=tuple(_resolve(base, p, f"{where} [[data.sources]] #{i + 1} paths")
                                                        for p in src.paths))
+            from iimdepth.models.inference import NAMED_WEIGHTS
+
             w = src.target_options.get("weights")
-            if isinstance(w, str) and w not in ("auto", "paper", "slim"):  # a weights file, as the paths
+            if isinstance(w, str) and w != "auto" and w not in NAMED_WEIGHTS:  # a weights file, as the paths
                 src = dataclasses.replace(src, target_options={**src.target_options, "weights": _resolve(base, w)})
         sources.append(src)
     data = _build(DataConfig, data_raw, f"{where} [data]")

@@ -126,11 +126,10 @@ def with_method_targets(scene, path: str | os.PathLike, method: str, options: di
             with atomic_path(p) as tmp:
                 with open(tmp, "wb") as f:
                     np.save(f, np.asarray(a, np.float32))
-    for p in (d_path, c_path):
-        a = load_cached_array(p)
+    d, conf = load_cached_array(d_path), load_cached_array(c_path)
+    for p, a in ((d_path, d), (c_path, conf)):
         if a.shape != scene.size:
             raise InputError(f"{p}: cached {a.shape} does not fit scene {scene.name} {scene.size}; delete it")
-    d, conf = load_cached_array(d_path), load_cached_array(c_path)
     ok = np.isfinite(d) & np.isfinite(conf)
     if not ok.any():
         raise InputError(f"{d_path}: no finite pseudo-label; delete it")
