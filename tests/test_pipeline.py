@@ -836,6 +836,12 @@ def test_ground_truth_beyond_the_search_range_is_warned_about():
     assert note is not None and "-2.90 .. 0.60" in note and "-o disparity_range" in note
     assert ground_truth_beyond_range(LightField(views, disparity=np.clip(gt, -1, 1)), narrow) is None
     assert ground_truth_beyond_range(LightField(views, disparity=gt), object()) is None
+    # refined-cv searches through its base cost volume: its range is that one's (it was not warned about)
+    from iimdepth.methods import get_method
+
+    refined = get_method("refined-cv", disparity_range=(-1.0, 1.0))
+    assert refined.disparity_range == (-1.0, 1.0)
+    assert "lies outside the searched -1 .. 1" in ground_truth_beyond_range(LightField(views, disparity=gt), refined)
 
 
 def test_run_settings_check_types_and_take_numpy_numbers():

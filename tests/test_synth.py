@@ -314,6 +314,11 @@ def test_cli_eia(tmp_path):
     cap = read_capture(tmp_path / "benchmark_000000_eia")
     assert cap.white is not None and cap.dark is not None
     assert cap.shape[0] > 24 * 5 and cap.shape[1] > 24 * 5  # non-integer pitch > views
+    # the capture carries the scene's ground truth (one value per lens), so run/evaluate score it
+    from iimdepth.io.hci import read_hci
+
+    assert cap.disparity is not None
+    np.testing.assert_array_equal(cap.disparity, read_hci(tmp_path / "benchmark_000000").disparity)
 
 
 @pytest.mark.parametrize("args, word", [

@@ -4,7 +4,8 @@ Writes one HCI-format folder per scene (`iimdepth.io.hci.write_hci`) named ``<fa
 the views, ``parameters.cfg``, ``gt_disp_lowres.pfm``, ``gt_depth_lowres.pfm``, plus ``scene.json`` (the
 scene description), ``mask_visible.png`` (centre pixels unoccluded in every view) and
 ``contact_sheet.png``. With ``--eia`` also ``<family>_<seed>_eia/``: the integral-imaging capture (EIA,
-white and dark frames, ``capture.json`` with the true lens lattice) from `iimdepth.iim.simulate`.
+white and dark frames, ``capture.json`` with the true lens lattice, ``gt_disp_lowres.pfm``: the
+scene's ground truth, one value per lens) from `iimdepth.iim.simulate`.
 
 With ``--preset real-traits`` every scene becomes only a capture with the traits of real microscope
 captures (`iimdepth.synth.captures`: pitch, usable views, view size, rotation, the lens image, vignetting,
@@ -65,6 +66,7 @@ def _forward_model():
 def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, noise_sigma, supersample, bits, eia,
             eia_jitter, preset, overwrite):
     """Render synthetic light fields with exact ground truth into OUT_DIR (HCI folders)."""
+    from dataclasses import replace
     from pathlib import Path
 
     import numpy as np
@@ -136,7 +138,9 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
                 opts = {"pitch": (n_u + float(rng.uniform(0.1, 0.9)), n_v + float(rng.uniform(0.1, 0.9))),
                         "rotation_deg": float(rng.uniform(-0.6, 0.6)),
                         "offset": (float(rng.uniform(0, 1)), float(rng.uniform(0, 1)))}
-            cap = simulate_capture(clean, seed=s, **opts)
+            # the ground truth goes with the capture (one value per lens, as the decoded views have it), so
+            # that `run` and `evaluate` score it and warn where it lies beyond the range searched on captures
+            cap = replace(simulate_capture(clean, seed=s, **opts), disparity=clean.disparity)
             cap.meta["synth"] = to_jsonable({"scene": name, "params": meta["params"], "hci_folder": name})
             cfolder = write_capture(cap, out / f"{name}_eia", overwrite=overwrite)
             click.echo(f"wrote {cfolder}  (EIA {cap.shape[1]}x{cap.shape[0]} px)")

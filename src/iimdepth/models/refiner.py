@@ -203,6 +203,12 @@ class RefinedCostVolume:
             self.base_method = get_method(self.base)
 
     @property
+    def disparity_range(self) -> tuple[float, float]:
+        """The range its base cost volume searches (the refiner moves the estimate by at most the largest
+        offset beyond it): read by `run`'s warnings on ground truth or estimates at the range's ends."""
+        return self.cv.disparity_range
+
+    @property
     def compute(self) -> dict:
         """Where the refiner runs (`iimdepth.compute.compute_path`) and its weights."""
         from iimdepth.compute import compute_path
