@@ -850,7 +850,8 @@ def test_run_settings_check_types_and_take_numpy_numbers():
     from iimdepth.errors import InputError
 
     for kwargs, message in ((dict(wmf="no"), "wmf must be True or False"), (dict(interval=True), "whole number"),
-                            (dict(wmf_sigma="a"), "must be a number"), (dict(pattern=5), "must be a string")):
+                            (dict(wmf_sigma="a"), "must be a number"), (dict(pattern=5), "must be a string"),
+                            (dict(balance="yes"), "balance .* must be one of auto, on, off")):
         with pytest.raises(InputError, match=message):
             RunSettings(**kwargs)
     s = RunSettings(n_views=np.int64(9), interval=np.int64(2), min_signal=np.float32(0.25))

@@ -243,8 +243,10 @@ class RunSettings:
         if self.min_confidence is not None and not (
                 isinstance(self.min_confidence, (int, float)) and 0 <= self.min_confidence <= 1):
             raise InputError(f"min_confidence (--min-confidence) must be a number in [0, 1], got {self.min_confidence!r}")
-        if self.balance not in ("auto", "on", "off"):
-            raise InputError(f"balance (--balance) must be 'auto', 'on' or 'off', got {self.balance!r}")
+        from iimdepth.iim.decode import BALANCE_MODES
+
+        if self.balance not in BALANCE_MODES:
+            raise InputError(f"balance (--balance) must be one of {', '.join(BALANCE_MODES)}, got {self.balance!r}")
         if self.pattern is not None:
             from iimdepth.io.views import pattern_to_regex
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from iimdepth.commands import OutFolder
+from iimdepth.iim.decode import BALANCE_MODES
 from iimdepth.errors import InputError
 
 
@@ -21,7 +22,7 @@ from iimdepth.errors import InputError
 @click.option("--views", "views_per_lens", type=int, help="Views per lens (default: floor(pitch)).")
 @click.option("--out", "out_dir", required=True, type=OutFolder(path_type=Path), help="Output folder.")
 @click.option("--all-views", is_flag=True, help="Keep all views, not only the usable ROI.")
-@click.option("--balance", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+@click.option("--balance", type=click.Choice(BALANCE_MODES), default="auto", show_default=True,
               help="Brightness balance between views ('auto': only when there is no white frame, as in run).")
 @click.option("--no-balance", is_flag=True, help="The same as --balance off.")
 @click.option("--roi-threshold", type=float, default=0.5, show_default=True,

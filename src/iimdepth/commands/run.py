@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from iimdepth.commands import OutFolder
+from iimdepth.iim.decode import BALANCE_MODES
 
 
 def _parse_option(text: str):
@@ -36,7 +37,7 @@ def _parse_option(text: str):
 @click.option("--wmf/--no-wmf", default=True, show_default=True, help="Weighted median filter guided by the centre view.")
 @click.option("--wmf-radius", type=int, help="Filter window radius in px (default: from the view size, 2..7).")
 @click.option("--pitch", type=float, help="Lens pitch hint in px for the lattice fit of a raw capture.")
-@click.option("--balance", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+@click.option("--balance", type=click.Choice(BALANCE_MODES), default="auto", show_default=True,
               help="Brightness balance between views ('auto': only when there is no white frame).")
 @click.option("--views", "n_views", type=int, default=None,
               help="Star views per direction, read by the method (default 9; a network reads its own fixed "
