@@ -80,3 +80,16 @@ def test_antleg_balanced_views_match_the_centre(crop):
     c = n // 2
     assert np.abs(before / before[c, c] - 1).max() > 0.1  # there is something to balance
     assert np.abs(after / after[c, c] - 1).max() < 0.05
+
+
+def test_a_wrong_pitch_hint_on_the_capture_is_named_in_the_error(antleg):
+    """Without a white frame, --pitch 14 (half the pitch) or 20 (near the diagonal) on the capture fits a
+    lattice that then fails (incoherent, or 45 deg apart): the error names the hint (it said 'is it
+    noise?' before, 2026-12-23), and the right hint works."""
+    from iimdepth.errors import InputError, InputWarning
+
+    for hint in (14.0, 20.0):
+        with pytest.warns(InputWarning, match="may be a harmonic"), \
+                pytest.raises(InputError, match=f"near the --pitch hint {hint:g} px: check the hint, or leave --pitch out"):
+            estimate_lattice(antleg.eia, pitch_hint=hint, trim_dark=False)
+    assert abs(estimate_lattice(antleg.eia, pitch_hint=27.0, trim_dark=False).pitch_x - 27.5) < 0.15

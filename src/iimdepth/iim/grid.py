@@ -667,6 +667,9 @@ def estimate_lattice(
         _warn_if_harmonic(coarse, 1.0 / float(np.hypot(*k1)), pitch_hint, pmax_image, PROMINENCE, name)
     else:
         _warn_if_half_frequency(coarse, k1, name)
+    # the errors below follow from the lattice the hint selected: say so, a wrong hint is the likely cause
+    hinted = (f" (fitted near the --pitch hint {pitch_hint:g} px: check the hint, or leave --pitch out)"
+              if pitch_hint is not None else "")
     k2 = None
     for v in cand[1:]:
         cosang = abs(np.dot(k1, v)) / (np.hypot(*k1) * np.hypot(*v))
@@ -676,7 +679,7 @@ def estimate_lattice(
     if k2 is None:
         raise InputError(
             f"no two-dimensional lens lattice found in {name}: only one direction of periodicity "
-            f"(period {1 / np.hypot(*k1):.2f} px)"
+            f"(period {1 / np.hypot(*k1):.2f} px){hinted}"
         )
     ang = math.degrees(math.acos(min(1.0, abs(np.dot(k1, k2)) / (np.hypot(*k1) * np.hypot(*k2)))))
     ratio = np.hypot(*k2) / np.hypot(*k1)
@@ -687,7 +690,7 @@ def estimate_lattice(
         )
     if abs(ang - 90) > 8:
         raise InputError(
-            f"{name}: lattice vectors are {ang:.1f} deg apart; only square (90 deg) lattices are supported"
+            f"{name}: lattice vectors are {ang:.1f} deg apart; only square (90 deg) lattices are supported{hinted}"
         )
     # kx: the vector closer to the x axis, pointing to +x; ky towards +y
     if abs(k1[0]) >= abs(k2[0]):
@@ -712,7 +715,7 @@ def estimate_lattice(
     if contrast < 0.5:
         raise InputError(
             f"no consistent lens lattice in {name}: the periodic signal is incoherent across the image "
-            f"(coherence {contrast:.2f}, need 0.5); is it noise?"
+            f"(coherence {contrast:.2f}, need 0.5){hinted or '; is it noise?'}"
         )
     # global phase -> centres modulo one lattice step; 4 candidates (centre vs corner per axis)
     tx = -np.angle(zx.sum()) / (2 * np.pi)
