@@ -222,3 +222,33 @@ def test_predict_command(tmp_path, scene):
     res = CliRunner().invoke(cli, ["predict", str(folder), "--out", str(tmp_path / "o2"),
                                    "--weights", str(tmp_path / "nope.safetensors")])
     assert res.exit_code == 2 and "not found" in res.output
+
+
+@shipped
+def test_barely_trained_weights_are_named_where_they_run(tmp_path):
+    """The shipped EPI-ORM last validated at BadPix(0.07) 99.5 % (a constant map: 86.6 % on antinous): its
+    compute record carries that validation and `run` warns; the paper's network (60.5 %) is not warned about."""
+    from iimdepth.methods import get_method
+    from iimdepth.models.inference import (BARELY_TRAINED_BADPIX, barely_trained_note, describe_validation,
+                                           recorded_validation)
+    from iimdepth.pipeline import RunSettings, run
+    from iimdepth.synth import generate
+
+    epiorm = get_method("epiorm").compute["weights"]
+    assert epiorm["choice"] == "the shipped epiorm weights"
+    val = epiorm["validation"]
+    assert val["badpix_0.07"] >= BARELY_TRAINED_BADPIX and (val["step"], val["of_steps"]) == (300, 330)
+    assert "step 300; saved at step 330" in describe_validation(val)
+    assert "epiorm.safetensors is barely trained" in barely_trained_note(epiorm)
+    paper = get_method("cnn3d2d").compute["weights"]
+    assert 60 < paper["validation"]["badpix_0.07"] < 61 and barely_trained_note(paper) is None
+    assert "the saved state" in describe_validation(paper["validation"])
+    assert recorded_validation({"trained": {"last_log": {"val_mse_x100": 1.0}}}) is None  # no BadPix: no record
+    assert recorded_validation({}) is None and barely_trained_note({"file": "x"}) is None
+
+    from iimdepth.io.hci import write_hci
+
+    folder = write_hci(generate(3, size=32, views=9), tmp_path / "scene")
+    res = run(folder, tmp_path / "out", RunSettings(method="epiorm", progress=False))
+    assert any("barely trained" in w for w in res.metrics["input"]["warnings"])
+    assert res.metrics["compute"]["weights"]["validation"]["step"] == 300

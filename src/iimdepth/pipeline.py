@@ -1014,6 +1014,11 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         gt_note = ground_truth_beyond_range(lf, method)
         if gt_note:
             loaded.info.setdefault("warnings", []).append(gt_note)
+        from iimdepth.models.inference import barely_trained_note  # no torch import
+
+        weights_note = barely_trained_note((getattr(method, "compute", None) or {}).get("weights"))
+        if weights_note:
+            loaded.info.setdefault("warnings", []).append(weights_note)
         with stages("estimate"):
             raw, interval, confidence = estimate(method, lf, settings, source=str(src))
         centre = lf.centre_view

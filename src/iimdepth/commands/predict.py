@@ -47,6 +47,11 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
                f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star "
                f"interval {used}{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
+    from iimdepth.models.inference import barely_trained_note
+
+    note = barely_trained_note(w)
+    if note:
+        click.echo(f"iimdepth: warning: {note}", err=True)
     if lf.disparity is not None:
         from iimdepth.metrics import error_metrics
 

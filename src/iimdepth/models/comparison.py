@@ -119,4 +119,7 @@ def comparison_method(name: str, **options: Any):
                     f"line --option {name}.weights=PATH; see docs/comparison.md)") if w is None else ""
             raise InputError(f"{path}: weights file not found{hint}")
         opts["weights"] = path
-    return CNNMethod(name=name, **opts)  # refuses weights recorded for another network
+    method = CNNMethod(name=name, **opts)  # refuses weights recorded for another network
+    if opts.get("model") is None and opts.get("weights") is not None and options.get("weights") is None:
+        method.weights_choice = f"the shipped {name} weights"  # not a file the user gave
+    return method

@@ -72,6 +72,44 @@ def save_weights(model, path: str | os.PathLike, *, meta: dict | None = None, dt
     return path
 
 
+#: Weights whose last recorded validation BadPix(0.07) is at least this (%) are barely trained: on
+#: antinous, the shipped networks' validation scene, even the best constant map scores 86.6 % (MSE x100
+#: 625), while the shipped EPI-ORM and EPINET score 99.5 and 97.9 % (2026-12-23). `run` and `predict` warn.
+BARELY_TRAINED_BADPIX = 95.0
+
+
+def recorded_validation(info: dict) -> dict | None:
+    """``{"mse_x100", "badpix_0.07", "step", "of_steps"}``: the last validation the weights' training logged
+    (``trained.last_log`` of their JSON) and at which step of the saved state's (they differ where training
+    stopped between validations: the shipped EPINET, step 1600 of 1667); None where none is recorded
+    (weights trained elsewhere, the refiner's own record)."""
+    trained = (info or {}).get("trained") or {}
+    log = trained.get("last_log") or {}
+    scores = {k: log.get(f"val_{k}") for k in ("mse_x100", "badpix_0.07")}
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in scores.values()):
+        return None
+    return {**{k: float(v) for k, v in scores.items()}, "step": log.get("step"), "of_steps": trained.get("global_step")}
+
+
+def describe_validation(val: dict) -> str:
+    """``MSE x100 15.94, BadPix(0.07) 60.5 % in its last validation (step 6500, the saved state)``."""
+    step, of = val.get("step"), val.get("of_steps")
+    when = ("" if step is None else f" (step {step}, the saved state)" if step == of or of is None
+            else f" (step {step}; saved at step {of})")
+    return f"MSE x100 {val['mse_x100']:.2f}, BadPix(0.07) {val['badpix_0.07']:.1f} % in its last validation{when}"
+
+
+def barely_trained_note(weights: dict) -> str | None:
+    """A warning for weights (`CNNMethod.compute`'s ``weights``) whose recorded validation BadPix(0.07) is at
+    least `BARELY_TRAINED_BADPIX`: their maps are no measurement. None otherwise."""
+    val = (weights or {}).get("validation")
+    if not val or val["badpix_0.07"] < BARELY_TRAINED_BADPIX:
+        return None
+    return (f"{weights.get('file', 'the network')} is barely trained: {describe_validation(val)} (the best "
+            f"constant map scores BadPix(0.07) 86.6 % on antinous, where the shipped networks are validated); its "
+            f"depth is not a measurement (model card in docs/)")
+
+
 def read_weights_info(path: str | os.PathLike) -> dict:
     """The JSON metadata beside a weights file (or the file's own safetensors header)."""
     path = Path(path)
@@ -343,7 +381,7 @@ class CNNMethod:
         return {**compute_path(str(self.device), self.precision),
                 "weights": {"file": info.get("file", ""), "model": info.get("model", self.name),
                             "width": float(info.get("options", {}).get("width", getattr(self.model, "width", 1.0))),
-                            "choice": self.weights_choice}}
+                            "choice": self.weights_choice, "validation": recorded_validation(info)}}
 
     def estimate(self, lf: LightField, *, interval: int | None = None) -> np.ndarray:
         """Centre-view disparity in pixels per step of `lf`'s view grid (HCI convention)."""
