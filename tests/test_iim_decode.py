@@ -406,3 +406,18 @@ def test_compiled_remap_equals_the_numpy_reference(lens_step, channels):
     want = _numpy_remap(img, lat, n, n, labels, lens_step=lens_step)
     assert got.shape == want.shape == (n, n, *lat.centres()[::lens_step, ::lens_step].shape[:2], channels)
     np.testing.assert_allclose(got, want, atol=2e-6)
+
+
+def test_an_exact_three_px_lattice_decodes_to_three_views():
+    """The smallest pitch: a 24-lens capture of a 3x3 light field fits its white frame at 2.9987 px, which
+    was refused as below the 3 px minimum; it decodes to the 3x3 views it holds (the view count rounds
+    with the same tolerance)."""
+    from iimdepth.iim.grid import MIN_PITCH, PITCH_FIT_TOLERANCE, estimate_lattice
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.synth import generate
+
+    cap = simulate_capture(generate(0, size=24, views=3), seed=0)
+    lat = estimate_lattice(cap.white)
+    assert MIN_PITCH - PITCH_FIT_TOLERANCE < lat.pitch_x < MIN_PITCH
+    lf = decode(cap)
+    assert lf.grid == (3, 3) and lf.size == (24, 24)

@@ -21,6 +21,7 @@ from dataclasses import replace
 import numpy as np
 
 from iimdepth.errors import InputError
+from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
 #: Views whose white level (relative to the centre view) is at least this are "usable" (the ROI).
@@ -30,8 +31,8 @@ ROI_THRESHOLD = 0.5
 
 def _views_per_lens(lattice, views_per_lens) -> tuple[int, int]:
     if views_per_lens is None:
-        n_u = int(math.floor(lattice.pitch_x + 1e-3))
-        n_v = int(math.floor(lattice.pitch_y + 1e-3))
+        n_u = int(math.floor(lattice.pitch_x + PITCH_FIT_TOLERANCE))
+        n_v = int(math.floor(lattice.pitch_y + PITCH_FIT_TOLERANCE))
         return n_v, n_u
     if isinstance(views_per_lens, (int, np.integer)):
         n_v = n_u = int(views_per_lens)
@@ -323,7 +324,7 @@ def _fit_or_check_lattice(capture, lattice, pitch, eia_name: str, white_name: st
         )
     if min(lattice.n_lenses) < 1:
         raise InputError("the lattice has no complete lens in the capture")
-    if min(lattice.pitch_x, lattice.pitch_y) < MIN_PITCH:
+    if min(lattice.pitch_x, lattice.pitch_y) < MIN_PITCH - PITCH_FIT_TOLERANCE:
         raise InputError(f"lattice pitch {lattice.pitch_x:.2f}x{lattice.pitch_y:.2f} px is below the smallest "
                          f"supported pitch of {MIN_PITCH} px")
     return lattice
