@@ -362,3 +362,23 @@ def _down(img, side):
     import cv2
 
     return cv2.resize(img, (side, side), interpolation=cv2.INTER_AREA)
+
+
+def test_quiet_hides_the_progress_bars_of_every_command_that_draws_them(tmp_path):
+    """--quiet is one option (iimdepth.commands.quiet_option) on every command with bars; synth with two
+    scenes draws its bar (tqdm writes it even off a terminal when enabled) unless --quiet, and decode's too."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+
+    for name in ("run", "predict", "evaluate", "decode", "synth", "train"):
+        r = CliRunner().invoke(cli, [name, "--help"])
+        assert "--quiet" in r.output, name
+    loud = _cli(["synth", str(tmp_path / "a"), "--scenes", "2", "--size", "24", "--views", "3", "--eia"])
+    quiet = _cli(["synth", str(tmp_path / "b"), "--scenes", "2", "--size", "24", "--views", "3", "--eia", "--quiet"])
+    assert loud.exit_code == quiet.exit_code == 0, loud.output + quiet.output
+    assert "synth:" in loud.stderr and "synth:" not in quiet.stderr and quiet.stdout.count("wrote") == 4
+    loud = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d1")])
+    quiet = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d2"), "--quiet"])
+    assert loud.exit_code == quiet.exit_code == 0, loud.output + quiet.output
+    assert "lens row" in loud.stderr and "lens row" not in quiet.stderr and "lattice:" in quiet.stderr

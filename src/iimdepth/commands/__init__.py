@@ -8,6 +8,10 @@ VIEW_PATTERN_HELP = ("View file pattern of a folder of views not in HCI or NAME_
                      "'img-{v}-{u}.png' ({v} row, {u} column, * any text).")
 
 
+#: ``--quiet`` of every command with progress bars (bars also hide by themselves where stderr is no terminal).
+quiet_option = click.option("--quiet", is_flag=True, help="No progress bars.")
+
+
 class OutFolder(click.Path):
     """``--out``: a path that is not empty (``--out ''`` from an unset shell variable would write into the
     current folder)."""

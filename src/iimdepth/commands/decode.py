@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from iimdepth.commands import OutFolder
+from iimdepth.commands import OutFolder, quiet_option
 from iimdepth.iim.decode import BALANCE_MODES
 from iimdepth.errors import InputError
 
@@ -29,8 +29,9 @@ from iimdepth.errors import InputError
               help="Usable views keep at least this fraction of the centre view's white level.")
 @click.option("--bits", type=click.Choice(["8", "16"]), default="16", show_default=True, help="View PNG depth.")
 @click.option("--overwrite", is_flag=True, help="Replace an existing output folder.")
+@quiet_option
 def command(capture, white, dark, pitch, lattice_file, white_level, views_per_lens, out_dir, all_views, balance,
-            no_balance, roi_threshold, bits, overwrite):
+            no_balance, roi_threshold, bits, overwrite, quiet):
     """Decode an elemental image array CAPTURE (image file or capture folder) into orthographic views.
 
     Writes OUT/views (HCI-style folder), OUT/lattice.json, OUT/decode.json, OUT/contact_sheet.png and
@@ -68,7 +69,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
                f"dark frame: {'yes' if cap.dark is not None else 'no'}; optics: "
                f"{optics.name if optics is not None else 'none found'}", err=True)
     lf = decode(cap, lattice=given, pitch=pitch, views_per_lens=views_per_lens, roi_threshold=roi_threshold,
-                progress=True)
+                progress=not quiet)
     lat = Lattice.from_dict(lf.meta["lattice"])
     click.echo(
         f"lattice: pitch {lat.pitch_x:.3f} x {lat.pitch_y:.3f} px, rotation {lat.rotation_deg:.3f} deg, "

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import click
 
-from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder
+from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder, quiet_option
 from iimdepth.methods import available
 
 
@@ -49,8 +49,9 @@ def _parse_options(items: tuple[str, ...]) -> dict[str, dict]:
 @click.option("--pattern", default=None, help=VIEW_PATTERN_HELP)
 @click.option("--no-figures", is_flag=True, help="Skip the figure grids.")
 @click.option("--dpi", type=click.IntRange(20, 300), default=80, show_default=True, help="Figure resolution.")
+@quiet_option
 def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, options, out_dir, pattern, no_figures,
-            dpi):
+            dpi, quiet):
     """Score depth methods on scene folders (HCI format or view folders) and raw IIM captures.
 
     Per scene and method: MSE x100, RMSE, BadPix(0.07/0.03/0.01) where the scene has ground truth, the
@@ -83,7 +84,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
         ev = evaluate(
             scenes, names, wmf=wmf,
             wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
-            method_options=opts, interval=interval, border=border, pattern=pattern,
+            method_options=opts, interval=interval, border=border, pattern=pattern, progress=not quiet,
         )
         written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
     click.echo(markdown_table(ev.rows), nl=False)

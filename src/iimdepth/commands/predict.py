@@ -12,7 +12,7 @@ from pathlib import Path
 
 import click
 
-from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder
+from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder, quiet_option
 
 
 @click.command("predict")
@@ -30,8 +30,9 @@ from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder
 @click.option("--tta", is_flag=True, default=False,
               help="Average the 8 rotations/transposes of the light field (8x the time; its scores: "
                    "docs/model_card_cnn3d2d.md).")
+@quiet_option
 def command(input_path: Path, out_dir: Path, weights: str, interval: int | None, precision: str, tile: int,
-            device: str, pattern: str | None, tta: bool) -> None:
+            device: str, pattern: str | None, tta: bool, quiet: bool) -> None:
     """Predict the centre-view disparity of the light field INPUT (an HCI or view folder)."""
     from iimdepth.errors import InputError
     from iimdepth.io.atomic import Claim, check_result_dir
@@ -41,7 +42,7 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
     check_result_dir(out_dir, what="--out folder")
     with Claim(out_dir):  # a second process predicting into the same folder is refused, not replaced
         d, dt, used, method, lf, paths = _predict(input_path, out_dir, weights, interval, precision, tile, device,
-                                                  pattern, tta)
+                                                  pattern, tta, quiet)
     w = method.compute["weights"]
     click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
                f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star "
@@ -59,7 +60,7 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
         click.echo("vs GT (15 px border): " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
 
 
-def _predict(input_path, out_dir, weights, interval, precision, tile, device, pattern, tta):
+def _predict(input_path, out_dir, weights, interval, precision, tile, device, pattern, tta, quiet=False):
     """The work of `command` once --out is claimed: (disparity, seconds, interval, method, light field, paths)."""
     from iimdepth.errors import InputError, naming
     from iimdepth.io.atomic import atomic_dir
@@ -82,8 +83,8 @@ def _predict(input_path, out_dir, weights, interval, precision, tile, device, pa
     except InputError as exc:
         raise naming(input_path, exc) from None
     # any registered network: the weights say which, and the output names it
-    method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device, progress=True,
-                       tta=tta)
+    method = CNNMethod(name=None, weights=weights, precision=precision, tile=tile, device=device,
+                       progress=not quiet, tta=tta)
     if lf.disparity is not None:  # a broken GT is refused before the network runs; a tiny scene's is not scored
         from iimdepth.metrics import unscored_ground_truth
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from iimdepth.commands import OutFolder
+from iimdepth.commands import OutFolder, quiet_option
 from iimdepth.iim.decode import BALANCE_MODES
 
 
@@ -61,7 +61,7 @@ def _parse_option(text: str):
 @click.option("--pattern", default=None, metavar="PATTERN",
               help="File names of the views of INPUT, a folder of views named otherwise than HCI's or "
                    "NAME_RR_CC.png, e.g. 'img-{v}-{u}.png' ({v} row, {u} column, * any text).")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 def command(input_path, out_dir, white, dark, optics, method, method_options, wmf, wmf_radius, pitch, balance,
             n_views, interval, min_signal, min_confidence, densify_levels, render_size, workers, scheduler, force,
             pattern, quiet) -> None:

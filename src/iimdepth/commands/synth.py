@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import click
 
+from iimdepth.commands import quiet_option
+
 _FAMILIES = ("benchmark", "specimen", "fluorescent", "mixed")
 _PRESETS = ("real-traits",)
 #: Options a preset draws per scene itself (giving one with --preset is refused).
@@ -62,9 +64,10 @@ def _forward_model():
                    "(pitch 15-28 px, 9-17 usable views, 70-130 px views, ...) and their ground truth; "
                    "--family fluorescent or specimen, default: alternate by seed.")
 @click.option("--overwrite", is_flag=True, help="Replace existing scene folders.")
+@quiet_option
 @click.pass_context
 def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, noise_sigma, supersample, bits, eia,
-            eia_jitter, preset, overwrite):
+            eia_jitter, preset, overwrite, quiet):
     """Render synthetic light fields with exact ground truth into OUT_DIR (HCI folders)."""
     from dataclasses import replace
     from pathlib import Path
@@ -92,7 +95,7 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
         if given:
             raise InputError(f"--preset {preset} draws {', '.join(given)} per scene itself; leave them out")
         fam = family if ctx.get_parameter_source("family") == ParameterSource.COMMANDLINE else None
-        return _write_preset_captures(out_dir, n_scenes, seed, fam, overwrite)
+        return _write_preset_captures(out_dir, n_scenes, seed, fam, overwrite, quiet)
     if eia_jitter and not eia:
         raise InputError("--eia-jitter only applies with --eia")
     if views < 3:  # checked before any scene is written: one view is no light field (and no lens image)
@@ -112,11 +115,11 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
                 raise InputError(f"{t}: already exists (pass --overwrite to replace it)")
         jobs.append((s, fam, name))
 
-    bar = tqdm(jobs, desc="synth", unit="scene", disable=n_scenes == 1)
+    bar = tqdm(jobs, desc="synth", unit="scene", disable=n_scenes == 1 or quiet)
     for s, fam, name in bar:
         # render noise-free once: the capture gets its own sensor model, the views the synthetic noise
         clean = generate(s, size=size, views=views, disparity_range=tuple(disparity_range), family=fam,
-                         noise_sigma=0.0, supersample=supersample, progress=n_scenes == 1)
+                         noise_sigma=0.0, supersample=supersample, progress=n_scenes == 1 and not quiet)
         sigma = noise_level(s, noise_sigma)
         meta = dict(clean.meta)
         meta["scene"] = dict(meta["scene"], noise_sigma=sigma)
@@ -146,7 +149,8 @@ def command(ctx, out_dir, n_scenes, seed, size, views, family, disparity_range, 
             click.echo(f"wrote {cfolder}  (EIA {cap.shape[1]}x{cap.shape[0]} px)")
 
 
-def _write_preset_captures(out_dir, n_scenes: int, seed: int, family: str | None, overwrite: bool) -> None:
+def _write_preset_captures(out_dir, n_scenes: int, seed: int, family: str | None, overwrite: bool,
+                           quiet: bool = False) -> None:
     """``--preset real-traits``: scene ``seed + i`` as a capture with drawn real traits and its GT."""
     import numpy as np
     from tqdm import tqdm
@@ -166,8 +170,8 @@ def _write_preset_captures(out_dir, n_scenes: int, seed: int, family: str | None
         if target.exists() and not overwrite:
             raise InputError(f"{target}: already exists (pass --overwrite to replace it)")
         jobs.append((traits, target))
-    for traits, target in tqdm(jobs, desc="synth captures", unit="capture", disable=n_scenes == 1):
-        cap, _ = simulate_real_capture(traits, progress=n_scenes == 1)
+    for traits, target in tqdm(jobs, desc="synth captures", unit="capture", disable=n_scenes == 1 or quiet):
+        cap, _ = simulate_real_capture(traits, progress=n_scenes == 1 and not quiet)
         write_capture(cap, target, overwrite=overwrite)
         sim, gt = traits.simulate, cap.disparity
         click.echo(f"wrote {target}  (EIA {cap.shape[1]}x{cap.shape[0]} px, pitch {sim['pitch'][0]:.2f} px, "

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from iimdepth.commands import OutFolder
+from iimdepth.commands import OutFolder, quiet_option
 
 
 @click.command("train")
@@ -31,7 +31,7 @@ from iimdepth.commands import OutFolder
               help="Do not train: render the missing scenes and compute the [data] teacher's targets and the "
                    "sources' pseudo-labels (targets = '<method>') into the cache with every core, then exit "
                    "(under torchrun rank 0 would do it on one thread).")
-@click.option("--quiet", is_flag=True, help="No progress bars.")
+@quiet_option
 def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes: float | None, out_dir: Path | None,
             export_path: Path | None, export_from: str, prepare: bool, quiet: bool) -> None:
     """Train the network of a TOML config (checkpoints, validation each epoch, log.csv, curves.png); a
