@@ -8,6 +8,7 @@ DEV_STAMP := $(VENV)/.installed-dev
 .PHONY: demo test test-avx2 setup setup-dev clean
 
 $(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; sys.exit("iimdepth needs Python >= 3.11; this $(PYTHON) is " + sys.version.split()[0] + ": make ... PYTHON=python3.11" if sys.version_info < (3, 11) else 0)'
 	$(PYTHON) -m venv $(VENV)
 	# torch first and pinned: the CPU wheel on disk; a looser request pulls a multi-GB CUDA build.
 	$(BIN)/pip install -q torch==2.13.0

@@ -227,7 +227,7 @@ def test_capture_run_writes_the_consistency_score_and_the_confidence(tmp_path, o
         assert m["consistency"]["heldout_views_mae_raw"] == scores[-1]
         assert m["confidence"] is None and not (tmp_path / f"o{k}" / "confidence.tif").exists()
     assert scores[0] < 0.8 * scores[1], scores
-    with pytest.raises(InputError, match="gives no confidence"):
+    with pytest.raises(InputError, match=r"gives no confidence map \(methods that do: cnn3d2d-cv, cost-volume, epi-st, occlusion-cv, refined-cv\)"):
         run(cap, tmp_path / "x", RunSettings(method="oracle-test", min_confidence=0.5, progress=False))
     thin = run(cap, tmp_path / "thin", RunSettings(method="cost-volume", min_confidence=float(np.median(conf)),
                                                   progress=False)).metrics

@@ -65,7 +65,8 @@ from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
-from iimdepth.methods import accepts, available, get_method, method_interval, star_step_limit, star_views
+from iimdepth.methods import (accepts, available, get_method, gives_confidence, method_interval, star_step_limit,
+                              star_views)
 from iimdepth.methods import estimate as method_estimate
 from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
                               unscored_ground_truth)
@@ -994,8 +995,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                                         kind="capture" if kind == "capture" or is_decoded_capture(src) else kind,
                                         n_views=settings.n_views)
     if settings.min_confidence is not None and not hasattr(method, "estimate_with_confidence"):
+        do = ", ".join(m for m in available() if gives_confidence(m))
         raise InputError(f"--min-confidence: method {method_info['name']} gives no confidence map (methods that "
-                         f"do: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st)")
+                         f"do: {do})")
 
     claim = Claim(out)  # a second process running into the same folder is refused, not silently replaced
     stages = _Stages(src.name or str(src), settings.progress)

@@ -31,7 +31,8 @@ def _parse_option(text: str):
 @click.option("--optics", help="Optics: a preset (paper-iim, antleg) or a TOML file. Default: found with the input.")
 @click.option("--method", help="Depth method (see 'iimdepth evaluate --help' or iimdepth.methods). "
                                "Default: cnn3d2d-cv (the shipped network refined by the star cost volume) for "
-                               "view folders, cost-volume for raw captures and when the network cannot be loaded.")
+                               "view folders (occlusion-cv when the network cannot be loaded), cost-volume for raw "
+                               "captures.")
 @click.option("-o", "--method-option", "method_options", multiple=True, metavar="KEY=VALUE",
               help="Option for the method, TOML value, e.g. -o disparity_range=[-1,1]. Repeatable.")
 @click.option("--wmf/--no-wmf", default=True, show_default=True, help="Weighted median filter guided by the centre view.")
@@ -48,7 +49,7 @@ def _parse_option(text: str):
                    "of the centre view out of the clouds (default: 0.15 for dark-field images, else 0).")
 @click.option("--min-confidence", type=float,
               help="Also leave pixels whose confidence (confidence.tif, 0..1) is below this out of the clouds "
-                   "(methods that give one: cost-volume, occlusion-cv, cnn3d2d-cv, epi-st).")
+                   "(methods that give one: cost-volume, occlusion-cv, cnn3d2d-cv, refined-cv, epi-st).")
 @click.option("--densify-levels", type=int, default=None,
               help="Surface-subdivision levels of the dense cloud, 1-3 (2: about 16x the points). Default: 2, or 1 "
                    "where 2 would make more than 8 million points.")
