@@ -94,6 +94,26 @@ def _cached_synthetic(tmp_path: Path) -> tuple[dict, Path]:
     return raw, folder
 
 
+def test_cached_scenes_are_whole_folders_with_the_umask_permissions(tmp_path):
+    """A cache entry is written through io.atomic.atomic_dir: no temporary sibling left, permissions of the
+    umask (mkdtemp's 0700 kept other users of a shared cache out), and a second write replaces it whole."""
+    import os
+
+    from iimdepth.train.data import _save_scene
+
+    old = os.umask(0o022)
+    try:
+        _, folder = _cached_synthetic(tmp_path)
+        assert folder.stat().st_mode & 0o777 == 0o755
+        assert [p.name for p in folder.parent.iterdir()] == [folder.name]
+        lf = generate(6, size=32, views=9)
+        _save_scene(folder, lf, None, {"seed": 6})
+        assert sorted(p.name for p in folder.iterdir()) == ["disparity.npy", "info.json", "views.npy"]
+        assert [p.name for p in folder.parent.iterdir()] == [folder.name]
+    finally:
+        os.umask(old)
+
+
 @pytest.mark.parametrize("damage, message", [
     (lambda f: (f / "views.npy").write_bytes((f / "views.npy").read_bytes()[:100]), "corrupt cache file"),
     (lambda f: (f / "disparity.npy").write_bytes(b""), "corrupt cache file"),

@@ -61,22 +61,17 @@ def _synth_hash() -> str:
 
 
 def _save_scene(folder: Path, lf: LightField, mask: np.ndarray | None, info: dict) -> None:
+    """One cached scene, whole or not at all (`iimdepth.io.atomic.atomic_dir`: a writer's own temporary
+    folder, swapped in; the umask's permissions, not mkdtemp's 0700, so that a shared cache is readable)."""
+    from iimdepth.io.atomic import atomic_dir
     from iimdepth.io.images import to_uint
 
-    import tempfile
-
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=folder.name + ".", suffix=".part", dir=folder.parent))  # unique per writer
-    np.save(tmp / "views.npy", to_uint(lf.views, 8))
-    np.save(tmp / "disparity.npy", lf.disparity.astype(np.float32))
-    if mask is not None:
-        np.save(tmp / "mask.npy", mask.astype(bool))
-    (tmp / "info.json").write_text(json.dumps(info, indent=1))
-    if folder.exists():
-        import shutil
-
-        shutil.rmtree(folder)
-    os.replace(tmp, folder)
+    with atomic_dir(folder, overwrite=True) as tmp:
+        np.save(tmp / "views.npy", to_uint(lf.views, 8))
+        np.save(tmp / "disparity.npy", lf.disparity.astype(np.float32))
+        if mask is not None:
+            np.save(tmp / "mask.npy", mask.astype(bool))
+        (tmp / "info.json").write_text(json.dumps(info, indent=1))
 
 
 def _load_scene(folder: Path, name: str) -> Scene:
