@@ -622,6 +622,24 @@ def test_input_fingerprint_follows_the_files_a_run_reads(tmp_path):
     assert input_fingerprint(tmp_path / "v") != grown
     (tmp_path / "w.png").write_bytes(b"w")
     assert input_fingerprint(tmp_path / "v", white=str(tmp_path / "w.png")) != input_fingerprint(tmp_path / "v")
+    # the optics file given and a README beside a file input: a rerun with edited optics redoes the input
+    # (a batch reported "6 skipped" with the old magnification, audit 2026-12-23)
+    optics = tmp_path / "optics.toml"
+    optics.write_text("a")
+    with_optics = input_fingerprint(tmp_path / "v", optics=str(optics))
+    assert with_optics != input_fingerprint(tmp_path / "v")
+    optics.write_text("ab")
+    assert input_fingerprint(tmp_path / "v", optics=str(optics)) != with_optics
+    assert input_fingerprint(tmp_path / "v", optics="antleg") == input_fingerprint(tmp_path / "v")  # a preset
+    cap = tmp_path / "v" / "a.png"
+    alone = input_fingerprint(cap)
+    (tmp_path / "v" / "README").write_text("optics")
+    assert input_fingerprint(cap) != alone
+    # another input with the same name and file stats (copied with their times) is another input
+    import shutil
+
+    shutil.copytree(tmp_path / "v", tmp_path / "copy" / "v", copy_function=shutil.copy2)
+    assert input_fingerprint(tmp_path / "copy" / "v") != input_fingerprint(tmp_path / "v")
 
 
 @pytest.mark.slow
@@ -880,3 +898,26 @@ def test_a_filter_window_wider_than_half_the_view_is_warned_about(tmp_path):
     scene = write_hci(generate(1, size=32, views=9), tmp_path / "s")
     wide = run(scene, tmp_path / "o", RunSettings(method="epi-st", wmf_radius=12, progress=False))
     assert any("--wmf-radius 12 spans" in w for w in wide.metrics["input"]["warnings"])
+
+
+def test_batch_output_folders_that_clash_with_the_inputs_are_handled(tmp_path):
+    """Audit 2026-12-23: --out inside the input folder ran as an input on the rerun; --out equal to the
+    input folder, or inside one of its inputs, is refused up front; an input named batch.json.png (its
+    output folder: batch.json) crashed after all the work when the summary was written."""
+    root = tmp_path / "captures"
+    root.mkdir()
+    _capture_folder(_specimen(6, size=24), root / "cap6", seed=6)
+    settings = RunSettings(method="cost-volume", method_options={"n_labels": 25, "disparity_range": [-1.2, 1.2]},
+                           progress=False)
+    for out, message in ((root, "is the input folder"), (root / "cap6" / "res", "lies inside the input")):
+        with pytest.raises(InputError, match=message):
+            run_batch(root, out, settings, workers=1)
+    first = run_batch(root, root / "results", settings, workers=1)
+    again = run_batch(root, root / "results", settings, workers=1)
+    assert [Path(r["input"]).name for r in first["complete"]] == ["cap6"]
+    assert [Path(r["input"]).name for r in again["skipped"]] == ["cap6"] and not again["failed"]
+    import shutil
+
+    shutil.copytree(root / "cap6", root / "batch.json")
+    with pytest.raises(InputError, match="batch.json, the batch summary's name"):
+        run_batch(root, tmp_path / "out", settings, workers=1)

@@ -38,9 +38,14 @@ __all__ = ["run_batch", "batch_executor", "check_scheduler", "DEFAULT_SCHEDULER"
 
 #: The local process pool.
 DEFAULT_SCHEDULER = "processes"
+#: The batch summary in the output root (an input whose output folder would take this name is refused).
+BATCH_SUMMARY = "batch.json"
 #: How long a client waits for an existing cluster's scheduler (Dask's time string).
 CONNECT_TIMEOUT = "20s"
-_ADDRESS = re.compile(r"^(tcp|tls|ucx|inproc)://\S+$")
+#: ``tcp://HOST:PORT`` (HOST a name, an IPv4 or a bracketed IPv6 address). TLS needs a security
+#: configuration that the command line does not take, and other protocols failed inside Dask with a
+#: traceback (``tls://``: "TLS expects a ssl_context"; ``inproc://x``; ``tcp://host:abc``): refused here.
+_ADDRESS = re.compile(r"^tcp://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
 
 
 def _batch_worker(args: tuple[str, str, dict]) -> dict:
@@ -74,9 +79,12 @@ def _init_batch_worker(threads: int) -> None:
 
 
 def check_scheduler(scheduler: str) -> str:
-    """`scheduler` if it is ``"processes"``, ``"dask"`` or a Dask scheduler address (``tcp://HOST:PORT``,
-    ``tls://...``); else an `InputError`."""
-    if scheduler in (DEFAULT_SCHEDULER, "dask") or (isinstance(scheduler, str) and _ADDRESS.match(scheduler)):
+    """`scheduler` if it is ``"processes"``, ``"dask"`` or a Dask scheduler address ``tcp://HOST:PORT``;
+    else an `InputError`."""
+    if scheduler in (DEFAULT_SCHEDULER, "dask"):
+        return scheduler
+    match = _ADDRESS.match(scheduler) if isinstance(scheduler, str) else None
+    if match and 1 <= int(match.group(2)) <= 65535:
         return scheduler
     raise InputError(f"scheduler must be 'processes', 'dask' or a Dask scheduler address such as "
                      f"tcp://HOST:8786, got {scheduler!r}")
@@ -194,12 +202,20 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     if not isinstance(workers, int) or workers < 1:
         raise InputError(f"workers (--workers) must be a positive integer, got {workers!r}")
     check_output_dir(out_root, what="batch output folder")
+    if out_root.resolve() == folder.resolve():
+        raise InputError(f"{out_root}: the batch output folder is the input folder; name another (--out)")
 
     own = folder_frames(folder)  # frames known by name are never inputs; used where none are given
     own_white = None if settings.white else own.frame("white")
     own_dark = None if settings.dark else own.frame("dark")
     ignored: list[dict] = []  # entries that cannot be followed (symlink loops): left out, with a warning
-    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration), ignored=ignored)
+    # an output folder inside the input folder holds results, not an input (a rerun ran it as one)
+    items = batch_items(folder, exclude=(settings.white, settings.dark, *own.calibration, str(out_root)),
+                        ignored=ignored)
+    for item in items:
+        if item.is_dir() and item.resolve() in out_root.resolve().parents:
+            raise InputError(f"{out_root}: the batch output folder lies inside the input {item}; name one "
+                             f"outside it (--out)")
     if not items:
         raise InputError(f"{folder}: no inputs (image files or folders) to process")
     if settings.white is None and own_white is None:
@@ -208,6 +224,9 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     dupes = sorted({n for n in names if names.count(n) > 1})
     if dupes:
         raise InputError(f"{folder}: several inputs would share the output folder {dupes[0]!r}")
+    if BATCH_SUMMARY in names:
+        clash = items[names.index(BATCH_SUMMARY)]
+        raise InputError(f"{clash}: its output folder would be {BATCH_SUMMARY}, the batch summary's name; rename it")
     summary: dict[str, list] = {"complete": [], "skipped": [], "failed": [], "ignored": ignored}
     todo = []
     for item, name in zip(items, names):
@@ -216,8 +235,8 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
         if item.is_file():  # the folder's own calibration frames, where none are given
             item_settings["white"] = settings.white or (str(own_white) if own_white else None)
             item_settings["dark"] = settings.dark or (str(own_dark) if own_dark else None)
-        done = not force and is_finished(out, item_settings, input_fingerprint(item, item_settings.get("white"),
-                                                                               item_settings.get("dark")))
+        stamp = input_fingerprint(item, item_settings.get("white"), item_settings.get("dark"), item_settings.get("optics"))
+        done = not force and is_finished(out, item_settings, stamp)
         if done:  # done, with these settings and these input files
             summary["skipped"].append({"input": str(item), "out": str(out), "status": "skipped"})
         else:
@@ -245,5 +264,5 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
     for k in summary:
         summary[k].sort(key=lambda r: r["input"])
     out_root.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out_root / "batch.json", json.dumps(summary, indent=2))
+    write_text_atomic(out_root / BATCH_SUMMARY, json.dumps(summary, indent=2))
     return summary

@@ -915,16 +915,25 @@ def legacy_result_entries(out_dir: Path) -> set[str] | None:
     return {*outputs, *(f"{o}.json" for o in outputs), METRICS_NAME, "report.html"}  # + 16-bit PNGs' scales
 
 
-def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: str | None = None) -> str:
-    """A digest of the names, sizes and modification times of the files a run of `path` reads (every
-    file under a folder input, and the white and dark frames given): a batch rerun redoes an input whose
-    files changed (`is_finished`). Costs one ``stat`` per file."""
+def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: str | None = None,
+                      optics: str | None = None) -> str:
+    """A digest of where `path` is and of the names, sizes and modification times of the files a run of it
+    reads (every file under a folder input; the white and dark frames given; the ``--optics`` file and,
+    for a file input, the READMEs beside it whose optics `run` reads): a batch rerun redoes an input
+    whose files or optics changed, or another input of the same name and files (`is_finished`). Costs
+    one ``stat`` per file."""
     import hashlib
+
+    from iimdepth.io.optics_meta import README_NAMES
 
     p = Path(path)
     files = [p] if p.is_file() else sorted(Path(root) / name for root, _, names in os.walk(p) for name in names)
     files += [Path(f) for f in (white, dark) if f]
-    h = hashlib.sha256()
+    if optics and Path(optics).is_file():  # a preset is named in the settings
+        files.append(Path(optics))
+    if p.is_file():
+        files += [p.parent / name for name in README_NAMES if (p.parent / name).is_file()]
+    h = hashlib.sha256(os.fsencode(os.path.abspath(p)) + b"\0")
     for f in files:
         try:
             st = f.stat()
@@ -985,7 +994,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                          f"makes one)")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
-    fingerprint = input_fingerprint(src, settings.white, settings.dark)  # of the files as this run finds them
+    fingerprint = input_fingerprint(src, settings.white, settings.dark, settings.optics)  # of the files as this run finds them
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
     check_result_dir(out, legacy=legacy_result_entries)
     # Check what can be checked before any work (the input first: choosing a method may import torch).
