@@ -84,3 +84,56 @@ def test_ome_map_bytes_are_deterministic_and_uuid_follows_the_content(tmp_path, 
             return tifffile.xml2dict(tif.ome_metadata)["OME"]["UUID"]
 
     assert uuid_of(p1).startswith("urn:uuid:") and uuid_of(p1) != uuid_of(p3)
+
+
+def _with_xml(src, dst, edit):
+    """A copy of the OME map `src` whose OME-XML has been changed by `edit` (str -> str)."""
+    with tifffile.TiffFile(src) as tif:
+        a, xml = tif.asarray(), tif.ome_metadata
+    tifffile.imwrite(dst, a, description=edit(xml).encode("utf-8"), photometric="minisblack", metadata=None)
+    return dst
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda x: x.replace('PhysicalSizeY="6.25"', 'PhysicalSizeY="12.5"'), "differ; iimdepth's maps have square"),
+    (lambda x: x.replace('PhysicalSizeX="6.25"', 'PhysicalSizeX="NaN"'), "PhysicalSizeX is nan, not a positive length"),
+    (lambda x: x.replace('PhysicalSizeX="6.25"', 'PhysicalSizeX="-6.25"'), "not a positive length"),
+    (lambda x: x.replace('PhysicalSizeX="6.25"', 'PhysicalSizeX="0"'), "not a positive length"),
+    (lambda x: x.replace('PhysicalSizeX="6.25"', 'PhysicalSizeX="abc"'), "not a positive length"),
+    (lambda x: x.replace('PhysicalSizeYUnit="µm"', 'PhysicalSizeYUnit="pc"'), "in 'pc'; expected nm"),
+    (lambda x: x[:x.index("<Image")] + x[x.index("</Image>") + len("</Image>"):], "describes no image"),
+])
+def test_ome_maps_with_damaged_or_contradictory_xml_are_refused_in_one_line(tmp_path, edit, message):
+    """Audit 2026-12-23: PhysicalSizeY was ignored (a 12.5 um Y size read as 6.25), NaN and negative sizes
+    became napari scales, and XML without an Image raised KeyError."""
+    src = write_ome_map(tmp_path / "m.ome.tif", np.ones((4, 5), np.float32), quantity="depth", unit="um",
+                        pixel_size_um=6.25)
+    with pytest.raises(InputError, match=message):
+        read_ome_map(_with_xml(src, tmp_path / "bad.ome.tif", edit))
+
+
+def test_ome_maps_read_back_what_was_written_at_the_edges(tmp_path):
+    """A Y size in nm is converted; an empty annotation value reads as ''; one-row and one-pixel maps keep
+    their two axes (np.squeeze made them 1-D and 0-D: refused on reading); text XML cannot hold is refused
+    when writing (a NUL gave a file no reader could parse)."""
+    src = write_ome_map(tmp_path / "m.ome.tif", np.ones((4, 5), np.float32), quantity="depth", unit="um",
+                        pixel_size_um=6.25)
+    nm = _with_xml(src, tmp_path / "nm.ome.tif",
+                   lambda x: x.replace('PhysicalSizeY="6.25" PhysicalSizeYUnit="µm"',
+                                       'PhysicalSizeY="6250" PhysicalSizeYUnit="nm"'))
+    assert read_ome_map(nm)[1]["pixel_size_um"] == pytest.approx(6.25)
+    empty = _with_xml(src, tmp_path / "e.ome.tif", lambda x: x.replace('<M K="unit">um</M>', '<M K="unit"></M>'))
+    assert read_ome_map(empty)[1]["unit"] == ""
+    no_value = _with_xml(src, tmp_path / "v.ome.tif", lambda x: x.replace(
+        '<Value><M K="quantity">depth</M><M K="unit">um</M></Value>', "<Value></Value>"))
+    assert read_ome_map(no_value)[1]["quantity"] == "depth"  # the image's name
+    for shape in ((1, 20), (1, 1), (20, 1)):
+        a = np.arange(np.prod(shape), dtype=np.float32).reshape(shape)
+        back, _ = read_ome_map(write_ome_map(tmp_path / f"s{shape[0]}x{shape[1]}.ome.tif", a, quantity="depth",
+                                             unit="um"))
+        np.testing.assert_array_equal(back, a)
+    for bad in ({"quantity": "de\x00pth"}, {"quantity": " "}, {"unit": "u\x07m"}):
+        kwargs = {"quantity": "depth", "unit": "um", **bad}
+        with pytest.raises(InputError, match="must be printable text"):
+            write_ome_map(tmp_path / "x.ome.tif", np.ones((2, 2)), **kwargs)
+    assert not (tmp_path / "x.ome.tif").exists()

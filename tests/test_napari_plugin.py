@@ -192,3 +192,15 @@ def test_writer_refuses_bad_targets_and_takes_foreign_metadata(tmp_path):
         assert Path(write_map(tmp_path / f"m{i}.ome.tif", a, meta)[0]).is_file()
     with pytest.raises(InputError, match="not opened by the iimdepth reader"):
         _widget._loaded_of(type("L", (), {"metadata": {"iimdepth": {"kind": "views"}}, "name": "x"})())
+    # audit 2026-12-23: a blank layer name wrote a file the reader refused, a pixel size written as text
+    # and a multiscale layer raised TypeError / ValueError
+    from iimdepth.io.ome import read_ome_map
+
+    back, info = read_ome_map(write_map(tmp_path / "blank.ome.tif", a, {"name": " "})[0])
+    assert info["quantity"] == "map"
+    info = read_ome_map(write_map(tmp_path / "text.ome.tif", a, {"metadata": {"iimdepth": {"pixel_size_um": "6.25"}}})[0])[1]
+    assert info["pixel_size_um"] == 6.25
+    with pytest.raises(InputError, match="is no number"):
+        write_map(tmp_path / "bad.ome.tif", a, {"metadata": {"iimdepth": {"pixel_size_um": "six"}}})
+    back, _ = read_ome_map(write_map(tmp_path / "multi.ome.tif", [a, a[::2, ::2]], {})[0])
+    assert back.shape == (8, 8)

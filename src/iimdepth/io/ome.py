@@ -72,6 +72,12 @@ def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit
         raise InputError(f"{path}: the map must be numeric, got dtype {a.dtype}")
     if pixel_size_um is not None and not (math.isfinite(pixel_size_um) and pixel_size_um > 0):
         raise InputError(f"{path}: pixel_size_um must be a positive number, got {pixel_size_um!r}")
+    for what, value in (("quantity", quantity), ("unit", unit), ("description", description)):
+        # XML 1.0 holds no control characters (a NUL made a file no reader can parse), and an empty
+        # quantity or unit would name nothing
+        if not isinstance(value, str) or any(ord(c) < 32 and c not in "\t\n\r" for c in value) or (
+                what != "description" and not value.strip()):
+            raise InputError(f"{path}: the map's {what} must be printable text, got {value!r}")
     text = f"{quantity} [{unit}]" + (f"; {description}" if description else "")
     metadata: dict[str, Any] = {
         "axes": "YX",
@@ -98,9 +104,18 @@ def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit
     return Path(path)
 
 
+#: OME length units a map's PhysicalSize may carry, in micrometres.
+_LENGTH_UM = {"nm": 1e-3, "µm": 1.0, "um": 1.0, "mm": 1e3}
+
+
 def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     """Read a map written by `write_ome_map`: the (H, W) float32 array and ``{"quantity", "unit",
-    "pixel_size_um"}`` from its OME-XML (None where absent)."""
+    "pixel_size_um"}`` from its OME-XML (None where absent).
+
+    Anything else is refused in one line rather than read wrongly: no ``Image``, a physical size that is
+    not a positive number, X and Y sizes that differ (the maps have square pixels: one lens), a unit
+    other than nm, µm or mm, planes or channels beyond one (audit 2026-12-23: the Y size was ignored,
+    NaN and negative sizes became napari scales, malformed annotations raised)."""
     import tifffile
 
     path = Path(path)
@@ -109,23 +124,54 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             if not tif.is_ome:
                 raise InputError(f"{path}: not an OME-TIFF")
             a = tif.asarray()
-            ome = tifffile.xml2dict(tif.ome_metadata)["OME"]
-    except (OSError, ValueError, tifffile.TiffFileError) as exc:
+            ome = tifffile.xml2dict(tif.ome_metadata).get("OME") or {}
+    except (OSError, ValueError, KeyError, tifffile.TiffFileError) as exc:
         raise InputError(f"{path}: cannot be read as an OME-TIFF ({exc})") from None
-    image = ome["Image"][0] if isinstance(ome["Image"], list) else ome["Image"]
+    images = ome.get("Image")
+    image = (images[0] if images else None) if isinstance(images, list) else images
+    if not isinstance(image, dict) or not isinstance(image.get("Pixels"), dict):
+        raise InputError(f"{path}: its OME-XML describes no image (no Image/Pixels element)")
     pixels = image["Pixels"]
-    size = pixels.get("PhysicalSizeX")
-    if size is not None and pixels.get("PhysicalSizeXUnit", "µm") not in ("µm", "um"):
-        raise InputError(f"{path}: PhysicalSizeX in {pixels['PhysicalSizeXUnit']!r}, expected micrometres")
     info: dict[str, Any] = {"quantity": image.get("Name"), "unit": None,
-                            "pixel_size_um": float(size) if size is not None else None}
+                            "pixel_size_um": _pixel_size_um(pixels, path)}
     maps = (ome.get("StructuredAnnotations") or {}).get("MapAnnotation", [])
     for m in maps if isinstance(maps, list) else [maps]:
-        if m.get("Namespace") == OME_NAMESPACE:
-            values = m["Value"]["M"]
-            for entry in values if isinstance(values, list) else [values]:
-                info[entry["K"]] = entry["value"]
-    a = np.squeeze(np.asarray(a))
+        if not isinstance(m, dict) or m.get("Namespace") != OME_NAMESPACE:
+            continue
+        values = (m.get("Value") or {}).get("M") if isinstance(m.get("Value"), dict) else None
+        for entry in values if isinstance(values, list) else [values]:
+            if isinstance(entry, dict) and isinstance(entry.get("K"), str):
+                value = entry.get("value")  # absent where the text was empty
+                info[entry["K"]] = "" if value is None else str(value)
+    a = np.asarray(a)
+    h, w = (pixels.get("SizeY"), pixels.get("SizeX"))
+    if isinstance(h, int) and isinstance(w, int) and a.size == h * w:
+        a = a.reshape(h, w)  # a one-row or one-pixel map keeps its two axes (squeeze would drop them)
+    else:
+        a = np.squeeze(a)
     if a.ndim != 2:  # a stack (time points, planes, channels): not one of the maps written here
         raise InputError(f"{path}: holds an array of shape {a.shape}, not one 2-D map")
     return a.astype(np.float32, copy=False), info
+
+
+def _pixel_size_um(pixels: dict, path: Path) -> float | None:
+    """The square pixel size in µm of an OME ``Pixels`` element, None where it has none (`read_ome_map`)."""
+    sizes = {}
+    for axis in ("X", "Y"):
+        value = pixels.get(f"PhysicalSize{axis}")
+        if value is None:
+            continue
+        unit = pixels.get(f"PhysicalSize{axis}Unit", "µm")
+        if unit not in _LENGTH_UM:
+            raise InputError(f"{path}: PhysicalSize{axis} in {unit!r}; expected nm, µm or mm")
+        try:
+            size = float(value) * _LENGTH_UM[unit]
+        except (TypeError, ValueError):
+            size = float("nan")
+        if not (math.isfinite(size) and size > 0):
+            raise InputError(f"{path}: PhysicalSize{axis} is {value!r}, not a positive length")
+        sizes[axis] = size
+    if len(sizes) == 2 and not math.isclose(sizes["X"], sizes["Y"], rel_tol=1e-6):
+        raise InputError(f"{path}: PhysicalSizeX {sizes['X']:g} µm and PhysicalSizeY {sizes['Y']:g} µm differ; "
+                         f"iimdepth's maps have square pixels (one lens pitch)")
+    return sizes.get("X", sizes.get("Y"))
