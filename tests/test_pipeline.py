@@ -921,3 +921,24 @@ def test_batch_output_folders_that_clash_with_the_inputs_are_handled(tmp_path):
     shutil.copytree(root / "cap6", root / "batch.json")
     with pytest.raises(InputError, match="batch.json, the batch summary's name"):
         run_batch(root, tmp_path / "out", settings, workers=1)
+
+
+@pytest.mark.slow
+def test_a_worker_that_dies_fails_only_its_own_capture(tmp_path, monkeypatch):
+    """A dead worker breaks the whole process pool: the other captures then run again on a fresh pool,
+    and where that breaks too, one per pool, so that only the capture that killed its worker fails
+    (audit 2026-12-23: one kill -9 failed 5 of 6)."""
+    from iimdepth.io.atomic import KILL_ENV
+
+    root = tmp_path / "captures"
+    root.mkdir()
+    for seed in (6, 7, 8):
+        _capture_folder(_specimen(seed, size=24), root / f"cap{seed}", seed=seed)
+    monkeypatch.setenv(KILL_ENV, "batch-job:cap7")  # the spawned workers inherit it
+    settings = RunSettings(method="cost-volume", method_options={"n_labels": 25, "disparity_range": [-1.2, 1.2]},
+                           progress=False)
+    summary = run_batch(root, tmp_path / "out", settings, workers=2)
+    assert [Path(r["input"]).name for r in summary["complete"]] == ["cap6", "cap8"]
+    assert [Path(r["input"]).name for r in summary["failed"]] == ["cap7"]
+    assert "worker crashed" in summary["failed"][0]["error"]
+    assert is_finished(tmp_path / "out" / "cap6") and is_finished(tmp_path / "out" / "cap8")

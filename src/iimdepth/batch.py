@@ -29,7 +29,7 @@ from pathlib import Path
 from typing import Iterator
 
 from iimdepth.errors import InputError
-from iimdepth.io.atomic import check_output_dir, write_text_atomic
+from iimdepth.io.atomic import check_output_dir, kill_point, write_text_atomic
 from iimdepth.io.capture import folder_frames
 from iimdepth.io.inputs import batch_items
 from iimdepth.pipeline import RunSettings, input_fingerprint, is_finished, run
@@ -52,6 +52,7 @@ def _batch_worker(args: tuple[str, str, dict]) -> dict:
     import socket
 
     src, out, settings_dict = args
+    kill_point(f"batch-job:{Path(src).name}")  # test hook: a worker that dies on this input
     t0 = time.perf_counter()
     worker = f"{socket.gethostname()}:{os.getpid()}"  # where it ran (a cluster's node and process)
     try:
@@ -134,6 +135,46 @@ def batch_executor(scheduler: str, workers: int, *, threads: int,
             except (OSError, TimeoutError) as exc:
                 raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         yield client.get_executor(pure=False)
+
+
+def _run_pooled(todo: list[tuple[str, str, dict]], scheduler: str, workers: int,
+                local_cluster_options: dict | None) -> Iterator[dict]:
+    """The batch's jobs on `scheduler`, each one's result as it finishes.
+
+    A process pool breaks as a whole when one worker dies (killed, out of memory): every job not yet
+    finished then fails with it, though only one was running there (audit 2026-12-23: one ``kill -9``
+    failed 5 of 6 captures). Those jobs run again on a fresh pool; where that one breaks too, each job left
+    runs alone in a pool of its own, so that a crash is blamed on the job that caused it. (Dask reschedules
+    the tasks of a lost worker itself.)"""
+    from concurrent.futures.process import BrokenProcessPool
+
+    pending, rounds = list(todo), 0
+    while pending:
+        crashed = []
+        alone = rounds >= 2  # a fresh pool broke again: one job per pool from now on
+        groups = [[job] for job in pending] if alone else [pending]
+        for group in groups:
+            n_proc = min(workers, len(group))
+            threads = max(1, (os.cpu_count() or 1) // n_proc)
+            with batch_executor(scheduler, n_proc, threads=threads, local_cluster_options=local_cluster_options) as pool:
+                futures = {pool.submit(_batch_worker, job): job for job in group}
+                for fut in as_completed(futures):
+                    job = futures[fut]
+                    try:
+                        yield fut.result()
+                    except BrokenProcessPool as exc:
+                        if alone:  # it ran by itself: this job killed its worker
+                            yield _crashed(job, exc)
+                        else:
+                            crashed.append(job)
+                    except Exception as exc:  # noqa: BLE001 - a lost Dask worker, a task that cannot be sent
+                        yield _crashed(job, exc)
+        pending, rounds = sorted(crashed), rounds + 1
+
+
+def _crashed(job: tuple[str, str, dict], exc: BaseException) -> dict:
+    src, out, _ = job
+    return {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}{_guard_hint()}"}
 
 
 def _guard_hint() -> str:
@@ -248,18 +289,9 @@ def run_batch(folder: str | os.PathLike, out_root: str | os.PathLike, settings: 
             summary[r["status"]].append(r)
             bar.update(1)
     elif todo:
-        n_proc = min(workers, len(todo))
-        threads = max(1, (os.cpu_count() or 1) // n_proc)
-        with batch_executor(scheduler, n_proc, threads=threads, local_cluster_options=local_cluster_options) as pool:
-            futures = {pool.submit(_batch_worker, job): job for job in todo}
-            for fut in as_completed(futures):
-                try:
-                    r = fut.result()
-                except Exception as exc:  # a worker died (killed, out of memory, lost): the others still finish
-                    src, out, _ = futures[fut]
-                    r = {"input": src, "out": out, "status": "failed", "error": f"worker crashed: {exc}{_guard_hint()}"}
-                summary[r["status"]].append(r)
-                bar.update(1)
+        for r in _run_pooled(todo, scheduler, workers, local_cluster_options):
+            summary[r["status"]].append(r)
+            bar.update(1)
     bar.close()
     for k in summary:
         summary[k].sort(key=lambda r: r["input"])
