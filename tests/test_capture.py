@@ -97,6 +97,9 @@ def test_bad_captures(tmp_path):
     (tmp_path / "badjson" / "capture.json").write_text("{not json")
     with pytest.raises(InputError, match="not valid JSON"):
         read_capture(tmp_path / "badjson")
+    (tmp_path / "badjson" / "capture.json").write_bytes('{"eia": "\xe9ia.png"}'.encode("latin-1"))
+    with pytest.raises(InputError, match="capture.json: not UTF-8 text"):  # was a UnicodeDecodeError traceback
+        read_capture(tmp_path / "badjson")
     with pytest.raises(InputError, match="NaN"):
         Capture(eia=np.full((8, 8), np.nan, np.float32))
     with pytest.raises(InputError, match=r"\(H, W\)"):

@@ -170,3 +170,22 @@ def test_napari_lf_folder_runs_like_the_readme_folder(antleg_dir, tmp_path):
     r = CliRunner().invoke(cli, ["run", str(lfm_dir), "--out", str(tmp_path / "bad")])
     assert r.exit_code == 2 and "calibrate.ulens_pitch must be a positive number" in r.output
     assert len(r.output.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_metadata_in_other_encodings_and_impossible_optics(tmp_path):
+    """Audit 2026-12-23: a latin-1 metadata.txt raised UnicodeDecodeError, a UTF-8 byte-order mark was
+    refused, and medium_index 0.5 or an NA above n were taken (depth 2.7x too small)."""
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    path = write_metadata(tmp_path)
+    text = path.read_text()
+    path.write_bytes(b"\xef\xbb\xbf" + text.encode())  # a BOM: read as UTF-8
+    assert optics_from_dict(read_lf_metadata(path).optics).medium_index == 1.33
+    path.write_bytes(text.replace('"comments": ""', '"comments": "\xe9chantillon"').encode("latin-1"))
+    with pytest.raises(InputError, match="not UTF-8 text"):
+        read_lf_metadata(path)
+    for bad, message in (({"medium_index": 0.5}, "no immersion medium"), ({"objective_na": 1.4}, "exceeds the medium")):
+        write_metadata(tmp_path, **bad)
+        with pytest.raises(InputError, match=message):
+            optics_from_dict(read_lf_metadata(tmp_path / "metadata.txt").optics)
+    write_metadata(tmp_path, objective_na=1.4, medium_index=1.52)  # an oil objective
+    assert optics_from_dict(read_lf_metadata(tmp_path / "metadata.txt").optics).numerical_aperture == 1.4

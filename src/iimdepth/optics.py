@@ -154,6 +154,14 @@ class IIMOptics:
                   "medium_index"):
             _positive(f, getattr(self, f))
         _positive("numerical_aperture", self.numerical_aperture, allow_none=True)
+        # physics, not style: no immersion medium is below vacuum's index or above ~1.8 (oil 1.52,
+        # special media 1.78), and NA = n sin(theta) cannot exceed n (0.5 was accepted and shrank depth 2.7x)
+        if not 1.0 <= self.medium_index <= 2.0:
+            raise InputError(f"optics: medium_index {self.medium_index} is no immersion medium's refractive index "
+                             f"(1.0 air, 1.33 water, 1.52 oil; accepted 1.0-2.0)")
+        if self.numerical_aperture is not None and self.numerical_aperture > self.medium_index:
+            raise InputError(f"optics: numerical_aperture {self.numerical_aperture} exceeds the medium's index "
+                             f"{self.medium_index} (NA = n sin theta <= n): a dry objective has NA < 1")
         if self.gap_mm * 1000.0 <= self.f_mla_um:
             raise InputError(
                 f"optics: gap_mm (g = {self.gap_mm} mm) must exceed the MLA focal length "

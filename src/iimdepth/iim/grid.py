@@ -203,7 +203,7 @@ class Lattice:
             raise InputError(f"{p}: no such lattice file")
         try:
             return cls.from_dict(json.loads(p.read_text(encoding="utf-8")))
-        except (OSError, json.JSONDecodeError, TypeError, AttributeError) as exc:
+        except (OSError, ValueError, TypeError, AttributeError) as exc:  # ValueError: bad JSON or not UTF-8
             raise InputError(f"{p}: not a lattice JSON file ({type(exc).__name__}: {exc})") from None
 
 

@@ -302,7 +302,10 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
             return read_capture(frames.images[0], white=frames.frame("white") if white is None else white,
                                 dark=frames.frame("dark") if dark is None else dark, white_level=white_level)
         try:
-            desc = json.loads(j.read_text(encoding="utf-8"))
+            desc = json.loads(j.read_text(encoding="utf-8-sig"))  # -sig: a byte-order mark is no error
+        except UnicodeDecodeError as exc:
+            raise InputError(f"{j}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); save "
+                             f"it as UTF-8") from None
         except (OSError, json.JSONDecodeError) as exc:
             raise InputError(f"{j}: not valid JSON ({exc})") from None
         if not isinstance(desc, dict) or "eia" not in desc:

@@ -108,7 +108,10 @@ def read_lf_metadata(path: str | os.PathLike) -> LFMetadata:
 
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_text(encoding="utf-8-sig"))  # -sig: a byte-order mark is no error
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); save "
+                         f"it as UTF-8") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc})") from None
     except json.JSONDecodeError as exc:
