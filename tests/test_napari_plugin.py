@@ -192,6 +192,12 @@ def test_writer_refuses_bad_targets_and_takes_foreign_metadata(tmp_path):
         assert Path(write_map(tmp_path / f"m{i}.ome.tif", a, meta)[0]).is_file()
     with pytest.raises(InputError, match="not opened by the iimdepth reader"):
         _widget._loaded_of(type("L", (), {"metadata": {"iimdepth": {"kind": "views"}}, "name": "x"})())
+    for junk in ({"loaded": "garbage"}, {"source": 5}, "not a dict"):  # AttributeError / TypeError before
+        with pytest.raises(InputError, match="not opened by the iimdepth reader"):
+            _widget._loaded_of(type("L", (), {"metadata": {"iimdepth": junk}, "name": "x"})())
+    with pytest.raises(InputError, match="is a depth map, a result"):  # it was decoded as a capture
+        _widget._loaded_of(type("L", (), {"metadata": {"iimdepth": {"quantity": "depth", "source": "d.ome.tif"}},
+                                          "name": "depth"})())
     # audit 2026-12-23: a blank layer name wrote a file the reader refused, a pixel size written as text
     # and a multiscale layer raised TypeError / ValueError
     from iimdepth.io.ome import read_ome_map

@@ -23,16 +23,23 @@ DEFAULT_METHOD = "default"
 def _loaded_of(layer: Any):
     """The `LoadedInput` the reader stored in `layer` (reloaded from its source when the object is gone,
     e.g. after a session was saved and reopened)."""
-    meta = (getattr(layer, "metadata", None) or {}).get(META_KEY)
-    if not isinstance(meta, dict) or not (meta.get("loaded") is not None or meta.get("source")):
-        name = getattr(layer, "name", layer)
+    from iimdepth.pipeline import LoadedInput
+
+    metadata = getattr(layer, "metadata", None)
+    meta = metadata.get(META_KEY) if isinstance(metadata, dict) else None
+    name = getattr(layer, "name", layer)
+    if isinstance(meta, dict) and meta.get("quantity"):  # a map or cloud the widget or reader made: a result
+        raise InputError(f"layer {name!r} is a {meta['quantity']} map, a result; choose the layer of the capture or "
+                         f"views it came from")
+    loaded, source = (meta.get("loaded"), meta.get("source")) if isinstance(meta, dict) else (None, None)
+    # another plugin's or a damaged record (a string where the input was): not ours to read
+    if not (isinstance(loaded, LoadedInput) or (loaded is None and isinstance(source, str) and source)):
         raise InputError(f"layer {name!r} was not opened by the iimdepth reader: open a capture or a folder of "
                          f"views with it (File > Open, plugin iimdepth)")
-    loaded = meta.get("loaded")
     if loaded is None:
         from iimdepth.napari_plugin._reader import load
 
-        loaded = load(meta["source"])
+        loaded = load(source)
     return loaded
 
 
