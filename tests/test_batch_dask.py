@@ -83,5 +83,11 @@ def test_cli_on_an_existing_cluster_by_address(series, tmp_path, monkeypatch):
     monkeypatch.setattr(batch, "CONNECT_TIMEOUT", "1s")
     r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "o2"), "--scheduler", address])
     assert r.exit_code == 2 and "cannot reach the Dask scheduler at tcp://127.0.0.1:" in r.output
+    # a scheduler without workers took the tasks and the batch waited forever (audit 2026-12-23)
+    with distributed.LocalCluster(n_workers=0, processes=False, protocol="tcp", host="127.0.0.1",
+                                  dashboard_address=None) as empty:
+        r = CliRunner().invoke(cli, [*args, "--out", str(tmp_path / "o4"), "--scheduler", empty.scheduler_address])
+        assert r.exit_code == 2 and "has no workers (waited 1s)" in r.output, r.output
+        assert not (tmp_path / "o4").exists()
     r = CliRunner().invoke(cli, ["run", str(series / "eia11.png"), "--out", str(tmp_path / "o3"), "--scheduler", "dask"])
     assert r.exit_code == 2 and "applies to a folder of inputs" in r.output

@@ -277,3 +277,19 @@ def test_a_light_field_built_from_arrays_writes_a_scene_that_reads_back(tmp_path
     assert read_cfg(folder / "parameters.cfg")["meta"]["kind"] == "no-camera"
     with pytest.raises(InputError, match="writes a LightField"):
         write_hci(views, tmp_path / "x")
+
+
+def test_a_tiff_of_two_images_warns_as_iimdepth_does(tmp_path):
+    """The first image is read and the rest named in an InputWarning (the CLI's one-line form), not a bare
+    UserWarning with a source line (audit 2026-12-23)."""
+    import tifffile
+
+    from iimdepth.errors import InputWarning
+    from iimdepth.io.images import read_raw
+
+    with tifffile.TiffWriter(tmp_path / "two.tif") as tw:
+        tw.write(np.full((6, 7), 3, np.uint16))
+        tw.write(np.zeros((4, 4), np.uint16))
+    with pytest.warns(InputWarning, match="holds 2 images; read the first"):
+        a = read_raw(tmp_path / "two.tif")
+    assert a.shape == (6, 7) and int(a[0, 0]) == 3

@@ -134,6 +134,11 @@ def batch_executor(scheduler: str, workers: int, *, threads: int,
                 client = stack.enter_context(distributed.Client(scheduler, timeout=CONNECT_TIMEOUT))
             except (OSError, TimeoutError) as exc:
                 raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+            try:  # a scheduler without workers takes the tasks and never runs them: the batch waited forever
+                client.wait_for_workers(1, timeout=CONNECT_TIMEOUT)
+            except (OSError, TimeoutError):
+                raise InputError(f"the Dask scheduler at {scheduler} has no workers (waited {CONNECT_TIMEOUT}); "
+                                 f"start some with 'dask worker {scheduler}'") from None
         yield client.get_executor(pure=False)
 
 

@@ -70,6 +70,11 @@ def main(argv: list[str] | None = None) -> None:
     # OpenCV logs its decoders' complaints about a corrupt image on stderr ("[ERROR:1@0.1] grfmt_png.cpp
     # ..."), beside the one-line error that names the file: silence it unless the user asked for it
     os.environ.setdefault("OPENCV_LOG_LEVEL", "SILENT")
+    # tifffile logs what it recovers from in a damaged file ("<TiffTag.fromfile> raised TiffFileError...")
+    # beside our message about the same file: the command line keeps its own one line
+    import logging
+
+    logging.getLogger("tifffile").setLevel(logging.ERROR)
     try:
         cli.main(args=argv, prog_name="iimdepth")
     except SystemExit as exc:

@@ -69,8 +69,10 @@ def _read_tiff(path: Path) -> np.ndarray:
                              f"iimdepth reads one frame per file: save the frame to use on its own")
         a = series.asarray()
         if len(tif.series) > 1:
+            from iimdepth.errors import InputWarning
+
             warnings.warn(f"{path}: holds {len(tif.series)} images; read the first ({axes} {shape}), "
-                          f"left out the others", stacklevel=3)
+                          f"left out the others", InputWarning, stacklevel=3)
     keep = [ax for ax, n in zip(axes, shape) if ax in "YXS" or (colour_planes and ax == "C")]
     a = a.reshape([n for ax, n in zip(axes, shape) if ax in keep])
     if keep and keep[0] in "CS" and len(keep) == 3:  # planar colour: channels last
