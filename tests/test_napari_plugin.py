@@ -71,6 +71,21 @@ def test_reader_through_npe2_into_a_viewer(plugin, tmp_path):
     frames = ld[1]["metadata"]["iimdepth"]["info"]["frames"]
     assert [Path(frames[k]).name for k in ("eia", "white", "dark")] == ["eia.png", "white.png", "dark.png"]
     np.testing.assert_allclose(ld[0], centre.data, atol=1e-6)  # the same decode as the capture folder
+    # the same EIA as an OME-TIFF beside its frames: a capture too (it was refused as not an iimdepth map)
+    import shutil
+
+    import tifffile
+
+    from iimdepth.io.images import read_raw
+
+    series = tmp_path / "series"
+    series.mkdir()
+    for name in ("white.png", "dark.png"):
+        shutil.copy(sample / name, series / name)
+    tifffile.imwrite(series / "eia.ome.tif", read_raw(sample / "eia.png"), ome=True, photometric="minisblack")
+    assert _reader.get_reader(str(series / "eia.ome.tif")) is _reader.read_input
+    ld = npe2.read([str(series / "eia.ome.tif")], stack=False, plugin_name="iimdepth")[0]
+    np.testing.assert_allclose(ld[0], centre.data, atol=1e-6)
     # not ours: a batch folder, a calibration frame, a text file
     (tmp_path / "a").mkdir()
     (tmp_path / "b").mkdir()

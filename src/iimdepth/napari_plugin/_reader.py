@@ -39,8 +39,8 @@ def get_reader(path: str | os.PathLike | list) -> Callable[[Any], list[LayerData
         return None
     if p is None:
         return None
-    if p.name.lower().endswith((".ome.tif", ".ome.tiff")):
-        return read_ome if _is_iimdepth_map(p) else None
+    if p.name.lower().endswith((".ome.tif", ".ome.tiff")) and _is_iimdepth_map(p):
+        return read_ome  # a map iimdepth wrote; any other OME-TIFF may be a capture (`run` reads those)
     try:
         kind = detect_input(p)
     except (InputError, OSError):  # also a FIFO, a device, an unreadable folder
