@@ -72,8 +72,7 @@ def test_metadata_without_light_field_takes_the_one_other_image(tmp_path):
     meta = read_lf_metadata(write_metadata(tmp_path, light_field=None))
     assert meta.light_field is None and napari_lf_files(tmp_path)[0].name == "leg.png"
     _images(tmp_path, "leg2.png")
-    with pytest.raises(InputError, match="2 other images"):
-        napari_lf_files(tmp_path)
+    assert napari_lf_files(tmp_path) is None  # a series sharing the frames: a batch (next test)
     # no frames, no light field, no optics: nothing to use (the folder reads as without the file)
     (tmp_path / "metadata.txt").write_text(json.dumps({"main": {}, "calibrate": {"radiometry_frame_file": ""}}))
     meta = read_lf_metadata(tmp_path / "metadata.txt")
@@ -189,3 +188,34 @@ def test_metadata_in_other_encodings_and_impossible_optics(tmp_path):
             optics_from_dict(read_lf_metadata(tmp_path / "metadata.txt").optics)
     write_metadata(tmp_path, objective_na=1.4, medium_index=1.52)  # an oil objective
     assert optics_from_dict(read_lf_metadata(tmp_path / "metadata.txt").optics).numerical_aperture == 1.4
+
+
+def test_a_napari_lf_series_runs_as_a_batch_with_its_frames_and_optics(tmp_path):
+    """A napari-LF folder whose metadata.txt names the frames and optics but no light field, with several
+    captures: each runs with those frames and optics (audit 2026-12-23: refused as a whole, and one image
+    of it run alone ignored the metadata's optics)."""
+    import shutil
+
+    from iimdepth.batch import run_batch
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.images import write_image
+    from iimdepth.io.inputs import detect_input
+    from iimdepth.pipeline import RunSettings, run
+    from iimdepth.synth import generate
+
+    cap = simulate_capture(generate(3, size=24, views=9, family="specimen", disparity_range=(-1, 1)), seed=3)
+    for name, a in (("t001.png", cap.eia), ("rad.png", cap.white), ("bias_off.png", cap.dark)):
+        write_image(tmp_path / name, np.rint(a).astype(np.uint16), bits=16)
+    shutil.copy(tmp_path / "t001.png", tmp_path / "t002.png")
+    write_metadata(tmp_path, light_field=None, white="rad.png", dark="bias_off.png")
+    assert detect_input(tmp_path) == "batch"
+    settings = RunSettings(method="cost-volume", method_options={"n_labels": 21}, progress=False)
+    summary = run_batch(tmp_path, tmp_path.parent / "out", settings, workers=1)
+    assert [Path(r["input"]).name for r in summary["complete"]] == ["t001.png", "t002.png"]
+    m = json.loads((tmp_path.parent / "out" / "t001" / "metrics.json").read_text())
+    assert Path(m["input"]["frames"]["white"]).name == "rad.png" and Path(m["input"]["frames"]["dark"]).name == "bias_off.png"
+    assert m["optics"]["source"].endswith("metadata.txt)") and m["depth"]["unit"] == "um"
+    one = run(tmp_path / "t001.png", tmp_path.parent / "one",  # one image of it: the same optics
+              RunSettings(method="cost-volume", method_options={"n_labels": 21}, white=str(tmp_path / "rad.png"),
+                          dark=str(tmp_path / "bias_off.png"), progress=False))
+    assert one.metrics["optics"]["source"].endswith("metadata.txt)")

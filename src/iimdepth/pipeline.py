@@ -391,13 +391,18 @@ def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
     """(optics, the file they came from) of a raw capture whose folder is `base`, (None, None) if none.
 
     In order: the capture's own metadata (``capture.json``'s ``meta.optics``; napari-LF's ``metadata.txt``
-    calibrate section, which `iimdepth.io.capture.read_capture` puts there), else the optical parameters
-    of a README beside it (`iimdepth.io.optics_meta.find_readme_optics`). ``--optics`` overrides both
-    (`resolve_optics`).
+    calibrate section, which `iimdepth.io.capture.read_capture` puts there), the ``metadata.txt`` of
+    `base` (an image of a series in a napari-LF folder), else the optical parameters of a README beside
+    it (`iimdepth.io.optics_meta.find_readme_optics`). ``--optics`` overrides them (`resolve_optics`).
     """
+    from iimdepth.io.napari_lf import find_lf_metadata
+
     optics = _capture_optics(capture.meta.get("optics"), base)
     if optics is not None:
         return optics, capture.meta.get("optics_file")
+    lf_meta = find_lf_metadata(base)
+    if lf_meta is not None and lf_meta.optics is not None:
+        return optics_from_dict(lf_meta.optics, source=str(lf_meta.path)), str(lf_meta.path)
     found = find_readme_optics(base)
     if found is None:
         return None, None
@@ -924,6 +929,7 @@ def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: s
     one ``stat`` per file."""
     import hashlib
 
+    from iimdepth.io.napari_lf import METADATA_NAME
     from iimdepth.io.optics_meta import README_NAMES
 
     p = Path(path)
@@ -931,8 +937,8 @@ def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: s
     files += [Path(f) for f in (white, dark) if f]
     if optics and Path(optics).is_file():  # a preset is named in the settings
         files.append(Path(optics))
-    if p.is_file():
-        files += [p.parent / name for name in README_NAMES if (p.parent / name).is_file()]
+    if p.is_file():  # the optics beside it (`capture_optics`)
+        files += [p.parent / name for name in (*README_NAMES, METADATA_NAME) if (p.parent / name).is_file()]
     h = hashlib.sha256(os.fsencode(os.path.abspath(p)) + b"\0")
     for f in files:
         try:

@@ -70,18 +70,26 @@ class FolderFrames:
 
 def folder_frames(folder: str | os.PathLike) -> FolderFrames:
     """Sort the (non-hidden) image files of `folder` into its white frames, its dark frames and the
-    others, by the words of their names (`WHITE_FRAME_WORDS`, `DARK_FRAME_WORDS`).
+    others: the frames a napari-LF ``metadata.txt`` of the folder names, else by the words of their names
+    (`WHITE_FRAME_WORDS`, `DARK_FRAME_WORDS`).
 
     Raises `InputError` for a name with both kinds of word.
     """
     import re
 
     from iimdepth.io.images import IMAGE_SUFFIXES
+    from iimdepth.io.napari_lf import find_lf_metadata
 
     folder = Path(folder)
+    meta = find_lf_metadata(folder)  # a series' frames need not be named like frames there
+    named_white = meta.white.resolve() if meta is not None and meta.white is not None else None
+    named_dark = meta.dark.resolve() if meta is not None and meta.dark is not None else None
     images, whites, darks = [], [], []
     for f in sorted(folder.iterdir()):
         if f.name.startswith(".") or not f.is_file() or f.suffix.lower() not in IMAGE_SUFFIXES:
+            continue
+        if f.resolve() in (named_white, named_dark):
+            (whites if f.resolve() == named_white else darks).append(f)
             continue
         words = set(re.split(r"[^a-z0-9]+", f.stem.lower()))
         is_white, is_dark = bool(words & WHITE_FRAME_WORDS), bool(words & DARK_FRAME_WORDS)
@@ -95,8 +103,10 @@ def folder_frames(folder: str | os.PathLike) -> FolderFrames:
 def napari_lf_files(folder: str | os.PathLike) -> tuple[Path, Path | None, Path | None, LFMetadata] | None:
     """(EIA, white, dark, metadata) of a napari-LF capture folder, from its ``metadata.txt``
     (`iimdepth.io.napari_lf`): the light field it names, else the folder's one image that is neither a
-    frame it names nor a calibration frame by name; None where the folder has no ``metadata.txt`` or it
-    names no frame and no light field (the folder then reads as if it had none)."""
+    frame it names nor a calibration frame by name; None where the folder has no ``metadata.txt``, it
+    names no frame and no light field (the folder then reads as if it had none), or it names frames
+    and no light field and the folder holds several other images (a series: a batch, each image with
+    those frames and optics)."""
     from iimdepth.io.napari_lf import find_lf_metadata
 
     meta = find_lf_metadata(folder)
@@ -106,9 +116,11 @@ def napari_lf_files(folder: str | os.PathLike) -> tuple[Path, Path | None, Path 
     if eia is None:
         named = {f.resolve() for f in (meta.white, meta.dark) if f is not None}
         others = [f for f in folder_frames(folder).images if f.resolve() not in named]
-        if len(others) != 1:
-            raise InputError(f"{meta.path}: names no light field (rectify.input_file) and the folder holds "
-                             f"{len(others)} other images; name the one to use")
+        if len(others) > 1:
+            return None
+        if not others:
+            raise InputError(f"{meta.path}: names no light field (rectify.input_file) and the folder holds no "
+                             f"other image")
         eia = others[0]
     return eia, meta.white, meta.dark, meta
 
