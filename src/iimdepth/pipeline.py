@@ -924,7 +924,7 @@ def input_fingerprint(path: str | os.PathLike, white: str | None = None, dark: s
                       optics: str | None = None) -> str:
     """A digest of where `path` is and of the names, sizes and modification times of the files a run of it
     reads (every file under a folder input; the white and dark frames given; the ``--optics`` file and,
-    for a file input, the READMEs beside it whose optics `run` reads): a batch rerun redoes an input
+    for a file input, the READMEs and napari-LF ``metadata.txt`` beside it whose optics `run` reads): a batch rerun redoes an input
     whose files or optics changed, or another input of the same name and files (`is_finished`). Costs
     one ``stat`` per file."""
     import hashlib
