@@ -113,7 +113,8 @@ def test_end_to_end_geometry_is_exact_with_exact_disparity(tmp_path, oracle):
     assert np.max(np.abs(z - true)) < 1e-4 * rng
     m = res.metrics
     assert m["input"]["kind"] == "capture" and m["input"]["views_per_lens"] == [N_VIEWS, N_VIEWS]
-    assert m["optics"]["kind"] == "iim" and m["optics"]["source"] == "found with the input"
+    assert m["optics"]["kind"] == "iim"
+    assert m["optics"]["source"] == f"found with the input ({cap / 'capture.json'} (optics 'paper-iim'))"
     # the dense cloud lies on the same surface (subdivision smooths; edges are dropped, not smeared)
     dz, dtrue = _cloud_vs_height(tmp_path / "out" / "cloud_dense.ply", _true_height(lf), border=0, dense=True)
     assert np.median(np.abs(dz - dtrue)) < 0.02 * rng
@@ -288,6 +289,7 @@ def test_hci_folder_input_uses_the_cfg_optics(tmp_path):
     assert set(m["ground_truth"]) == {"raw", "filtered", "depth_mae_m"}  # the GT depth is in m too
     assert m["ground_truth"]["filtered"]["mse_x100"] >= 0
     ok = np.isfinite(lf.depth) & np.isfinite(res.depth)
+    ok[:15], ok[-15:], ok[:, :15], ok[:, -15:] = False, False, False, False  # the 15 px border, as BadPix has it
     assert m["ground_truth"]["depth_mae_m"] == pytest.approx(np.mean(np.abs(res.depth[ok] - lf.depth[ok])), rel=1e-5)
     # depth follows the cfg formula from the filtered disparity
     from iimdepth.optics import optics_from_hci_params
@@ -942,3 +944,17 @@ def test_a_worker_that_dies_fails_only_its_own_capture(tmp_path, monkeypatch):
     assert [Path(r["input"]).name for r in summary["failed"]] == ["cap7"]
     assert "worker crashed" in summary["failed"][0]["error"]
     assert is_finished(tmp_path / "out" / "cap6") and is_finished(tmp_path / "out" / "cap8")
+
+
+def test_the_disparity_figures_share_a_scale_that_holds_the_ground_truth():
+    """A GT beyond the estimate (a capture searched at -1..1 px whose GT reaches 3 px) was painted on the
+    estimate's scale: 91 % of it clipped (audit 2026-12-23)."""
+    from iimdepth.pipeline import shared_colour_range
+
+    rng = np.random.default_rng(0)
+    est = rng.uniform(-1, 1, (64, 64)).astype(np.float32)
+    gt = rng.uniform(-2.8, 3.0, (64, 64)).astype(np.float32)
+    lo, hi = shared_colour_range(est, est, gt)
+    assert lo < -2.5 and hi > 2.8  # the estimate alone: -0.99 .. 0.99
+    assert shared_colour_range(est, est, None) == shared_colour_range(est, est)
+    assert shared_colour_range(np.full((4, 4), np.nan, np.float32), None) is None

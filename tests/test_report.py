@@ -124,4 +124,25 @@ def test_report_names_the_compute_path_depth_stats_and_what_a_run_without_optics
     r["optics"] = {"kind": "pixels", "unit": "px", "name": "uncalibrated (pixels)", "source": "none"}
     assert "Depth without optics: the negated disparity [px]" in build_report(r, tmp_path)
     r["timings_s"] = {"load": 1.25, "estimate": 2.5, "report": None}  # as run writes it: no total yet
-    assert "total of the stages above" in build_report(r) and "3.75" in build_report(r)
+    assert "sum of the stages above" in build_report(r) and "3.75" in build_report(r)
+
+
+def test_report_shows_the_filter_radius_searched_range_weights_and_what_the_clouds_leave_out():
+    """Numbers metrics.json held and the page did not (audit 2026-12-23)."""
+    r = _result()
+    r["method"]["defaults_for_captures"] = {"disparity_range": [-1.0, 1.0]}
+    r["point_cloud"].update(pixels_left_out=5717, min_signal=0.15, dark_field=True, pixels_without_depth=3)
+    r["compute"] = {"network": True, "device": "cpu", "precision": "fp32", "isa": "AVX2", "threads": 2,
+                    "bf16_kernels": False, "bf16_fast": False, "forced_fp32": False, "torch": "2.13.0+cpu",
+                    "weights": {"file": "cnn3d2d.safetensors", "choice": "auto: the paper's network",
+                                "validation": {"mse_x100": 15.94, "badpix_0.07": 60.5, "step": 6500, "of_steps": 6500}}}
+    html = build_report(r)
+    assert "on (radius 2 px, guide sigma 25.5 grey levels)" in html
+    assert "-1 .. 1 (the default on captures)" in html
+    assert ("cnn3d2d.safetensors (auto: the paper&#x27;s network); MSE x100 15.94, BadPix(0.07) 60.5 % in its last "
+            "validation (step 6500, the saved state)") in html
+    assert "5,717 (below 0.15 of the way from background to signal (dark-field input)" in html
+    r["method"]["options"] = {"disparity_range": [-2, 2]}
+    assert "-2 .. 2 (given)" in build_report(r)
+    r["wmf"]["applied"] = False
+    assert "<td>weighted median filter</td><td>off</td>" in build_report(r)

@@ -55,7 +55,7 @@ from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
 from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
-from iimdepth.io.capture import read_capture
+from iimdepth.io.capture import CAPTURE_JSON, read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.hci import NO_CAMERA_KINDS, decoded_views_folder, read_cfg
 from iimdepth.io.images import write_image
@@ -68,8 +68,8 @@ from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 from iimdepth.methods import (accepts, available, get_method, gives_confidence, method_interval, star_step_limit,
                               star_views)
 from iimdepth.methods import estimate as method_estimate
-from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, power_spectrum_density,
-                              unscored_ground_truth)
+from iimdepth.metrics import (check_ground_truth, discrete_entropy, error_metrics, evaluation_mask,
+                              power_spectrum_density, unscored_ground_truth)
 from iimdepth.optics import PixelOptics, load_optics, optics_from_dict, optics_from_hci_params, preset_names
 from iimdepth.reconstruct import point_cloud, render_views, subdivide
 from iimdepth.refine import default_radius, weighted_median
@@ -317,6 +317,7 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
         notes.append(f"{p}: {what} no optics; depth is in disparity pixels (give --optics for micrometres)")
     elif params and kind_of_cfg not in NO_CAMERA_KINDS:  # invalid cfg values: an error naming the cfg
         optics = optics_from_hci_params(params, source=str(p / "parameters.cfg"))
+        decoded["optics_file"] = str(p / "parameters.cfg")  # the report and metrics.json name it
         intr = params.get("intrinsics", {})
         cfg_size = (intr.get("image_resolution_y_px"), intr.get("image_resolution_x_px"))
         if tuple(lf.size) != cfg_size:  # a crop keeps the cfg's pixel size; resized views would not
@@ -397,9 +398,12 @@ def capture_optics(capture, base: Path) -> tuple[Any, str | None]:
     """
     from iimdepth.io.napari_lf import find_lf_metadata
 
-    optics = _capture_optics(capture.meta.get("optics"), base)
-    if optics is not None:
-        return optics, capture.meta.get("optics_file")
+    spec = capture.meta.get("optics")
+    optics = _capture_optics(spec, base)
+    if optics is not None:  # named by the file they came from, or by the capture.json entry that chose them
+        described = base / CAPTURE_JSON if (base / CAPTURE_JSON).is_file() else "the capture's metadata"
+        return optics, capture.meta.get("optics_file") or (
+            f"{described} (optics {spec!r})" if isinstance(spec, str) else str(described))
     lf_meta = find_lf_metadata(base)
     if lf_meta is not None and lf_meta.optics is not None:
         return optics_from_dict(lf_meta.optics, source=str(lf_meta.path)), str(lf_meta.path)
@@ -841,7 +845,8 @@ def ground_truth_metrics(lf: LightField, raw: np.ndarray, disp: np.ndarray, dept
     if lf.disparity is not None:
         gt_metrics = {"raw": error_metrics(raw, lf.disparity), "filtered": error_metrics(disp, lf.disparity)}
     if lf.depth is not None and lf.meta.get("depth_unit") == unit:
-        ok = np.isfinite(lf.depth) & np.isfinite(depth)
+        # inside the HCI border, as the disparity scores beside it (it was over the whole image)
+        ok = evaluation_mask(depth.shape) & np.isfinite(lf.depth) & np.isfinite(depth)
         if ok.any():
             gt_metrics = gt_metrics or {}
             gt_metrics[f"depth_mae_{unit}"] = float(np.mean(np.abs(depth[ok] - lf.depth[ok])))
@@ -1100,15 +1105,22 @@ def _for_display(a: np.ndarray) -> np.ndarray:
     return np.repeat(np.repeat(a, k, axis=0), k, axis=1) if k > 1 else a
 
 
+def shared_colour_range(*maps: np.ndarray | None) -> tuple[float, float] | None:
+    """One colour scale (0.5..99.5 percentiles of the finite values of all `maps`, None ones skipped) for
+    the raw, filtered and GT disparity figures, so that they compare by eye: the GT's values are in it,
+    or a GT beyond the estimate's range was painted clipped to it (audit 2026-12-23: 91 % of a scene)."""
+    values = [a[np.isfinite(a)] for a in maps if a is not None]
+    both = np.concatenate(values) if values else np.empty(0, np.float32)
+    return finite_range(both, percentile=0.5) if both.size else None
+
+
 def write_outputs(out: Path, *, centre: np.ndarray, raw: np.ndarray, disp: np.ndarray, depth: np.ndarray,
                   optics: Any, clouds: Clouds, renders: dict[str, np.ndarray],
                   gt: np.ndarray | None = None, confidence: np.ndarray | None = None,
                   held_out: Any = None) -> dict[str, Path]:
     """Write every output file of a run into `out` (each atomically); return them by key."""
     paths: dict[str, Path] = {"centre_view": write_image(out / "centre_view.png", centre)}
-    # one colour scale for raw, filtered (and GT), so the maps compare by eye
-    both = np.concatenate([raw[np.isfinite(raw)], disp[np.isfinite(disp)]])
-    vr = finite_range(both, percentile=0.5) if both.size else None
+    vr = shared_colour_range(raw, disp, gt)
     for stem, a in (("disparity_raw", raw), ("disparity", disp)):
         for kind, p in write_disparity_outputs(a, out, stem, value_range=vr).items():
             paths[f"{stem}_{kind}"] = p

@@ -21,10 +21,12 @@ __all__ = ["build_report", "write_report", "FIGURES", "PAPER_TABLE2"]
 
 #: (file in the output folder, caption), in page order; missing files are left out.
 FIGURES: tuple[tuple[str, str], ...] = (
-    ("centre_view.png", "Centre view (the 2-D image the colours come from)"),
-    ("disparity_raw_colour.png", "Disparity, method output (px per view step)"),
-    ("disparity_colour.png", "Disparity after the weighted median filter"),
-    ("gt_disparity_colour.png", "Ground-truth disparity"),
+    ("centre_view.png", "Centre view (the 2-D image the colours come from; dark-field clouds get it "
+                        "contrast-stretched)"),
+    ("disparity_raw_colour.png", "Disparity, method output (px per view step; one colour scale for the "
+                                 "disparity figures: 0.5-99.5 percentiles of them all)"),
+    ("disparity_colour.png", "Disparity after the weighted median filter (px per view step, the same scale)"),
+    ("gt_disparity_colour.png", "Ground-truth disparity (px per view step, the same scale)"),
     ("depth_colour.png", "Depth from the optics"),
     ("confidence_colour.png", "Confidence of the method's disparity (0..1; higher: more likely right)"),
     ("consistency_map_colour.png", "Held-out views against the centre view, per pixel (mean |difference|, "
@@ -121,6 +123,37 @@ def _compute_line(compute: dict) -> str:
     return f"{describe(compute)}; weights {(compute.get('weights') or {}).get('file', '')}"
 
 
+def _wmf_line(wmf: dict) -> str:
+    """``on (radius 7, sigma 25.5 grey levels)`` or ``off``."""
+    if not wmf.get("applied"):
+        return "off"
+    return f"on (radius {_fmt(wmf.get('radius'))} px, guide sigma {_fmt(wmf.get('sigma'))} grey levels)"
+
+
+def _range_line(method: dict) -> str | None:
+    """The disparity range the method searched where it was set (by the user or the capture default)."""
+    given = (method.get("options") or {}).get("disparity_range")
+    default = (method.get("defaults_for_captures") or {}).get("disparity_range")
+    rng, why = (given, "given") if given else (default, "the default on captures") if default else (None, "")
+    return f"{_fmt(rng[0])} .. {_fmt(rng[1])} ({why})" if rng and len(rng) == 2 else None
+
+
+def _weights_line(w: dict) -> str:
+    """The network's weights file, why it was chosen and its last recorded validation."""
+    from iimdepth.models.inference import describe_validation
+
+    val = w.get("validation")
+    return f"{w.get('file', '')} ({w.get('choice', '')}){'; ' + describe_validation(val) if val else ''}"
+
+
+def _left_out_line(pc: dict) -> str:
+    """How many pixels the point clouds leave out, and by which rule."""
+    why = (f"below {_fmt(pc.get('min_signal'))} of the way from background to signal"
+           f"{' (dark-field input)' if pc.get('dark_field') else ''}")
+    return (f"{_fmt(pc.get('pixels_left_out'))} ({why}; below --min-confidence where given; "
+            f"{_fmt(pc.get('pixels_without_depth') or 0)} without depth)")
+
+
 def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> str:
     """The HTML page for one run.
 
@@ -154,15 +187,19 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
             ("views (rows x columns)", " x ".join(str(x) for x in inp.get("grid", []))),
             ("view size (H x W px)", " x ".join(str(x) for x in inp.get("size", []))),
             ("star", f"{method.get('n_views', '')} views per direction at interval {method.get('interval', '')}"),
-            ("weighted median filter", "on" if result.get("wmf", {}).get("applied") else "off"),
+            ("weighted median filter", _wmf_line(result.get("wmf") or {})),
+            *([("searched disparity range (px per view step)", _range_line(method))] if _range_line(method) else []),
             ("optics", f"{optics.get('name', optics.get('kind', ''))} ({optics.get('source', '')})"),
             (f"depth range [{unit}]", f"{_fmt(result.get('depth', {}).get('min'))} .. "
                                       f"{_fmt(result.get('depth', {}).get('max'))}"),
             (f"depth mean / median [{unit}]", f"{_fmt(result.get('depth', {}).get('mean'))} / "
                                               f"{_fmt(result.get('depth', {}).get('median'))}"),
             ("compute", _compute_line(result.get("compute") or {})),
+            *([("network weights", _weights_line(result["compute"]["weights"]))]
+              if (result.get("compute") or {}).get("weights") else []),
             ("points / dense points", f"{_fmt(pc.get('points'))} / {_fmt(pc.get('dense_points'))} "
                                       f"({_fmt(pc.get('densify_ratio'))}x)"),
+            *([("pixels left out of the clouds", _left_out_line(pc))] if pc.get("pixels_left_out") else []),
             ("render depth exaggeration", pc.get("render_z_exaggeration")),
         ]),
         "<h2>Figures</h2><div class='grid'>",
@@ -171,7 +208,7 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
         fd = Path(figure_dir)
         for name, caption in FIGURES:
             if name == "depth_colour.png":
-                caption = (f"{caption} [{unit}]" if optics.get("kind") != "pixels" else
+                caption = (f"{caption} [{unit}] (colours: its 0.5-99.5 percentiles)" if optics.get("kind") != "pixels" else
                            "Depth without optics: the negated disparity [px] (give --optics for micrometres)")
             if name.startswith("render_"):
                 caption = f"{caption} (depth x{_fmt(pc.get('render_z_exaggeration', 1))})"
@@ -226,7 +263,8 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
     parts.append("<h2>Timings (s)</h2>")
     rows = [(k, v) for k, v in timings.items() if v is not None]
     if "total" not in timings and rows:  # the report is written before the run's total is known
-        rows.append(("total of the stages above (metrics.json: the whole run)", round(sum(v for _, v in rows), 4)))
+        rows.append(("sum of the stages above (the report is written after them; metrics.json's total is the "
+                     "whole run)", round(sum(v for _, v in rows), 4)))
     parts.append(_table(rows, head=("stage", "seconds")))
     parts.append("<h2>Optics</h2>")
     parts.append(_table([(k, v) for k, v in optics.items() if k != "derived"]

@@ -149,7 +149,7 @@ def _rotated_text(text: str, font):
 
 def write_colour_png(
     path: str | os.PathLike, a: np.ndarray, *, value_range: tuple[float, float] | None = None,
-    cmap: str = "viridis", label: str = "disparity [px]", title: str | None = None,
+    cmap: str = "viridis", label: str = "disparity [px per view step]", title: str | None = None,
 ) -> Path:
     """A colour-mapped PNG of the map (white where it has no value), with a labelled colour bar and an
     optional title. Each map pixel is one image pixel, or a k x k block for maps under 160 px high
@@ -249,7 +249,7 @@ def write_grid_png(
 
 def write_disparity_outputs(
     disparity: np.ndarray, out_dir: str | os.PathLike, stem: str = "disparity", *,
-    value_range: tuple[float, float] | None = None, label: str = "disparity [px]",
+    value_range: tuple[float, float] | None = None, label: str = "disparity [px per view step]",
 ) -> dict[str, Path]:
     """Write ``<stem>.pfm``, ``<stem>.tif`` (float32), ``<stem>.png`` (16-bit + .json scale) and
     ``<stem>_colour.png`` into `out_dir`; return the paths by kind."""
