@@ -137,3 +137,29 @@ def test_ome_maps_read_back_what_was_written_at_the_edges(tmp_path):
         with pytest.raises(InputError, match="must be printable text"):
             write_ome_map(tmp_path / "x.ome.tif", np.ones((2, 2)), **kwargs)
     assert not (tmp_path / "x.ome.tif").exists()
+
+
+def test_an_ome_eia_pixel_size_is_recorded_and_named_where_it_cannot_give_depth(tmp_path):
+    """A capture's OME PhysicalSize is a sensor scale, not the lens optics depth needs: run records it and,
+    where no optics are found, says so (audit 2026-12-23: ignored without a word)."""
+    import shutil
+
+    from iimdepth.io.images import read_raw
+    from iimdepth.io.inputs import default_input
+    from iimdepth.io.ome import ome_pixel_size_um
+    from iimdepth.pipeline import RunSettings, run
+
+    sample = default_input()
+    for name in ("white.png", "dark.png"):
+        shutil.copy(sample / name, tmp_path / name)
+    eia = tmp_path / "eia.ome.tif"
+    tifffile.imwrite(eia, read_raw(sample / "eia.png"), ome=True, photometric="minisblack",
+                     metadata={"axes": "YX", "PhysicalSizeX": 0.3, "PhysicalSizeY": 0.3})
+    assert ome_pixel_size_um(eia) == pytest.approx(0.3) and ome_pixel_size_um(sample / "eia.png") is None
+    settings = dict(method="cost-volume", white=str(tmp_path / "white.png"), dark=str(tmp_path / "dark.png"),
+                    progress=False)
+    m = run(eia, tmp_path / "out", RunSettings(**settings)).metrics
+    assert m["input"]["ome_pixel_size_um"] == pytest.approx(0.3) and m["depth"]["unit"] == "px"
+    assert any("records a pixel size of 0.3 um, which does not give depth" in w for w in m["input"]["warnings"])
+    m = run(eia, tmp_path / "out2", RunSettings(**settings, optics="antleg")).metrics
+    assert not any("records a pixel size" in w for w in m["input"].get("warnings", []))

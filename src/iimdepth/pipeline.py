@@ -60,7 +60,7 @@ from iimdepth.io.disparity import finite_range, write_colour_png, write_disparit
 from iimdepth.io.hci import NO_CAMERA_KINDS, decoded_views_folder, read_cfg
 from iimdepth.io.images import write_image
 from iimdepth.io.inputs import METRICS_NAME, default_input, detect_input
-from iimdepth.io.ome import lateral_sampling_um, write_ome_map
+from iimdepth.io.ome import lateral_sampling_um, ome_pixel_size_um, write_ome_map
 from iimdepth.io.optics_meta import find_readme_optics
 from iimdepth.io.ply import PointCloud, write_ply
 from iimdepth.io.views import read_lightfield
@@ -471,6 +471,12 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     n_v, n_u = meta.get("views_per_lens", lf.grid)
     lattice = meta.get("lattice", {})
     optics, optics_file = capture_optics(capture, path if path.is_dir() else path.parent)
+    notes = [str(w.message) for w in caught]
+    ome_um = ome_pixel_size_um(capture.meta["source"].get("eia") or "")
+    if ome_um is not None and optics is None and not settings.optics:  # a scale, but not the one depth needs
+        notes.append(f"{path}: its OME-TIFF records a pixel size of {ome_um:g} um, which does not give depth (that "
+                     f"needs the lens optics: pitch, focal length, magnification); depth is in disparity pixels: "
+                     f"give --optics")
     info = {
         "grid": list(lf.grid), "size": list(lf.size), "channels": lf.channels,
         "decoded_grid": list(full.grid), "views_per_lens": [int(n_v), int(n_u)],
@@ -480,10 +486,11 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         "lattice_fit": lattice_fit or "fitted",  # "reused": the white frame's fit of an earlier capture
         "frames": {k: capture.meta["source"].get(k) for k in ("eia", "white", "dark")},
         "optics_file": optics_file,
+        **({"ome_pixel_size_um": ome_um} if ome_um is not None else {}),  # recorded, not used by depth
         "exact_reshape": bool(meta.get("exact", False)), "flat_field": bool(meta.get("flat_field", False)),
         "balanced": bool(balanced),
         "saturation": meta.get("saturation"),
-        "warnings": [str(w.message) for w in caught],
+        "warnings": notes,
     }
     return LoadedInput(lightfield=lf, kind="capture", source=str(path), optics=optics, info=info)
 

@@ -22,7 +22,7 @@ import numpy as np
 from iimdepth.errors import InputError
 from iimdepth.io.atomic import atomic_path
 
-__all__ = ["OME_NAMESPACE", "lateral_sampling_um", "write_ome_map", "read_ome_map"]
+__all__ = ["OME_NAMESPACE", "lateral_sampling_um", "write_ome_map", "read_ome_map", "ome_pixel_size_um"]
 
 #: Namespace of the MapAnnotation that holds the map's quantity and value unit.
 OME_NAMESPACE = "iimdepth.map"
@@ -152,6 +152,24 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     if a.ndim != 2:  # a stack (time points, planes, channels): not one of the maps written here
         raise InputError(f"{path}: holds an array of shape {a.shape}, not one 2-D map")
     return a.astype(np.float32, copy=False), info
+
+
+def ome_pixel_size_um(path: str | os.PathLike) -> float | None:
+    """The PhysicalSizeX/Y (µm) an OME-TIFF records for its first image, None where it records none, is
+    no OME-TIFF, or records one that `read_ome_map` would refuse (for an EIA: a note, not a reading)."""
+    import tifffile
+
+    path = Path(path)
+    if not path.name.lower().endswith((".ome.tif", ".ome.tiff")):
+        return None
+    try:
+        with tifffile.TiffFile(path) as tif:
+            ome = tifffile.xml2dict(tif.ome_metadata).get("OME") or {} if tif.is_ome else {}
+        images = ome.get("Image")
+        image = (images[0] if images else {}) if isinstance(images, list) else images or {}
+        return _pixel_size_um(image.get("Pixels") or {}, path)
+    except (OSError, ValueError, KeyError, AttributeError, TypeError, InputError, tifffile.TiffFileError):
+        return None
 
 
 def _pixel_size_um(pixels: dict, path: Path) -> float | None:
