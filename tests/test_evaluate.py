@@ -250,3 +250,58 @@ def test_a_bad_method_option_names_the_option(rng):
     with pytest.raises(InputError, match=r"--option cost-volume\.n_labels: n_labels must be an integer"):
         evaluate([("s", _lf(rng, size=32))], ["cost-volume"], method_options={"cost-volume": {"n_labels": "abc"}},
                  wmf=False, progress=False)
+
+
+class WithHole:
+    """A fake method whose estimate has a NaN hole (a plug-in that returns no value somewhere)."""
+
+    name = "with-hole"
+
+    def estimate(self, lf, *, interval=None):
+        d = (lf.disparity if lf.disparity is not None else np.zeros(lf.size, np.float32)).copy()
+        d[18:22, 18:22] = np.nan
+        return d
+
+
+def test_a_failing_scene_or_method_keeps_the_other_rows(rng, tmp_path):
+    """Audit 2026-12-23: a 5x5 scene among 9x9 ones (or NaN in one method's map) stopped the evaluation
+    with exit 2 and nothing written, after the work on the others. Now the rest is scored and written, the
+    failures are named (scene and method) in results.md/json and on stderr, and the exit code is 1."""
+    from iimdepth.cli import cli
+    from iimdepth.io.hci import write_hci
+
+    good = write_hci(_lf(rng), tmp_path / "good")
+    small = write_hci(LightField(rng.random((5, 5, 40, 40, 3)).astype(np.float32),
+                                 disparity=np.zeros((40, 40), np.float32)), tmp_path / "small")
+    out = tmp_path / "ev"
+    res = CliRunner().invoke(cli, ["evaluate", str(good), str(small), "--methods", "cost-volume", "--option",
+                                   "cost-volume.n_labels=9", "--no-figures", "--out", str(out)])
+    assert res.exit_code == 1, res.output
+    assert "| good | cost-volume | yes |" in res.output
+    assert f"FAILED cost-volume on {small}: a star of 9 views per direction" in res.stderr
+    md = (out / "results.md").read_text()
+    assert "## Failed" in md and "small / cost-volume" in md and "WMF radius" in md
+    data = json.loads((out / "results.json").read_text())
+    assert [(f["scene"], f["method"]) for f in data["settings"]["failures"]] == [("small", "cost-volume")]
+    assert data["settings"]["scene_settings"]["good"] == {"wmf_radius": 2, "intervals": {"cost-volume": 1}}  # 40 px views
+    # nothing scored at all: a user error, exit 2, nothing written
+    res = CliRunner().invoke(cli, ["evaluate", str(small), "--methods", "cost-volume", "--out", str(tmp_path / "e2")])
+    assert res.exit_code == 2 and "a star of 9 views" in res.output and not (tmp_path / "e2").exists()
+    # the API raises by default, naming the scene and the method; keep_going records it instead
+    lf = _lf(rng)
+    with pytest.raises(InputError, match="with-hole on scene-a: estimate has 16 non-finite"):
+        evaluate([("scene-a", lf)], [WithHole()], wmf=False)
+    ev = evaluate([("scene-a", lf), ("scene-b", _lf(rng))], [WithHole(), Offset("off", 0.1)], wmf=False,
+                  keep_going=True)
+    assert [f["method"] for f in ev.settings["failures"]] == ["with-hole", "with-hole"]
+    assert [r.method for r in ev.rows if r.method != GT_ROW] == ["off", "off"]
+
+
+def test_no_reference_scores_leave_nan_out(rng):
+    """DE of a map with a hole, on a scene without GT: the hole is no grey level (it counted as level 0)."""
+    from iimdepth import metrics as M
+
+    d = np.tile(np.linspace(0, 1, 40, dtype=np.float32), (40, 1))
+    d[10:20, 10:20] = np.nan
+    assert score(d, None, border=0)["de"] == pytest.approx(M.discrete_entropy(d))
+    assert score(d, None, border=0)["de"] != pytest.approx(M.discrete_entropy(M.to_8bit(d)))

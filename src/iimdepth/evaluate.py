@@ -202,6 +202,18 @@ class _CapturePath:
 
 
 # -- stages --------------------------------------------------------------------------------------------
+def _interval_used(method, lf: LightField, used: int | None) -> int | None:
+    """The star interval `method` ran at on `lf`: `used` where known, else the one it picks itself."""
+    from iimdepth.methods import method_interval
+
+    if used is not None:
+        return int(used)
+    try:
+        return int(method_interval(method, lf, None))
+    except InputError:  # a method that reads no star at an interval
+        return None
+
+
 def run_method(method, lf: LightField, *, interval: int | None = None
                ) -> tuple[np.ndarray, float, np.ndarray | None]:
     """Run `method` (a `DepthMethod`) on `lf`; return (disparity float32 (H, W), wall-clock seconds,
@@ -255,7 +267,7 @@ def score(
     h, w = disparity.shape
     inner = disparity[border : h - border, border : w - border]
     img8 = M.to_8bit(inner)
-    out["de"] = M.discrete_entropy(img8)
+    out["de"] = M.discrete_entropy(inner)  # NaN (no depth) left out, as the metric's doc says; equal elsewhere
     out["psd"] = M.power_spectrum_density(img8)
     return out
 
@@ -298,6 +310,7 @@ def evaluate(
     keep_maps: bool = True,
     progress: bool = True,
     pattern: str | None = None,
+    keep_going: bool = False,
 ) -> Evaluation:
     """Run every method on every scene and score the results.
 
@@ -321,6 +334,10 @@ def evaluate(
         Pixels ignored on each side by every metric (HCI: 15).
     keep_maps : bool
         Keep the disparity maps in the rows (for figures).
+    keep_going : bool
+        A scene or method that fails with an `InputError` (a grid too small for a network, a GT the
+        border leaves nothing of, NaN in an estimate) is recorded in ``settings["failures"]`` and the rest
+        goes on (the CLI: exit 1), instead of raising and losing the finished rows.
 
     Returns
     -------
@@ -370,33 +387,49 @@ def evaluate(
     else:
         objs = _method_objects(methods, method_options)
     bar = tqdm(total=len(items) * len(objs), desc="evaluate", unit="run", disable=not progress)
+    failures: list[dict[str, Any]] = []
+    scene_settings: dict[str, dict[str, Any]] = {}
+
+    def failed(name: str, label: Any, method: str | None, exc: InputError) -> None:
+        """With `keep_going`, note what failed and go on; else raise it naming the scene (and method)."""
+        err = naming(label, exc)
+        if method is not None:  # which method failed, not only where
+            err = InputError(f"{method} on {err}")
+        if not keep_going:
+            raise err from None
+        failures.append({"scene": name, "method": method, "error": str(err)})
+
     try:
         for name, src in items:
+            label = src if not isinstance(src, LightField) else name
             capture = is_cap[name]
             kinds[name] = "capture" if capture else "views"
-            if capture:
-                lf = captures.load(src)
-            else:
-                lf = src if isinstance(src, LightField) else load_scene(src, pattern)
-            if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
-                M.check_ground_truth(lf.disparity, border=border, source=str(src if not isinstance(src, LightField)
-                                                                              else name))
-            elif 2 * border >= min(lf.size):  # the no-reference scores keep the same border: refused alike
-                raise InputError(f"{src if not isinstance(src, LightField) else name}: --border {border} leaves no "
-                                 f"pixel of its {lf.size[1]}x{lf.size[0]} views to score; give a smaller --border")
+            try:
+                if capture:
+                    lf = captures.load(src)
+                else:
+                    lf = src if isinstance(src, LightField) else load_scene(src, pattern)
+                if lf.disparity is not None:  # before this scene's work: a GT that scores nothing is refused
+                    M.check_ground_truth(lf.disparity, border=border, source=str(label))
+                elif 2 * border >= min(lf.size):  # the no-reference scores keep the same border: refused alike
+                    raise InputError(f"{label}: --border {border} leaves no pixel of its {lf.size[1]}x{lf.size[0]} "
+                                     f"views to score; give a smaller --border")
+                scene_objs = captures.methods(objs) if capture else objs
+                if interval is not None and not capture:  # --interval checked as run checks it, before any work
+                    for m in scene_objs:
+                        if star_views(m):
+                            lf.star_interval(star_views(m), interval)
+            except InputError as exc:
+                failed(name, label, None, exc)
+                bar.update(len(objs))
+                continue
             vc, uc = lf.centre_index  # keep only what figures need: the centre view and the GT
             loaded[name] = LightField(lf.views[vc : vc + 1, uc : uc + 1].copy(), disparity=lf.disparity,
                                       meta=lf.meta)
             gt = lf.disparity
             signal = captures.signal(lf) if capture else None
-            scene_objs = captures.methods(objs) if capture else objs
-            if interval is not None and not capture:  # --interval checked as run checks it, before any work
-                try:
-                    for m in scene_objs:
-                        if star_views(m):
-                            lf.star_interval(star_views(m), interval)
-                except InputError as exc:
-                    raise naming(src if not isinstance(src, LightField) else name, exc) from None
+            radius = wopts.get("radius") or default_radius(lf.size)  # as both paths filter (`run`'s rule)
+            scene_settings[name] = {"wmf_radius": int(radius) if wmf else None, "intervals": {}}
 
             def scored(d, m, conf, truth=gt, used=interval):
                 out = score(d, truth, border=border)
@@ -420,20 +453,24 @@ def evaluate(
                         d, dt, conf, used = captures.estimate(m, lf, str(src))
                     else:
                         d, dt, conf = run_method(m, lf, interval=interval)
-                except InputError as exc:  # name the scene it failed on
-                    raise naming(src if not isinstance(src, LightField) else name, exc) from None
-                c1 = time.process_time()
-                metrics, curve = scored(d, m, conf, used=used)
-                rows.append(Row(name, mname, False, dt, metrics, d if keep_maps else None, cpu_s=c1 - c0,
-                                sparsification=curve))
-                if wmf:
-                    c2 = time.process_time()
-                    f, ft = (captures.refine(d, lf) if capture
-                             else refine_wmf(d, lf, **{"radius": default_radius(lf.size), **wopts}))
-                    c3 = time.process_time()
-                    metrics, curve = scored(f, m, conf, used=used)
-                    rows.append(Row(name, mname, True, dt + ft, metrics, f if keep_maps else None,
-                                    cpu_s=(c1 - c0) + (c3 - c2), sparsification=curve))
+                    c1 = time.process_time()
+                    metrics, curve = scored(d, m, conf, used=used)
+                    done = [Row(name, mname, False, dt, metrics, d if keep_maps else None, cpu_s=c1 - c0,
+                                sparsification=curve)]
+                    if wmf:
+                        c2 = time.process_time()
+                        f, ft = (captures.refine(d, lf) if capture
+                                 else refine_wmf(d, lf, **{"radius": default_radius(lf.size), **wopts}))
+                        c3 = time.process_time()
+                        metrics, curve = scored(f, m, conf, used=used)
+                        done.append(Row(name, mname, True, dt + ft, metrics, f if keep_maps else None,
+                                        cpu_s=(c1 - c0) + (c3 - c2), sparsification=curve))
+                except InputError as exc:  # name the scene and method it failed on
+                    failed(name, label, mname, exc)
+                    bar.update(1)
+                    continue
+                rows.extend(done)
+                scene_settings[name]["intervals"][mname] = _interval_used(m, lf, used)
                 bar.update(1)
     finally:
         bar.close()
@@ -447,6 +484,10 @@ def evaluate(
         "scenes": {n: (str(s) if not isinstance(s, LightField) else s.meta.get("source", "in memory"))
                    for n, s in items},
         "scene_kinds": kinds,
+        # what each scene ran with where it is the scene's own: the filter radius (from the view size unless
+        # --wmf-radius), each method's star interval (its own choice unless --interval)
+        "scene_settings": scene_settings,
+        "failures": failures,
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(), "platform": platform.platform()},
         # which network weights each method ran (the shipped default depends on the CPU: choose_weights)
         "networks": {getattr(m, "name", type(m).__name__): c["weights"] for m in objs
@@ -456,6 +497,11 @@ def evaluate(
 
 
 # -- tables ------------------------------------------------------------------------------------------
+def _md_cell(text: Any) -> str:
+    """`text` for a Markdown table cell or line: a ``|`` escaped (it would split the row), newlines joined."""
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
 def _fmt(v: Any, fmt: str) -> str:
     if v is None or (isinstance(v, float) and not math.isfinite(v)):
         return "–"
@@ -467,7 +513,7 @@ def markdown_table(rows: Sequence[Row]) -> str:
     head = ["Scene", "Method", "WMF"] + [h for _, h, _ in METRIC_COLUMNS] + ["Runtime (s)", "CPU (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * 3 + ["---:"] * (len(head) - 3)) + "|"]
     for r in rows:
-        cells = [r.scene.replace("|", "\\|"), r.method, "yes" if r.wmf else "no"]  # a | in a name splits the row
+        cells = [_md_cell(r.scene), r.method, "yes" if r.wmf else "no"]
         cells += [_fmt(r.metrics.get(k), f) for k, _, f in METRIC_COLUMNS]
         cells.append(_fmt(r.runtime_s, "{:.2f}"))
         cells.append(_fmt(r.cpu_s, "{:.2f}"))
@@ -543,8 +589,8 @@ def _baseline_section(rows: Sequence[Row]) -> str:
                          "|---|---|---|---|"]
             both, low = e["lower_mse_and_badpix_0.07"], e["lower_heldout_mae"]
             lines.append(f"| {m} | {'yes' if wmf else 'no'} | {len(both)} of {e['gt_scenes']}"
-                         f"{': ' + ', '.join(both) if both else ''} | {len(low)} of {e['scenes_without_gt']}"
-                         f"{': ' + ', '.join(low) if low else ''} |")
+                         f"{': ' + ', '.join(map(_md_cell, both)) if both else ''} | {len(low)} of "
+                         f"{e['scenes_without_gt']}{': ' + ', '.join(map(_md_cell, low)) if low else ''} |")
     return "\n".join(lines) + "\n" if lines else ""
 
 
@@ -581,7 +627,7 @@ def _rank_section(rows: Sequence[Row]) -> str:
                  "truth: `iimdepth.consistency`) and the ground-truth errors (1: the same order).\n",
                  "| scene | maps | rho with BadPix 0.07 | rho with MSE x100 |", "|---|---:|---:|---:|"]
         for scene, e in rc.items():
-            lines.append(f"| {scene} | {len(e['rows'])} | {_fmt(e['badpix_0.07'], '{:.3f}')} | "
+            lines.append(f"| {_md_cell(scene)} | {len(e['rows'])} | {_fmt(e['badpix_0.07'], '{:.3f}')} | "
                          f"{_fmt(e['mse_x100'], '{:.3f}')} |")
         for key in ("badpix_0.07", "mse_x100"):
             vals = [e[key] for e in rc.values() if e[key] is not None]
@@ -711,8 +757,19 @@ def write_results(
     )
     for name, w in (ev.settings.get("networks") or {}).items():
         md += f"\nNetwork of {name}: {w['file']} (width {w['width']:g}; {w['choice']}).\n"
+    per_scene = ev.settings.get("scene_settings") or {}
+    if per_scene:
+        md += "\nPer scene: " + "; ".join(
+            f"{_md_cell(n)}: WMF radius {v['wmf_radius'] if v.get('wmf_radius') else 'off'}, star interval "
+            + ", ".join(f"{m} {k if k is not None else '–'}" for m, k in (v.get("intervals") or {}).items())
+            for n, v in per_scene.items()) + ".\n"
     md += _baseline_section(ev.rows)
     md += _rank_section(ev.rows)
+    failures = ev.settings.get("failures") or []
+    if failures:
+        md += "\n## Failed\n\n" + "".join(
+            f"- {_md_cell(f['scene'])}{' / ' + f['method'] if f.get('method') else ''}: {_md_cell(f['error'])}\n"
+            for f in failures)
     with atomic_dir(out, overwrite=True, manifest=True) as tmp:
         written["markdown"] = write_text_atomic(tmp / "results.md", md)
         written["csv"] = write_text_atomic(tmp / "results.csv", csv_text(ev.rows))

@@ -61,7 +61,7 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
     errors), results.csv, results.json, figure_<scene>.png and sparsification_<scene>.png into --out.
     """
     from iimdepth.errors import InputError
-    from iimdepth.evaluate import evaluate, markdown_table, write_results
+    from iimdepth.evaluate import GT_ROW, evaluate, markdown_table, write_results
     from iimdepth.io.atomic import check_result_dir
     from iimdepth.methods import available
 
@@ -85,8 +85,18 @@ def command(scenes, methods, wmf, wmf_radius, wmf_sigma, interval, border, optio
             scenes, names, wmf=wmf,
             wmf_options={"sigma": wmf_sigma, **({"radius": wmf_radius} if wmf_radius is not None else {})},
             method_options=opts, interval=interval, border=border, pattern=pattern, progress=not quiet,
+            keep_going=True,  # one failing scene or method does not lose the others' rows
         )
+        failures = ev.settings.get("failures") or []
+        if not any(r.method != GT_ROW for r in ev.rows):  # no method finished: a user error, as before any work
+            raise InputError(failures[0]["error"] if failures else "nothing was scored")
         written = write_results(ev, out_dir, figures=not no_figures, dpi=dpi)
     click.echo(markdown_table(ev.rows), nl=False)
     for key, path in written.items():
         click.echo(f"wrote {path}")
+    for f in failures:
+        click.echo(f"FAILED {f['error']}", err=True)
+    if failures:
+        click.echo(f"evaluate: {len(failures)} scene/method run(s) failed (listed in results.md and "
+                   f"results.json); the others were scored", err=True)
+        raise SystemExit(1)
