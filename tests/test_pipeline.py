@@ -958,3 +958,21 @@ def test_the_disparity_figures_share_a_scale_that_holds_the_ground_truth():
     assert lo < -2.5 and hi > 2.8  # the estimate alone: -0.99 .. 0.99
     assert shared_colour_range(est, est, None) == shared_colour_range(est, est)
     assert shared_colour_range(np.full((4, 4), np.nan, np.float32), None) is None
+
+
+def test_run_on_one_image_takes_the_frames_beside_it(tmp_path):
+    """`run eia.png` decoded without the white and dark frames beside it, while `run` on its folder, a batch
+    of the folder and the napari reader used them: two maps of one capture (2026-12-23). Given frames win."""
+    from iimdepth.io.inputs import default_input
+    from iimdepth.io.pfm import read_pfm
+
+    sample = default_input()
+    settings = RunSettings(method="cost-volume", progress=False)
+    one = run(sample / "eia.png", tmp_path / "one", settings).metrics
+    assert [Path(one["input"]["frames"][k]).name for k in ("white", "dark")] == ["white.png", "dark.png"]
+    run(sample, tmp_path / "folder", settings)
+    np.testing.assert_array_equal(read_pfm(tmp_path / "one" / "disparity.pfm"),
+                                  read_pfm(tmp_path / "folder" / "disparity.pfm"))
+    given = run(sample / "eia.png", tmp_path / "given", RunSettings(method="cost-volume", dark=str(sample / "dark.png"),
+                                                                    white=str(sample / "white.png"), progress=False))
+    assert given.metrics["input"]["fingerprint"] == one["input"]["fingerprint"]  # the same files either way

@@ -55,7 +55,7 @@ from iimdepth.iim import grid
 from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
 from iimdepth.io.atomic import (Claim, atomic_dir, check_result_dir, clean_stale_parts, kill_point, to_jsonable,
                                 write_text_atomic)
-from iimdepth.io.capture import CAPTURE_JSON, read_capture
+from iimdepth.io.capture import CAPTURE_JSON, folder_frames, read_capture
 from iimdepth.io.disparity import finite_range, write_colour_png, write_disparity_outputs, write_tiff_float
 from iimdepth.io.hci import NO_CAMERA_KINDS, decoded_views_folder, read_cfg
 from iimdepth.io.images import write_image
@@ -447,11 +447,43 @@ def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]
     return lattice, how
 
 
+def calibration_frames(path: Path, settings: RunSettings) -> tuple[str | None, str | None, list[str]]:
+    """(white, dark, notes) a capture at `path` is decoded with: those given, else for an image file each
+    missing one from the frames beside it, known by name (`iimdepth.io.capture.folder_frames`; none where
+    `path` is itself a frame). Where the folder leaves it ambiguous (two white frames) the frame is left
+    out and a note says why, as before frames were looked for."""
+    white, dark = settings.white, settings.dark
+    notes: list[str] = []
+    p = Path(path)
+    if not p.is_file() or (white is not None and dark is not None):
+        return white, dark, notes
+    try:
+        frames = folder_frames(p.parent)
+    except InputError as exc:
+        return white, dark, [f"{exc}; decoded without the frames beside {p.name}"]
+    if any(p.resolve() == f.resolve() for f in frames.calibration):
+        return white, dark, notes
+    found = {}
+    for kind, given in (("white", white), ("dark", dark)):
+        if given is None:
+            try:
+                f = frames.frame(kind)
+            except InputError as exc:
+                notes.append(f"{exc}; decoded without a {kind} frame")
+                continue
+            found[kind] = str(f) if f else None
+    return (white if white is not None else found.get("white"),
+            dark if dark is not None else found.get("dark"), notes)
+
+
 def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     """Decode a raw capture with the front end: `iimdepth.io.capture.read_capture`, then
     `iimdepth.iim.decode.decode` (lattice, flat field, pixel mapping), its ROI of usable views and the
-    brightness balance between views."""
-    capture = read_capture(path, white=settings.white, dark=settings.dark)
+    brightness balance between views. An image file without ``--white``/``--dark`` takes the frames beside
+    it, known by name (`calibration_frames`), as a batch of its folder and the napari reader
+    do (``run image.png`` decoded without them and got other views than ``run`` on its folder)."""
+    white, dark, frame_notes = calibration_frames(path, settings)
+    capture = read_capture(path, white=white, dark=dark)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         white_lattice, lattice_fit = _white_frame_lattice(capture, settings.pitch)
@@ -471,7 +503,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     n_v, n_u = meta.get("views_per_lens", lf.grid)
     lattice = meta.get("lattice", {})
     optics, optics_file = capture_optics(capture, path if path.is_dir() else path.parent)
-    notes = [str(w.message) for w in caught]
+    notes = frame_notes + [str(w.message) for w in caught]
     ome_um = ome_pixel_size_um(capture.meta["source"].get("eia") or "")
     if ome_um is not None and optics is None and not settings.optics:  # a scale, but not the one depth needs
         notes.append(f"{path}: its OME-TIFF records a pixel size of {ome_um:g} um, which does not give depth (that "
@@ -1012,7 +1044,8 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                          f"makes one)")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
-    fingerprint = input_fingerprint(src, settings.white, settings.dark, settings.optics)  # of the files as this run finds them
+    frames = calibration_frames(src, settings)[:2] if src.is_file() else (settings.white, settings.dark)
+    fingerprint = input_fingerprint(src, *frames, settings.optics)  # of the files as this run finds them
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
     check_result_dir(out, legacy=legacy_result_entries)
     # Check what can be checked before any work (the input first: choosing a method may import torch).

@@ -67,15 +67,12 @@ def load(path: str | os.PathLike):
     from iimdepth.pipeline import RunSettings, load_input
 
     p = Path(path)
-    white = dark = None
     if p.is_file():
         from iimdepth.io.capture import frames_beside
 
-        beside = frames_beside(p)
-        if beside is None:
+        if frames_beside(p) is None:
             raise InputError(f"{p}: a white or dark frame, not a capture")
-        white, dark = (str(f) if f else None for f in beside)
-    return load_input(p, RunSettings(white=white, dark=dark, progress=False))
+    return load_input(p, RunSettings(progress=False))  # an image takes the frames beside it (load_input)
 
 
 def layer_label(loaded) -> str:
