@@ -421,3 +421,15 @@ def test_an_exact_three_px_lattice_decodes_to_three_views():
     assert MIN_PITCH - PITCH_FIT_TOLERANCE < lat.pitch_x < MIN_PITCH
     lf = decode(cap)
     assert lf.grid == (3, 3) and lf.size == (24, 24)
+
+
+def test_the_ground_truth_follows_the_views_per_lens():
+    """decode with another number of views per lens than the pitch's: a view step is pitch / n, so the GT
+    (per view step) scales by native / n (audit 2026-12-23: copied unchanged, 9/7 off at --views 7)."""
+    from iimdepth.synth import generate
+
+    lf = generate(0, size=32, views=9, disparity_range=(-1.0, 1.0))
+    cap = simulate_capture(lf, seed=0)
+    cap = Capture(eia=cap.eia, white=cap.white, dark=cap.dark, meta=cap.meta, disparity=lf.disparity)
+    np.testing.assert_allclose(decode(cap).disparity, lf.disparity)
+    np.testing.assert_allclose(decode(cap, views_per_lens=7).disparity, lf.disparity * 9 / 7, rtol=1e-6)

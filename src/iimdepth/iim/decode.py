@@ -296,6 +296,11 @@ def decode(
         if key in capture.meta:
             meta[key] = capture.meta[key]
     gt = capture.disparity
+    native_u = _views_per_lens(lattice, None)[1]
+    if gt is not None and n_u != native_u:
+        # the GT is per view step of the lens sampled at its default views (floor of the pitch): with other
+        # views per lens a view step is pitch / n_u, so the same shift is native / n_u times as many steps
+        gt = (gt * np.float32(native_u / n_u)).astype(np.float32)
     if gt is not None and gt.shape != views.shape[2:4]:
         raise InputError(f"{eia_name}: the ground truth is {gt.shape[1]}x{gt.shape[0]} but the decoded views are "
                          f"{views.shape[3]}x{views.shape[2]} px (one per lens of the fitted lattice)")
