@@ -93,3 +93,19 @@ def test_a_wrong_pitch_hint_on_the_capture_is_named_in_the_error(antleg):
                 pytest.raises(InputError, match=f"near the --pitch hint {hint:g} px: check the hint, or leave --pitch out"):
             estimate_lattice(antleg.eia, pitch_hint=hint, trim_dark=False)
     assert abs(estimate_lattice(antleg.eia, pitch_hint=27.0, trim_dark=False).pitch_x - 27.5) < 0.15
+
+
+def test_run_on_all_decoded_views_reads_the_usable_ones(antleg_dir, tmp_path):
+    """decode --all-views keeps antleg's 27x27 views; run on them read all of them at interval 3 (the
+    capture's run: the usable 17x17 at 2; 0.42 px apart on average, audit 2026-12-23). It reads the usable
+    views decode recorded now, and says so."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.pipeline import RunSettings, load_input
+
+    r = CliRunner().invoke(cli, ["decode", str(antleg_dir), "--all-views", "--quiet", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output
+    loaded = load_input(tmp_path / "d" / "views", RunSettings(progress=False))
+    assert loaded.lightfield.grid == (17, 17)
+    assert any("reads the 17x17 usable views decode found (of the 27x27" in w for w in loaded.info["warnings"])

@@ -307,6 +307,13 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     params = lf.meta.get("params")
     kind_of_cfg = (params or {}).get("meta", {}).get("kind")
     decoded = _decoded_facts(params.get("iim") or {}) if kind_of_cfg == "iim-decoded" else {}
+    roi_views = (params.get("iim") or {}).get("roi_views") if decoded else None
+    if isinstance(roi_views, int) and 1 <= roi_views < min(lf.grid):
+        # `decode --all-views` kept the vignetted outer views; a capture's run reads only the usable ones
+        # (audit 2026-12-23: 27x27 views at interval 3 against the capture's 17x17 at 2, 0.42 px apart)
+        notes.append(f"{p}: reads the {roi_views}x{roi_views} usable views decode found (of the {lf.grid[0]}x"
+                     f"{lf.grid[1]} it kept), as a run of the capture does")
+        lf = lf.crop_views(roi_views)
     if decoded:  # the optics the capture had, as decode recorded them beside its views
         optics, optics_file = _decode_summary_optics(p)
         if optics is not None:
