@@ -433,3 +433,29 @@ def test_the_ground_truth_follows_the_views_per_lens():
     cap = Capture(eia=cap.eia, white=cap.white, dark=cap.dark, meta=cap.meta, disparity=lf.disparity)
     np.testing.assert_allclose(decode(cap).disparity, lf.disparity)
     np.testing.assert_allclose(decode(cap, views_per_lens=7).disparity, lf.disparity * 9 / 7, rtol=1e-6)
+
+
+def test_lattices_that_cannot_be_trusted_are_warned_about_in_decode_too(tmp_path):
+    """A capture decoded without its white frame fits the lattice on the specimen (1.9 px residual on a
+    simulated capture: views mixing lenses, no word); a white frame of another alignment was warned about
+    by run but not by decode (audit 2026-12-23)."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.errors import InputWarning
+    from iimdepth.iim.decode import EIA_FIT_MAX_RESIDUAL
+    from iimdepth.io.capture import write_capture
+    from iimdepth.synth import generate
+
+    cap = simulate_capture(generate(0, size=64, views=9), seed=0)
+    with pytest.warns(InputWarning, match="fitted on the capture itself"):
+        lf = decode(Capture(eia=cap.eia, meta=cap.meta))
+    assert lf.meta["lattice"]["residual_px"] > EIA_FIT_MAX_RESIDUAL
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InputWarning)
+        decode(cap)  # with its white frame: no warning
+    shifted = Capture(eia=np.roll(cap.eia, (4, 4), axis=(0, 1)), white=cap.white, dark=cap.dark, meta=cap.meta)
+    folder = write_capture(shifted, tmp_path / "shifted")
+    with pytest.warns(InputWarning, match="lens pitch off the white frame's lattice"):  # main() prints it
+        r = CliRunner().invoke(cli, ["decode", str(folder), "--quiet", "--out", str(tmp_path / "d")])
+    assert r.exit_code == 0, r.output

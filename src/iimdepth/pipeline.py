@@ -431,6 +431,16 @@ MAX_WHITE_OFFSET = 0.25
 _LATTICES: dict[tuple, Any] = {}
 
 
+def warn_white_frame_offset(eia: np.ndarray, lattice: Any, name: Any) -> None:
+    """An `InputWarning` where the capture's lenses sit more than `MAX_WHITE_OFFSET` of a pitch off the
+    white frame's `lattice` (e.g. a white frame of another sensor area or setup); `run` and `decode`."""
+    off = grid.lattice_offset(eia, lattice)
+    if off > MAX_WHITE_OFFSET:
+        warnings.warn(f"{name}: its lenses sit {off:.2f} of a lens pitch off the white frame's lattice "
+                      f"(a white frame of the same setup: under 0.15); is the white frame from the same "
+                      f"sensor area and alignment?", InputWarning, stacklevel=3)
+
+
 def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]:
     """(the lattice of `capture`'s white frame, ``"reused"`` or ``"fitted"``), from `_LATTICES` when the
     same file was fitted before in this process; (None, None) where the white frame is no file (decode
@@ -495,11 +505,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
         warnings.simplefilter("always")
         white_lattice, lattice_fit = _white_frame_lattice(capture, settings.pitch)
         if white_lattice is not None:
-            off = grid.lattice_offset(capture.eia, white_lattice)
-            if off > MAX_WHITE_OFFSET:  # e.g. a white frame of another sensor area or setup
-                warnings.warn(f"{path}: its lenses sit {off:.2f} of a lens pitch off the white frame's lattice "
-                              f"(a white frame of the same setup: under 0.15); is the white frame from the same "
-                              f"sensor area and alignment?", InputWarning, stacklevel=2)
+            warn_white_frame_offset(capture.eia, white_lattice, path)
         full = decode(capture, lattice=white_lattice, pitch=settings.pitch,
                       n_star=settings.n_views, progress=settings.progress and sys.stderr.isatty())
     lf = roi(full)

@@ -71,6 +71,10 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     lf = decode(cap, lattice=given, pitch=pitch, views_per_lens=views_per_lens, roi_threshold=roi_threshold,
                 progress=not quiet)
     lat = Lattice.from_dict(lf.meta["lattice"])
+    if cap.white is not None and lattice_file is None:  # as run checks it: a white frame of another setup
+        from iimdepth.pipeline import warn_white_frame_offset
+
+        warn_white_frame_offset(cap.eia, lat, capture)
     click.echo(
         f"lattice: pitch {lat.pitch_x:.3f} x {lat.pitch_y:.3f} px, rotation {lat.rotation_deg:.3f} deg, "
         f"{lat.n_lenses[0]}x{lat.n_lenses[1]} lenses, residual {lat.residual_px:.2f} px; "

@@ -24,6 +24,10 @@ from iimdepth.errors import InputError
 from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
+#: A lattice fitted on a capture without its white frame whose lens centres sit further than this (px RMS)
+#: from it is warned about: simulated captures fitted so left 1.9-2.6 px (pitch off by 0.12 px, a lens row
+#: lost; views at 16 dB against 44 dB with the white frame), the real antleg capture 0.17 (2026-12-23).
+EIA_FIT_MAX_RESIDUAL = 0.5
 #: Views whose white level (relative to the centre view) is at least this are "usable" (the ROI).
 ROI_THRESHOLD = 0.5
 
@@ -318,6 +322,16 @@ def _fit_or_check_lattice(capture, lattice, pitch, eia_name: str, white_name: st
             lattice = estimate_lattice(capture.white, pitch_hint=pitch, name=white_name)
         else:
             lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name=eia_name)
+            if lattice.residual_px > EIA_FIT_MAX_RESIDUAL:  # the specimen, not the lenses, shapes such a fit
+                import warnings
+
+                from iimdepth.errors import InputWarning
+
+                warnings.warn(f"{eia_name}: the lens lattice fitted on the capture itself (no white frame) leaves "
+                              f"{lattice.residual_px:.2f} px RMS between the lens centres it found and the lattice "
+                              f"(more than {EIA_FIT_MAX_RESIDUAL} px: the specimen shaped the fit): views may "
+                              f"mix neighbouring lenses; give --white",
+                              InputWarning, stacklevel=3)
     elif isinstance(lattice, dict):
         lattice = Lattice.from_dict(lattice)
     if not isinstance(lattice, Lattice):
