@@ -252,3 +252,33 @@ def test_barely_trained_weights_are_named_where_they_run(tmp_path):
     res = run(folder, tmp_path / "out", RunSettings(method="epiorm", progress=False))
     assert any("barely trained" in w for w in res.metrics["input"]["warnings"])
     assert res.metrics["compute"]["weights"]["validation"]["step"] == 300
+
+
+@shipped
+def test_predict_on_a_small_grid_points_to_run_and_its_colour_figure_clips_percentiles(tmp_path, monkeypatch):
+    """predict suggested '--method cost-volume --views 3', options it does not have; its colour figure used
+    the full range where README (File formats) and run use the 0.5-99.5 percentiles (audit 2026-12-23)."""
+    from click.testing import CliRunner
+
+    import iimdepth.io.disparity as disp
+    from iimdepth.cli import cli
+    from iimdepth.io.hci import write_hci
+    from iimdepth.io.pfm import read_pfm
+    from iimdepth.synth import generate
+
+    small = write_hci(generate(1, size=32, views=3), tmp_path / "small")
+    r = CliRunner().invoke(cli, ["predict", str(small), "--quiet", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "'iimdepth run --method cost-volume --views N'" in r.output
+    assert "e.g. --method" not in r.output
+    seen, orig = {}, disp.write_disparity_outputs
+
+    def spy(d, out, *args, **kwargs):  # predict imports it from the module when it runs
+        seen["range"] = kwargs.get("value_range")
+        return orig(d, out, *args, **kwargs)
+
+    monkeypatch.setattr(disp, "write_disparity_outputs", spy)
+    scene = write_hci(generate(2, size=48, views=9), tmp_path / "scene")
+    r = CliRunner().invoke(cli, ["predict", str(scene), "--quiet", "--out", str(tmp_path / "p")])
+    assert r.exit_code == 0, r.output
+    d = read_pfm(tmp_path / "p" / "disparity.pfm")
+    assert seen["range"] == pytest.approx(tuple(np.percentile(d, [0.5, 99.5])), rel=1e-5)

@@ -293,3 +293,14 @@ def test_a_tiff_of_two_images_warns_as_iimdepth_does(tmp_path):
     with pytest.warns(InputWarning, match="holds 2 images; read the first"):
         a = read_raw(tmp_path / "two.tif")
     assert a.shape == (6, 7) and int(a[0, 0]) == 3
+
+
+def test_a_16_bit_map_reads_back_within_half_a_step(tmp_path):
+    """write_png16 quantised float32 maps in float32 arithmetic: 268 of antinous' pixels one code off
+    (0.504 of a step, audit 2026-12-23); in float64 every pixel is within scale / 2."""
+    from iimdepth.io.disparity import read_png16, write_png16
+
+    a = (np.random.default_rng(1).random((512, 512)) * 7.5 - 4).astype(np.float32)
+    b = read_png16(write_png16(tmp_path / "d.png", a))
+    scale = json.loads((tmp_path / "d.png.json").read_text())["scale"]
+    assert np.abs(b.astype(np.float64) - a).max() <= 0.5 * scale * (1 + 1e-3)

@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> None:
     # beside our message about the same file: the command line keeps its own one line
     import logging
 
-    logging.getLogger("tifffile").setLevel(logging.ERROR)
+    logging.getLogger("tifffile").setLevel(logging.CRITICAL)
     try:
         cli.main(args=argv, prog_name="iimdepth")
     except SystemExit as exc:

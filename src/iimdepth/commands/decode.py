@@ -60,6 +60,8 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         if detect_input(capture) in ("hci", "views"):
             raise InputError(f"{capture}: a folder of light-field views, already decoded; decode takes a raw EIA "
                              f"capture (use 'iimdepth run' or 'iimdepth predict' on views)")
+    if no_balance and balance == "on":  # before the decode (it was refused after the whole lattice fit)
+        raise InputError("--no-balance and --balance on contradict each other")
     cap = read_capture(capture, white=white, dark=dark, white_level=white_level)
     from iimdepth.pipeline import capture_optics
 
@@ -82,8 +84,6 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         f"usable {lf.meta['roi_views']}x{lf.meta['roi_views']}, star interval {lf.meta['star_interval']}",
         err=True,
     )
-    if no_balance and balance == "on":
-        raise InputError("--no-balance and --balance on contradict each other")
     balanced = wants_balance("off" if no_balance else balance, lf)
     if balanced:
         lf = balance_views(lf)

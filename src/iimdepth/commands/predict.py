@@ -64,7 +64,7 @@ def _predict(input_path, out_dir, weights, interval, precision, tile, device, pa
     """The work of `command` once --out is claimed: (disparity, seconds, interval, method, light field, paths)."""
     from iimdepth.errors import InputError, naming
     from iimdepth.io.atomic import atomic_dir
-    from iimdepth.io.disparity import write_disparity_outputs
+    from iimdepth.io.disparity import finite_range, write_disparity_outputs
     from iimdepth.io.views import read_lightfield
     from iimdepth.models.inference import CNNMethod
 
@@ -99,8 +99,14 @@ def _predict(input_path, out_dir, weights, interval, precision, tile, device, pa
         used = method_interval(method, lf, interval)
         d = method.estimate(lf, interval=used)
     except InputError as exc:  # e.g. a view grid too small for the network's star: name the input
-        raise naming(input_path, exc) from None
+        text = str(exc)
+        if " (--views " in text:  # run's hint: predict has no --views or --method; say where they are
+            text = text[:text.index(" (--views ")] + ("; predict runs a network that reads that star, 'iimdepth run "
+                                                      "--method cost-volume --views N' reads smaller grids")
+        raise naming(input_path, InputError(text)) from None
     dt = time.perf_counter() - t0
     with atomic_dir(out_dir, overwrite=True, manifest=True) as tmp:  # the folder is the result, whole
-        paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(d, tmp).items()}
+        # the colour figure's scale: the 0.5-99.5 percentiles, as run's (README, "File formats")
+        paths = {k: Path(out_dir) / p.name for k, p in write_disparity_outputs(
+            d, tmp, value_range=finite_range(d, percentile=0.5)).items()}
     return d, dt, used, method, lf, paths

@@ -52,7 +52,8 @@ def write_png16(path: str | os.PathLike, a: np.ndarray, *, value_range: tuple[fl
     if value_range is not None:
         lo, hi = min(lo, float(value_range[0])), max(hi, float(value_range[1]))
     scale = (hi - lo) / 65534.0  # 0 is kept for non-finite pixels
-    q = np.where(np.isfinite(a), np.rint((np.clip(a, lo, hi) - lo) / scale) + 1, 0).astype(np.uint16)
+    a64 = a.astype(np.float64)  # float32 arithmetic rounded 268 of antinous' pixels to the next code (0.504 step)
+    q = np.where(np.isfinite(a64), np.rint((np.clip(a64, lo, hi) - lo) / scale) + 1, 0).astype(np.uint16)
     info = {"offset": lo - scale, "scale": scale, "nodata": 0,
             "decode": "value = offset + scale * pixel (pixel 0 = no data)"}
     write_image(path, q)
