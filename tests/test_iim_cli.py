@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -56,7 +57,12 @@ def test_decode_writes_views_lattice_sheet_overlay(capture_dir, tmp_path):
     assert r.exit_code == 0, r.output
     assert json.loads((again / "lattice.json").read_text())["offset"] == lat["offset"]
     assert not json.loads((again / "decode.json").read_text())["flat_field"]
-    assert not json.loads((again / "decode.json").read_text())["balanced"]
+    again_summary = json.loads((again / "decode.json").read_text())
+    assert not again_summary["balanced"]
+    # what was asked for and where the lattice came from are recorded (audit 2026-12-23: nowhere)
+    assert again_summary["lattice_source"] == str((out / "lattice.json").resolve())
+    assert again_summary["options"]["balance"] == "off" and again_summary["options"]["roi_threshold"] == 0.5
+    assert Path(again_summary["frames"]["eia"]).is_absolute()
     assert _run("decode", capture_dir, "--out", tmp_path / "x", "--no-balance", "--balance", "on").exit_code == 2
 
 

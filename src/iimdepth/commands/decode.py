@@ -91,7 +91,13 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     summary = {k: v for k, v in lf.meta.items() if k not in ("lattice",)}
     summary["written_views"] = list(kept.grid)
     summary["balanced"] = balanced
-    summary["frames"] = {k: cap.meta["source"].get(k) for k in ("eia", "white", "dark")}
+    # absolute: the record is read from elsewhere (run on the views, info); and what was asked for
+    summary["frames"] = {k: (str(Path(v).resolve()) if v else v)
+                         for k, v in ((k, cap.meta["source"].get(k)) for k in ("eia", "white", "dark"))}
+    summary["lattice_source"] = (str(Path(lattice_file).resolve()) if lattice_file is not None
+                                 else "fitted on the white frame" if cap.white is not None else "fitted on the capture")
+    summary["options"] = {"roi_threshold": roi_threshold, "views_per_lens": views_per_lens, "all_views": all_views,
+                          "balance": "off" if no_balance else balance, "bits": int(bits), "pitch_hint": pitch}
     summary["optics"] = ({**optics.to_dict(), "file": optics_file} if optics is not None else None)
     frame = cap.white if cap.white is not None else cap.eia
     params = {
