@@ -247,3 +247,20 @@ def test_ctrl_c_exits_130_without_the_interpreter_teardown(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode == 130 and "iimdepth: interrupted" in r.stderr
     assert not (tmp_path / "teardown").exists()
+
+
+def test_info_describes_decodes_lattice_and_record(tmp_path):
+    """`info lattice.json` / `decode.json` were refused as unknown .json files (audit 2026-12-23)."""
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.capture import write_capture
+    from iimdepth.synth import generate
+
+    cap = write_capture(simulate_capture(generate(0, size=32, views=9), seed=0), tmp_path / "cap")
+    assert run_cli("decode", cap, "--quiet", "--out", tmp_path / "d").returncode == 0
+    r = run_cli("info", tmp_path / "d" / "lattice.json")
+    assert r.returncode == 0 and "lens lattice (iimdepth decode" in r.stdout and "pitch 9.000 x 9.000 px" in r.stdout
+    r = run_cli("info", tmp_path / "d" / "decode.json")
+    assert r.returncode == 0 and "9x9 views per lens" in r.stdout and "flat field yes" in r.stdout, r.stdout
+    (tmp_path / "x.json").write_text("{}")
+    r = run_cli("info", tmp_path / "x.json")
+    assert r.returncode == 2 and "does not describe .json files" in r.stderr

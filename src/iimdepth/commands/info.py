@@ -21,6 +21,37 @@ def _range(a) -> str:
     return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g}{rest})"
 
 
+def _num(v) -> str:
+    """A number of a record as people read it (4 significant digits), anything else as it is."""
+    return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+
+
+def _describe_decode_record(path: Path) -> list[str]:
+    """``lattice.json`` / ``decode.json`` of `iimdepth decode`: the lattice, or what the decode did."""
+    import json
+
+    from iimdepth.errors import InputError
+    from iimdepth.iim.grid import Lattice
+
+    if path.name == "lattice.json":
+        lat = Lattice.load(path)
+        return [f"kind: lens lattice (iimdepth decode; decode --lattice reuses it): pitch {lat.pitch_x:.3f} x "
+                f"{lat.pitch_y:.3f} px, rotation {lat.rotation_deg:.3f} deg, {lat.n_lenses[0]}x{lat.n_lenses[1]} "
+                f"lenses, residual {lat.residual_px:.2f} px, image {lat.image_shape[1]}x{lat.image_shape[0]} px"]
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+        n, roi, k = d["views_per_lens"], d["roi_views"], d["star_interval"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(f"{path}: not the decode.json of iimdepth decode ({type(exc).__name__}: {exc})") from None
+    frames = d.get("frames") or {}
+    star = f"star interval {k}" if k else f"no star of {d.get('n_star', 9)} views fits"
+    return [f"kind: decode record (iimdepth decode): {n[0]}x{n[1]} views per lens, {roi}x{roi} usable, "
+            f"{star}; views written {'x'.join(map(str, d.get('written_views', [])))}; flat field "
+            f"{'yes' if d.get('flat_field') else 'no'}, balanced {'yes' if d.get('balanced') else 'no'}",
+            f"frames: capture {frames.get('eia')}; white {frames.get('white') or 'none'}; dark "
+            f"{frames.get('dark') or 'none'}"]
+
+
 def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
     """A run's metrics.json: what it ran on, with which method, and its main figures."""
     import json
@@ -35,7 +66,7 @@ def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
     lines = [f"kind: {'result folder' if folder else 'metrics.json'} of an iimdepth run ({m.get('status')}, "
              f"iimdepth {m.get('iimdepth_version')})",
              f"input: {inp.get('path')} ({inp.get('kind')}); method {method.get('name')} ({method.get('choice')})",
-             f"depth: {depth.get('min')} .. {depth.get('max')} {depth.get('unit')}"]
+             f"depth: {_num(depth.get('min'))} .. {_num(depth.get('max'))} {depth.get('unit')}"]
     c = m.get("consistency") or {}
     if c.get("heldout_views_mae") is not None:
         lines.append(f"held-out views MAE: {c['heldout_views_mae']:.5f}")
@@ -53,6 +84,7 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     from iimdepth.io.images import IMAGE_SUFFIXES
+    from iimdepth.io.hci import DECODE_SUMMARY
     from iimdepth.pipeline import METRICS_NAME
 
     lines: list[str] = [f"path: {path}"]
@@ -72,10 +104,12 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
         cloud = read_ply(path)
         return lines + [f"kind: PLY point cloud, {len(cloud):,} points", f"x, y, z: {_range(cloud.points[:, 0])}; "
                         f"{_range(cloud.points[:, 1])}; {_range(cloud.points[:, 2])} {cloud.unit or ''}".rstrip()]
+    if path.is_file() and path.name in ("lattice.json", DECODE_SUMMARY):
+        return lines + _describe_decode_record(path)
     if path.is_file() and path.suffix.lower() not in (*IMAGE_SUFFIXES, ".pfm", ".safetensors"):
         raise InputError(f"{path}: info does not describe {path.suffix or 'extension-less'} files (it describes "
-                         f"light-field folders, captures, run results and their metrics.json, images, PFM and "
-                         f"OME-TIFF maps, .ply clouds and .safetensors weights)")
+                         f"light-field folders, captures, run results and their metrics.json, decode's lattice.json "
+                         f"and decode.json, images, PFM and OME-TIFF maps, .ply clouds and .safetensors weights)")
     if path.is_dir():
         from iimdepth.io.views import read_lightfield
         from iimdepth.io.inputs import detect_input
