@@ -147,8 +147,7 @@ def _run_pooled(todo: list[tuple[str, str, dict]], scheduler: str, workers: int,
     """The batch's jobs on `scheduler`, each one's result as it finishes.
 
     A process pool breaks as a whole when one worker dies (killed, out of memory): every job not yet
-    finished then fails with it, though only one was running there (audit 2026-12-23: one ``kill -9``
-    failed 5 of 6 captures). Those jobs run again on a fresh pool; where that one breaks too, each job left
+    finished then fails with it, though only one was running there. Those jobs run again on a fresh pool; where that one breaks too, each job left
     runs alone in a pool of its own, so that a crash is blamed on the job that caused it. (Dask reschedules
     the tasks of a lost worker itself.)"""
     from concurrent.futures.process import BrokenProcessPool

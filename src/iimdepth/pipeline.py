@@ -310,7 +310,6 @@ def load_input(path: str | os.PathLike, settings: RunSettings) -> LoadedInput:
     roi_views = (params.get("iim") or {}).get("roi_views") if decoded else None
     if isinstance(roi_views, int) and 1 <= roi_views < min(lf.grid):
         # `decode --all-views` kept the vignetted outer views; a capture's run reads only the usable ones
-        # (audit 2026-12-23: 27x27 views at interval 3 against the capture's 17x17 at 2, 0.42 px apart)
         notes.append(f"{p}: reads the {roi_views}x{roi_views} usable views decode found (of the {lf.grid[0]}x"
                      f"{lf.grid[1]} it kept), as a run of the capture does")
         lf = lf.crop_views(roi_views)
@@ -478,7 +477,7 @@ def calibration_frames(path: Path, settings: RunSettings) -> tuple[str | None, s
         frames = folder_frames(p.parent)
     except InputError as exc:
         return white, dark, [f"{exc}; decoded without the frames beside {p.name}"]
-    if any(p.resolve() == f.resolve() for f in frames.calibration):
+    if frames.holds_frame(p):
         return white, dark, notes
     found = {}
     for kind, given in (("white", white), ("dark", dark)):
@@ -1033,6 +1032,12 @@ def is_finished(out_dir: str | os.PathLike, settings: dict | None = None, finger
     return comparable(record.get("settings", {})) == comparable(settings)
 
 
+def _warn(loaded: LoadedInput, note: str | None) -> None:
+    """Add `note`, where there is one, to the warnings the run records (metrics.json) and prints."""
+    if note:
+        loaded.info.setdefault("warnings", []).append(note)
+
+
 def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settings: RunSettings | None = None) -> RunResult:
     """The main job: from a capture or a folder of views to depth, point clouds, renders and a report.
 
@@ -1086,30 +1091,23 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                     lf = dataclasses.replace(lf, disparity=None, depth=None)
         optics, optics_source = resolve_optics(loaded, user_optics, settings.optics)
         view_step = view_step_px(loaded, optics)
-        gt_note = ground_truth_beyond_range(lf, method)
-        if gt_note:
-            loaded.info.setdefault("warnings", []).append(gt_note)
         from iimdepth.models.inference import barely_trained_note  # no torch import
 
-        weights_note = barely_trained_note((getattr(method, "compute", None) or {}).get("weights"))
-        if weights_note:
-            loaded.info.setdefault("warnings", []).append(weights_note)
+        gt_note = ground_truth_beyond_range(lf, method)
+        _warn(loaded, gt_note)
+        _warn(loaded, barely_trained_note((getattr(method, "compute", None) or {}).get("weights")))
         with stages("estimate"):
             raw, interval, confidence = estimate(method, lf, settings, source=str(src))
         centre = lf.centre_view
         with stages("refine"):
             disp, wmf_radius = refine(raw, lf, settings)
-        wmf_note = wide_filter_note(wmf_radius, lf.size) if settings.wmf else None
-        if wmf_note:
-            loaded.info.setdefault("warnings", []).append(wmf_note)
+        _warn(loaded, wide_filter_note(wmf_radius, lf.size) if settings.wmf else None)
         with stages("depth"):
             depth, xyz = to_depth(disp, optics, view_step)
         with stages("reconstruct"):
             clouds = reconstruct(xyz, centre, settings, unit=optics.unit, confidence=confidence)
             # on the pixels with signal (`clouds.signal`); the GT's own warning, where there is one, says it exactly
-            edge_note = None if gt_note else estimate_at_range_edge(raw, method, interval, clouds.signal)
-            if edge_note:
-                loaded.info.setdefault("warnings", []).append(edge_note)
+            _warn(loaded, None if gt_note else estimate_at_range_edge(raw, method, interval, clouds.signal))
             if clouds.no_depth > 0.05 * (len(clouds.cloud) + clouds.no_depth):
                 loaded.info.setdefault("warnings", []).append(
                     f"{100 * clouds.no_depth / (len(clouds.cloud) + clouds.no_depth):.1f} % of the pixels have no "
@@ -1160,8 +1158,8 @@ def _for_display(a: np.ndarray) -> np.ndarray:
 
 def shared_colour_range(*maps: np.ndarray | None) -> tuple[float, float] | None:
     """One colour scale (0.5..99.5 percentiles of the finite values of all `maps`, None ones skipped) for
-    the raw, filtered and GT disparity figures, so that they compare by eye: the GT's values are in it,
-    or a GT beyond the estimate's range was painted clipped to it (audit 2026-12-23: 91 % of a scene)."""
+    the raw, filtered and GT disparity figures, so that they compare by eye; the GT's values are in it, or a
+    GT beyond the estimate's range would be painted clipped to it."""
     values = [a[np.isfinite(a)] for a in maps if a is not None]
     both = np.concatenate(values) if values else np.empty(0, np.float32)
     return finite_range(both, percentile=0.5) if both.size else None

@@ -171,6 +171,7 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
     optics = result.get("optics", {})
     m = result.get("metrics", {})
     pc = result.get("point_cloud", {})
+    searched = _range_line(method)
     unit = optics.get("unit", "")
     parts = [
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>",
@@ -188,7 +189,7 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
             ("view size (H x W px)", " x ".join(str(x) for x in inp.get("size", []))),
             ("star", f"{method.get('n_views', '')} views per direction at interval {method.get('interval', '')}"),
             ("weighted median filter", _wmf_line(result.get("wmf") or {})),
-            *([("searched disparity range (px per view step)", _range_line(method))] if _range_line(method) else []),
+            *([("searched disparity range (px per view step)", searched)] if searched else []),
             ("optics", f"{optics.get('name', optics.get('kind', ''))} ({optics.get('source', '')})"),
             (f"depth range [{unit}]", f"{_fmt(result.get('depth', {}).get('min'))} .. "
                                       f"{_fmt(result.get('depth', {}).get('max'))}"),

@@ -25,8 +25,7 @@ from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
 #: A lattice fitted on a capture without its white frame whose lens centres sit further than this (px RMS)
-#: from it is warned about: simulated captures fitted so left 1.9-2.6 px (pitch off by 0.12 px, a lens row
-#: lost; views at 16 dB against 44 dB with the white frame), the real antleg capture 0.17 (2026-12-23).
+#: from it is warned about: the specimen, not the lenses, shaped the fit (measured: docs/decisions.md).
 EIA_FIT_MAX_RESIDUAL = 0.5
 #: Views whose white level (relative to the centre view) is at least this are "usable" (the ROI).
 ROI_THRESHOLD = 0.5

@@ -40,9 +40,8 @@ from iimdepth.errors import InputError
 #: The smallest lens pitch (px) that the decoder accepts.
 MIN_PITCH = 3.0
 #: How far below an integer a *fitted* pitch may land and still count as it: the smallest pitch accepted is
-#: `MIN_PITCH` minus this, and the decoder's default view count is ``floor(pitch + this)`` (an exact 3 px
-#: lattice of 24 lenses, `synth --size 24 --views 3 --eia`, fits at 2.9987 px and was refused; a 9 px one
-#: fitted at 8.9985 would have given 8 views; a view 0.01 px wider than the lens pitch is harmless).
+#: `MIN_PITCH` minus this, and the decoder's default view count is ``floor(pitch + this)`` (exact lattices
+#: fit a little below their pitch: docs/decisions.md; a view 0.01 px wider than the lens pitch is harmless).
 PITCH_FIT_TOLERANCE = 0.01
 #: A regular-lattice residual (px RMS) above which a smooth distortion of the lens centres is fitted.
 DISTORTION_MIN_PX = 0.1

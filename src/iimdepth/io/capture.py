@@ -58,6 +58,10 @@ class FolderFrames:
     def calibration(self) -> list[Path]:
         return self.whites + self.darks
 
+    def holds_frame(self, path: str | os.PathLike) -> bool:
+        """Whether `path` is one of the folder's white or dark frames (then it is no capture)."""
+        return any(Path(path).resolve() == f.resolve() for f in self.calibration)
+
     def frame(self, kind: str) -> Path | None:
         """The folder's one ``"white"`` or ``"dark"`` frame (None if it has none); `InputError` when
         several names qualify (the caller asks only where no frame was given explicitly)."""
@@ -134,7 +138,7 @@ def frames_beside(image: str | os.PathLike) -> tuple[Path | None, Path | None] |
     """
     image = Path(image)
     frames = folder_frames(image.parent)
-    if any(image.resolve() == f.resolve() for f in frames.calibration):
+    if frames.holds_frame(image):
         return None
     return frames.frame("white"), frames.frame("dark")
 

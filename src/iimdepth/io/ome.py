@@ -114,8 +114,7 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
 
     Anything else is refused in one line rather than read wrongly: no ``Image``, a physical size that is
     not a positive number, X and Y sizes that differ (the maps have square pixels: one lens), a unit
-    other than nm, µm or mm, planes or channels beyond one (audit 2026-12-23: the Y size was ignored,
-    NaN and negative sizes became napari scales, malformed annotations raised)."""
+    other than nm, µm or mm, planes or channels beyond one (napari would take such sizes as its scale)."""
     import tifffile
 
     path = Path(path)
@@ -127,9 +126,8 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
             ome = tifffile.xml2dict(tif.ome_metadata).get("OME") or {}
     except (OSError, ValueError, KeyError, tifffile.TiffFileError) as exc:
         raise InputError(f"{path}: cannot be read as an OME-TIFF ({exc})") from None
-    images = ome.get("Image")
-    image = (images[0] if images else None) if isinstance(images, list) else images
-    if not isinstance(image, dict) or not isinstance(image.get("Pixels"), dict):
+    image = _first_image(ome)
+    if image is None:
         raise InputError(f"{path}: its OME-XML describes no image (no Image/Pixels element)")
     pixels = image["Pixels"]
     info: dict[str, Any] = {"quantity": image.get("Name"), "unit": None,
@@ -164,12 +162,19 @@ def ome_pixel_size_um(path: str | os.PathLike) -> float | None:
         return None
     try:
         with tifffile.TiffFile(path) as tif:
-            ome = tifffile.xml2dict(tif.ome_metadata).get("OME") or {} if tif.is_ome else {}
-        images = ome.get("Image")
-        image = (images[0] if images else {}) if isinstance(images, list) else images or {}
-        return _pixel_size_um(image.get("Pixels") or {}, path)
+            if not tif.is_ome:
+                return None
+            image = _first_image(tifffile.xml2dict(tif.ome_metadata).get("OME") or {})
+        return None if image is None else _pixel_size_um(image["Pixels"], path)
     except (OSError, ValueError, KeyError, AttributeError, TypeError, InputError, tifffile.TiffFileError):
         return None
+
+
+def _first_image(ome: dict) -> dict | None:
+    """The first ``Image`` of parsed OME-XML that has a ``Pixels`` element, None where there is none."""
+    images = ome.get("Image")
+    image = (images[0] if images else None) if isinstance(images, list) else images
+    return image if isinstance(image, dict) and isinstance(image.get("Pixels"), dict) else None
 
 
 def _pixel_size_um(pixels: dict, path: Path) -> float | None:

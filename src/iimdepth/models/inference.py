@@ -72,9 +72,9 @@ def save_weights(model, path: str | os.PathLike, *, meta: dict | None = None, dt
     return path
 
 
-#: Weights whose last recorded validation BadPix(0.07) is at least this (%) are barely trained: on
-#: antinous, the shipped networks' validation scene, even the best constant map scores 86.6 % (MSE x100
-#: 625), while the shipped EPI-ORM and EPINET score 99.5 and 97.9 % (2026-12-23). `run` and `predict` warn.
+#: Weights whose last recorded validation BadPix(0.07) is at least this (%) are barely trained: worse than
+#: the best constant map on antinous, the shipped networks' validation scene (docs/decisions.md). `run` and
+#: `predict` warn.
 BARELY_TRAINED_BADPIX = 95.0
 
 
