@@ -254,6 +254,20 @@ def test_barely_trained_weights_are_named_where_they_run(tmp_path):
     assert res.metrics["compute"]["weights"]["validation"]["step"] == 300
 
 
+def test_one_line_for_a_network_s_weights_in_every_command():
+    """run, predict, the report and evaluate's results.md describe a network's weights by one function
+    (they were four f-strings, and the report's left out the width)."""
+    from iimdepth.models.inference import describe_weights
+
+    val = {"mse_x100": 15.94, "badpix_0.07": 60.5, "step": 6500, "of_steps": 6500}
+    w = {"file": "cnn3d2d.safetensors", "width": 1.0, "choice": "--weights paper", "validation": val}
+    assert describe_weights(w) == ("cnn3d2d.safetensors (width 1; --weights paper); MSE x100 15.94, "
+                                   "BadPix(0.07) 60.5 % in its last validation (step 6500, the saved state)")
+    assert describe_weights(w, validation=False) == "cnn3d2d.safetensors (width 1; --weights paper)"
+    assert describe_weights({"file": "x.safetensors", "width": 0.5}) == "x.safetensors (width 0.5)"
+    assert describe_weights({}) == "the network"  # a record without a file still reads as a sentence
+
+
 @shipped
 def test_predict_on_a_small_grid_points_to_run_and_its_colour_figure_clips_percentiles(tmp_path, monkeypatch):
     """predict suggested '--method cost-volume --views 3', options it does not have; its colour figure used

@@ -755,8 +755,10 @@ def write_results(
         "ground-truth row: with the first method's star). BadPix 0.07, 80 % most confident: of the pixels "
         "whose confidence is in the top 80 % (methods that give one).\n"
     )
+    from iimdepth.models.inference import describe_weights
+
     for name, w in (ev.settings.get("networks") or {}).items():
-        md += f"\nNetwork of {name}: {w['file']} (width {w['width']:g}; {w['choice']}).\n"
+        md += f"\nNetwork of {name}: {_md_cell(describe_weights(w))}.\n"
     per_scene = ev.settings.get("scene_settings") or {}
     if per_scene:
         md += "\nPer scene: " + "; ".join(

@@ -138,14 +138,6 @@ def _range_line(method: dict) -> str | None:
     return f"{_fmt(rng[0])} .. {_fmt(rng[1])} ({why})" if rng and len(rng) == 2 else None
 
 
-def _weights_line(w: dict) -> str:
-    """The network's weights file, why it was chosen and its last recorded validation."""
-    from iimdepth.models.inference import describe_validation
-
-    val = w.get("validation")
-    return f"{w.get('file', '')} ({w.get('choice', '')}){'; ' + describe_validation(val) if val else ''}"
-
-
 def _left_out_line(pc: dict) -> str:
     """How many pixels the point clouds leave out, and by which rule."""
     why = (f"below {_fmt(pc.get('min_signal'))} of the way from background to signal"
@@ -164,6 +156,8 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
     figure_dir : path, optional
         Folder holding the `FIGURES` files; those present are embedded.
     """
+    from iimdepth.models.inference import describe_weights
+
     if not isinstance(result, dict):
         raise InputError(f"result must be a dict of run metrics, got {type(result).__name__}")
     inp = result.get("input", {})
@@ -196,7 +190,7 @@ def build_report(result: dict, figure_dir: str | os.PathLike | None = None) -> s
             (f"depth mean / median [{unit}]", f"{_fmt(result.get('depth', {}).get('mean'))} / "
                                               f"{_fmt(result.get('depth', {}).get('median'))}"),
             ("compute", _compute_line(result.get("compute") or {})),
-            *([("network weights", _weights_line(result["compute"]["weights"]))]
+            *([("network weights", describe_weights(result["compute"]["weights"]))]
               if (result.get("compute") or {}).get("weights") else []),
             ("points / dense points", f"{_fmt(pc.get('points'))} / {_fmt(pc.get('dense_points'))} "
                                       f"({_fmt(pc.get('densify_ratio'))}x)"),

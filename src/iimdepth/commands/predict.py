@@ -44,12 +44,12 @@ def command(input_path: Path, out_dir: Path, weights: str, interval: int | None,
         d, dt, used, method, lf, paths = _predict(input_path, out_dir, weights, interval, precision, tile, device,
                                                   pattern, tta, quiet)
     w = method.compute["weights"]
-    click.echo(f"{method.name} ({w['file']}, width {w['width']:g}; {w['choice']}): disparity "
+    from iimdepth.models.inference import barely_trained_note, describe_weights
+
+    click.echo(f"{method.name} ({describe_weights(w, validation=False)}): disparity "
                f"{d.min():.3f} .. {d.max():.3f} px per view step in {dt:.2f} s ({method.precision}, star "
                f"interval {used}{', 8-fold TTA' if tta else ''}); wrote "
                + ", ".join(str(p) for p in paths.values()))
-    from iimdepth.models.inference import barely_trained_note
-
     note = barely_trained_note(w)
     if note:
         click.echo(f"iimdepth: warning: {note}", err=True)

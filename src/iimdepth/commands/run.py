@@ -126,10 +126,9 @@ def command(input_path, out_dir, white, dark, optics, method, method_options, wm
 
         w = compute.get("weights") or {}
         if w:
-            from iimdepth.models.inference import describe_validation
+            from iimdepth.models.inference import describe_weights
 
-            val = f"; {describe_validation(w['validation'])}" if w.get("validation") else ""
-            click.echo(f"  network {w['file']} (width {w['width']:g}; {w['choice']}{val})")
+            click.echo(f"  network {describe_weights(w)}")
         click.echo(f"  network on {describe(compute)}")
     d = m["depth"]
     click.echo(f"  depth {d.get('min', float('nan')):.4g} .. {d.get('max', float('nan')):.4g} {d['unit']}; "

@@ -99,6 +99,18 @@ def describe_validation(val: dict) -> str:
     return f"MSE x100 {val['mse_x100']:.2f}, BadPix(0.07) {val['badpix_0.07']:.1f} % in its last validation{when}"
 
 
+def describe_weights(weights: dict, *, validation: bool = True) -> str:
+    """One line for a network's weights (`CNNMethod.compute`'s ``weights``), the same in `run`, `predict`,
+    the report and `evaluate`'s results.md: ``cnn3d2d.safetensors (width 1; --weights paper); MSE x100
+    15.94, BadPix(0.07) 60.5 % in its last validation (...)``; the validation where recorded and asked for."""
+    width = weights.get("width")
+    inner = "; ".join(p for p in (f"width {width:g}" if isinstance(width, (int, float)) else "",
+                                   weights.get("choice") or "") if p)
+    line = f"{weights.get('file') or 'the network'}{f' ({inner})' if inner else ''}"
+    val = weights.get("validation") if validation else None
+    return f"{line}; {describe_validation(val)}" if val else line
+
+
 def barely_trained_note(weights: dict) -> str | None:
     """A warning for weights (`CNNMethod.compute`'s ``weights``) whose recorded validation BadPix(0.07) is at
     least `BARELY_TRAINED_BADPIX`: their maps are no measurement. None otherwise."""
