@@ -538,6 +538,18 @@ def test_one_line_joins_a_librarys_multi_line_message():
                                 "(-215:Assertion failed); !buf.empty() in function 'imdecode_'")
 
 
+
+def test_naming_looks_for_the_input_as_a_whole_name():
+    """A one-letter folder name was "named" by any message holding that letter, so the error came out
+    without it; a file inside the input, or the input at the end of a sentence, still names it."""
+    from iimdepth.errors import naming
+
+    assert str(naming("a", ValueError("cannot read the views"))) == "a: cannot read the views"
+    assert str(naming("/d/a", ValueError("/d/a/0_0.png: truncated"))) == "/d/a/0_0.png: truncated"
+    assert str(naming("scene", ValueError("bad frame in scene."))) == "bad frame in scene."
+    assert str(naming("scene", ValueError("scene.png is empty"))) == "scene: scene.png is empty"
+    assert str(naming("", ValueError("x"))) == "x"
+
 # -- positive counterparts: what the fixes let through ------------------------------------------------------
 
 #: A quick run: the fastest method, no filter, small renders, one subdivision level.

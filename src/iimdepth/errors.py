@@ -1,5 +1,7 @@
 """Exceptions. `InputError` is a user error: the CLI prints its message and exits with code 2."""
 
+import re
+
 
 class IimdepthError(Exception):
     """Base class of the package's own errors."""
@@ -19,7 +21,9 @@ def naming(source: object, exc: Exception) -> InputError:
     """`exc` as an `InputError` whose message starts with `source` (the input it is about), unless it
     already names it; for re-raising a lower layer's error where the input is known."""
     text, name = str(exc), str(source)
-    return InputError(text if name in text else f"{name}: {text}")
+    # As a whole name, not a substring: a folder called "a" is not named by every word with an a in it.
+    named = not name or re.search(rf"(?<![\w.-]){re.escape(name)}(?![\w-]|\.\w)", text)
+    return InputError(text if named else f"{name}: {text}")
 
 
 class InputWarning(UserWarning):
