@@ -163,3 +163,26 @@ def test_an_ome_eia_pixel_size_is_recorded_and_named_where_it_cannot_give_depth(
     assert any("records a pixel size of 0.3 um, which does not give depth" in w for w in m["input"]["warnings"])
     m = run(eia, tmp_path / "out2", RunSettings(**settings, optics="antleg")).metrics
     assert not any("records a pixel size" in w for w in m["input"].get("warnings", []))
+
+
+@pytest.mark.parametrize("bigtiff", [False, True])
+def test_a_cut_short_ome_map_is_called_cut_short_not_a_plain_tiff(tmp_path, rng, bigtiff):
+    """A map copied only in part lost its OME-XML (written after the image) and was called 'not an
+    OME-TIFF' inside a 'cannot be read as an OME-TIFF' that named the file twice."""
+    path = write_ome_map(tmp_path / "d.ome.tif", rng.random((60, 70)), quantity="depth", unit="um")
+    if bigtiff:  # the same check on a BigTIFF, whose IFD entries are 20 bytes with 8-byte offsets
+        tifffile.imwrite(path, rng.random((60, 70)).astype(np.float32), bigtiff=True,
+                         description="x" * 200)
+    data = path.read_bytes()
+    for keep in (len(data) - 1, len(data) - 150, len(data) // 2):
+        cut = tmp_path / f"cut{keep}.ome.tif"
+        cut.write_bytes(data[:keep])
+        with pytest.raises(InputError) as err:
+            read_ome_map(cut)
+        msg = str(err.value)
+        assert "is cut short" in msg and msg.count(str(cut)) == 1, msg
+    if bigtiff:  # whole, it is a plain TIFF
+        with pytest.raises(InputError, match="a TIFF without OME-XML"):
+            read_ome_map(path)
+    else:  # whole, it reads
+        assert read_ome_map(path)[0].shape == (60, 70)

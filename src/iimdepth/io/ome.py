@@ -121,9 +121,11 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     try:
         with tifffile.TiffFile(path) as tif:
             if not tif.is_ome:
-                raise InputError(f"{path}: not an OME-TIFF")
+                raise InputError(f"{path}: {_why_not_ome(tif)}")
             a = tif.asarray()
             ome = tifffile.xml2dict(tif.ome_metadata).get("OME") or {}
+    except InputError:
+        raise
     except (OSError, ValueError, KeyError, tifffile.TiffFileError) as exc:
         raise InputError(f"{path}: cannot be read as an OME-TIFF ({exc})") from None
     image = _first_image(ome)
@@ -150,6 +152,43 @@ def read_ome_map(path: str | os.PathLike) -> tuple[np.ndarray, dict]:
     if a.ndim != 2:  # a stack (time points, planes, channels): not one of the maps written here
         raise InputError(f"{path}: holds an array of shape {a.shape}, not one 2-D map")
     return a.astype(np.float32, copy=False), info
+
+
+def _why_not_ome(tif) -> str:
+    """Why an open TIFF is no OME-TIFF: cut short (a tag's value, such as the OME-XML that `write_ome_map`
+    puts after the image, or the image data lie beyond the end of the file) or a plain TIFF."""
+    size = tif.filehandle.size
+    page = tif.pages.first
+    ends = [int(o) + int(n) for o, n in zip(page.dataoffsets, page.databytecounts)] + _tag_value_ends(tif)
+    if ends and max(ends) > size:
+        return (f"is cut short ({size} bytes; its first image's data or tags reach byte {max(ends)}): "
+                f"copy it again")
+    return "a TIFF without OME-XML, not an OME-TIFF map"
+
+
+def _tag_value_ends(tif) -> list[int]:
+    """Where the values of the first IFD's tags end, read from the IFD itself: tifffile drops a tag whose
+    value lies beyond the file (a truncated OME-XML) with only a log line, so its page cannot tell."""
+    import struct
+
+    import tifffile
+
+    fmt, fh = tif.tiff, tif.filehandle
+    try:
+        fh.seek(tif.pages.first.offset)
+        (count,) = struct.unpack(fmt.tagnoformat, fh.read(fmt.tagnosize))
+        ends = []
+        for _ in range(min(count, 4096)):
+            entry = fh.read(fmt.tagsize)
+            _, dtype = struct.unpack(fmt.tagformat1, entry[:4])
+            n, value = struct.unpack(fmt.tagformat2, entry[4:])
+            code = tifffile.TIFF.DATA_FORMATS.get(dtype)
+            nbytes = n * int(code[:-1]) * struct.calcsize(code[-1]) if code else 0
+            if nbytes > fmt.tagoffsetthreshold:
+                ends.append(struct.unpack(fmt.byteorder + fmt.offsetformat[-1], value[:fmt.offsetsize])[0] + nbytes)
+        return ends
+    except (OSError, struct.error, ValueError):
+        return []
 
 
 def ome_pixel_size_um(path: str | os.PathLike) -> float | None:
