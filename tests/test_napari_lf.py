@@ -219,3 +219,22 @@ def test_a_napari_lf_series_runs_as_a_batch_with_its_frames_and_optics(tmp_path)
               RunSettings(method="cost-volume", method_options={"n_labels": 21}, white=str(tmp_path / "rad.png"),
                           dark=str(tmp_path / "bias_off.png"), progress=False))
     assert one.metrics["optics"]["source"].endswith("metadata.txt)")
+
+
+def test_recorded_only_parameters_in_another_unit_are_warned_about(tmp_path):
+    """A wavelength in um (0.51) or a tube lens in m (0.18) was recorded without a word; depth does not use
+    them, so they are warned about and kept, not refused."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    _images(tmp_path, "leg.png", "rad.png", "bias_off.tif")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_lf_metadata(write_metadata(tmp_path))  # the antleg numbers: no warning
+    with pytest.warns(InputWarning) as seen:
+        meta = read_lf_metadata(write_metadata(tmp_path, center_wavelength=0.51, tubelens_focal_length=0.18))
+    text = " ".join(str(w.message) for w in seen)
+    assert "center_wavelength 0.51 is outside 150-3000 nm" in text and "593, not 0.593 um" in text
+    assert "tubelens_focal_length 0.18" in text and str(tmp_path / "metadata.txt") in text
+    assert meta.recorded == {"tubelens_focal_length": 0.18, "center_wavelength": 0.51}

@@ -14,9 +14,9 @@ capture. What iimdepth reads from it:
 ``calibrate.objective_magnification``       lateral magnification M
 ``calibrate.objective_na``                  numerical aperture (recorded)
 ``calibrate.medium_index``                  immersion index n (default 1)
-``calibrate.tubelens_focal_length``         mm, ``calibrate.center_wavelength`` nm: checked and
-                                            recorded; depth depends on neither (Eq. 3 of
-                                            `iimdepth.optics`)
+``calibrate.tubelens_focal_length``         mm, ``calibrate.center_wavelength`` nm: recorded
+                                            (warned outside 20-1000 mm, 150-3000 nm); depth
+                                            depends on neither (Eq. 3 of `iimdepth.optics`)
 ==========================================  ======================================================
 
 Every other key (napari-LF's reconstruction settings, ``hw``, ``main``, ``ulens_focal_distance``) is
@@ -41,6 +41,9 @@ METADATA_NAME = "metadata.txt"
 OPTICS_KEYS = (("ulens_pitch", "um"), ("pixel_size", "um"), ("ulens_focal_length", "um"),
                ("objective_magnification", "x"), ("objective_na", ""), ("medium_index", ""),
                ("tubelens_focal_length", "mm"), ("center_wavelength", "nm"))
+#: Plausible values of the recorded-only parameters (napari-LF's units), and what a value outside says.
+_RECORDED_RANGE = {"center_wavelength": (150.0, 3000.0, "nm", "napari-LF takes it in nm (593, not 0.593 um)"),
+                   "tubelens_focal_length": (20.0, 1000.0, "mm", "napari-LF takes it in mm (200, not 0.2 m)")}
 _REQUIRED = ("ulens_pitch", "pixel_size", "ulens_focal_length", "objective_magnification")
 
 
@@ -136,6 +139,15 @@ def read_lf_metadata(path: str | os.PathLike) -> LFMetadata:
             magnification=values["objective_magnification"], medium_index=values["medium_index"] or 1.0,
             numerical_aperture=values["objective_na"], name=f"from {path.name} (napari-LF calibrate)")
     recorded = {k: values[k] for k in ("tubelens_focal_length", "center_wavelength") if values[k] is not None}
+    for key, value in recorded.items():
+        lo, hi, unit, hint = _RECORDED_RANGE[key]
+        if not lo <= value <= hi:  # depth does not use it, so a wrong unit is said, not refused
+            import warnings
+
+            from iimdepth.errors import InputWarning
+
+            warnings.warn(f"{path}: calibrate.{key} {value:g} is outside {lo:g}-{hi:g} {unit}; {hint}. Recorded "
+                          f"as given (depth does not use it)", InputWarning, stacklevel=2)
     return LFMetadata(path=path, light_field=light_field, white=_file(cal, "calibrate", "radiometry_frame_file", path),
                       dark=_file(cal, "calibrate", "dark_frame_file", path), optics=optics, recorded=recorded)
 
