@@ -459,3 +459,19 @@ def test_lattices_that_cannot_be_trusted_are_warned_about_in_decode_too(tmp_path
     with pytest.warns(InputWarning, match="lens pitch off the white frame's lattice"):  # main() prints it
         r = CliRunner().invoke(cli, ["decode", str(folder), "--quiet", "--out", str(tmp_path / "d")])
     assert r.exit_code == 0, r.output
+
+
+def test_a_white_frame_without_lens_structure_is_warned_about():
+    """A white frame flat under the lenses (no vignetting, no aperture) fitted a spurious 18.4 px lattice
+    at 4.7 px RMS on a 9 px array and decoded 18x18 views without a word; real and simulated white frames
+    fit to <= 0.05 px (antleg 0.04)."""
+    from iimdepth.errors import InputWarning
+    from iimdepth.synth import generate
+
+    lf = generate(3, size=64, views=9, disparity_range=(-0.5, 0.5))
+    flat = simulate_capture(lf, shot_noise=None, read_noise=0.0, vignetting=0, field_vignetting=0, dark_level=0)
+    with pytest.warns(InputWarning, match="fitted on the white frame leaves .* no lens structure"):
+        decode(flat)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", InputWarning)
+        decode(simulate_capture(lf, pitch=14.3, rotation_deg=3.0, aperture=0.8, psf_sigma=0.5, flat_residual=0.05))

@@ -24,8 +24,9 @@ from iimdepth.errors import InputError
 from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
-#: A lattice fitted on a capture without its white frame whose lens centres sit further than this (px RMS)
-#: from it is warned about: the specimen, not the lenses, shaped the fit (measured: docs/decisions.md).
+#: A lattice fitted on a capture without its white frame, or on a white frame, whose lens centres sit further
+#: than this (px RMS) from it is warned about: the specimen, or a frame without lens structure, shaped the fit
+#: (measured: docs/decisions.md).
 EIA_FIT_MAX_RESIDUAL = 0.5
 #: Views whose white level (relative to the centre view) is at least this are "usable" (the ROI).
 ROI_THRESHOLD = 0.5
@@ -319,18 +320,20 @@ def _fit_or_check_lattice(capture, lattice, pitch, eia_name: str, white_name: st
     if lattice is None:
         if capture.white is not None:
             lattice = estimate_lattice(capture.white, pitch_hint=pitch, name=white_name)
+            shaped_by = (white_name, "white frame", "the frame shows no lens structure of this array (flat, or "
+                         "another sensor area)", "check the white frame, or decode without it")
         else:
             lattice = estimate_lattice(capture.eia, pitch_hint=pitch, trim_dark=False, name=eia_name)
-            if lattice.residual_px > EIA_FIT_MAX_RESIDUAL:  # the specimen, not the lenses, shapes such a fit
-                import warnings
+            shaped_by = (eia_name, "capture itself (no white frame)", "the specimen shaped the fit", "give --white")
+        if lattice.residual_px > EIA_FIT_MAX_RESIDUAL:  # white frames fit to <= 0.05 px (docs/decisions.md)
+            import warnings
 
-                from iimdepth.errors import InputWarning
+            from iimdepth.errors import InputWarning
 
-                warnings.warn(f"{eia_name}: the lens lattice fitted on the capture itself (no white frame) leaves "
-                              f"{lattice.residual_px:.2f} px RMS between the lens centres it found and the lattice "
-                              f"(more than {EIA_FIT_MAX_RESIDUAL} px: the specimen shaped the fit): views may "
-                              f"mix neighbouring lenses; give --white",
-                              InputWarning, stacklevel=3)
+            name, source, why, fix = shaped_by
+            warnings.warn(f"{name}: the lens lattice fitted on the {source} leaves {lattice.residual_px:.2f} px RMS "
+                          f"between the lens centres it found and the lattice (more than {EIA_FIT_MAX_RESIDUAL} px: "
+                          f"{why}): views may mix neighbouring lenses; {fix}", InputWarning, stacklevel=3)
     elif isinstance(lattice, dict):
         lattice = Lattice.from_dict(lattice)
     if not isinstance(lattice, Lattice):
