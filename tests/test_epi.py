@@ -1,11 +1,11 @@
-"""EPI cuboids / star tensors and training patches."""
+"""Star tensors (the EPI cuboids), patch origins and crops with context."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from iimdepth.epi import crop_with_context, epi_cuboids, patch_origins, star_tensor, training_patch
+from iimdepth.epi import crop_with_context, patch_origins, star_tensor
 from iimdepth.errors import InputError
 from iimdepth.lightfield import DIRECTIONS, LightField
 
@@ -34,8 +34,6 @@ def test_star_tensor_layout():
         for s in range(9):
             v, u = star.indices[d, s]
             np.testing.assert_array_equal(t[d, s], np.moveaxis(lf.views[v, u], -1, 0))
-    cub = epi_cuboids(star)
-    assert len(cub) == 4 and all(c.shape == (9, 3, 40, 44) for c in cub)
 
 
 def test_epi_slope_is_the_same_in_every_direction():
@@ -76,13 +74,6 @@ def test_crop_with_context_replicates_edges():
     np.testing.assert_array_equal(edge[2:, 2:], a[:6, :6])
 
 
-def test_training_patch():
-    lf = _plane_lf()
-    x, gt = training_patch(lf, 4, 6, patch=16, context=4)
-    assert x.shape == (4, 9, 3, 24, 24) and gt.shape == (16, 16)
-    np.testing.assert_array_equal(x[0, 4], np.moveaxis(lf.views[4, 4, 0:24, 2:26], -1, 0))
-    assert np.all(gt == 1.0)
-    with pytest.raises(InputError, match="ground-truth"):
-        training_patch(LightField(lf.views), 0, 0)
+def test_star_tensor_refuses_what_is_not_a_star():
     with pytest.raises(InputError, match="StarStack"):
         star_tensor(np.zeros((3, 9, 8, 8, 3), np.float32))

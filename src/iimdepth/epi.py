@@ -44,12 +44,6 @@ def star_tensor(star: StarStack | np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.moveaxis(views, -1, 2), dtype=np.float32)
 
 
-def epi_cuboids(star: StarStack | np.ndarray) -> list[np.ndarray]:
-    """The four EPI cuboids ``(N, C, H, W)`` in `DIRECTIONS` order (0, 90, 45, 135 deg)."""
-    t = star_tensor(star)
-    return [t[d] for d in range(4)]
-
-
 def star_views_from_lf(lf_views: np.ndarray, *, n_views: int = 9, interval: int = 1) -> np.ndarray:
     """The star ``(4, N, H, W, C)`` of a raw ``(V, U, H, W, C)`` array (no checks of LightField; fast path)."""
     V, U = lf_views.shape[:2]
@@ -105,20 +99,3 @@ def _slice(a: np.ndarray, axis: int, start: int, stop: int) -> np.ndarray:
     idx = [slice(None)] * a.ndim
     idx[axis] = slice(int(start), int(stop))
     return a[tuple(idx)]
-
-
-def training_patch(
-    lf: LightField, y: int, x: int, *, patch: int = 32, context: int = 4, n_views: int = 9, interval: int = 1,
-) -> tuple[np.ndarray, np.ndarray]:
-    """One training sample: the star tensor ``(4, N, C, patch + 2*context, ...)`` and its GT ``(patch, patch)``.
-
-    Raises `InputError` when the light field has no GT disparity.
-    """
-    if lf.disparity is None:
-        raise InputError("training_patch needs a light field with ground-truth disparity")
-    views = crop_with_context(lf.views, y, x, patch, context, axes=(2, 3))
-    star = star_views_from_lf(views, n_views=n_views, interval=interval)
-    gt = lf.disparity[y : y + patch, x : x + patch]
-    if gt.shape != (patch, patch):
-        raise InputError(f"patch at ({y}, {x}) leaves the {lf.size[0]}x{lf.size[1]} image")
-    return star_tensor(star), np.ascontiguousarray(gt, np.float32)

@@ -100,16 +100,11 @@ class Evaluation:
 
 
 # -- scenes --------------------------------------------------------------------------------------------
-def scene_name(path: str | os.PathLike) -> str:
-    p = Path(path)
-    return p.name or p.resolve().name
-
-
 def scene_names(paths) -> list[str]:
     """A name per scene folder: the folder's name, with parent folders joined by ``-`` where two folders
     share it (``antleg_decoded/views`` and ``sim/views`` -> ``antleg_decoded-views``, ``sim-views``:
     the decode command writes every capture's views to a folder called ``views``)."""
-    parts = [Path(os.path.abspath(p)).parts for p in paths]  # '..' folded, symlinks kept (as scene_name)
+    parts = [Path(os.path.abspath(p)).parts for p in paths]  # '..' folded, symlinks kept
     depth = [1] * len(parts)
     while True:
         names = ["-".join(pt[-d:]) for pt, d in zip(parts, depth)]

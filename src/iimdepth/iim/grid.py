@@ -140,20 +140,6 @@ class Lattice:
         dy = sum(cf * t for cf, t in zip(d["cy"], terms))
         return dx, dy
 
-    def lens_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Continuous lattice coordinates ``(r, c)`` of points ``(x, y)`` (lens centres are integers)."""
-        inv = np.linalg.inv(self.basis)
-        x = np.asarray(x, np.float64)
-        y = np.asarray(y, np.float64)
-        if self.distortion:  # the displacement is smooth and small: evaluating it at the point suffices
-            ddx, ddy = self.displacement(x, y)
-            x, y = x - ddx, y - ddy
-        dx = x - self.offset[0]
-        dy = y - self.offset[1]
-        c = inv[0, 0] * dx + inv[0, 1] * dy
-        r = inv[1, 0] * dx + inv[1, 1] * dy
-        return r, c
-
     def is_integer_aligned(self, tol: float = 0.02) -> bool:
         """True when every lens cell is an exact block of whole pixels (exact reshape decoding)."""
         if self.distortion:
