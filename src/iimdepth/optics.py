@@ -47,6 +47,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -73,8 +74,9 @@ __all__ = [
 def _positive(name: str, value: Any, *, allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
-        raise InputError(f"optics: {name} must be a positive number, got {value!r}")
+    # abs(value) <= the largest float: finite, where math.isfinite overflowed on a 400-digit integer (JSON, TOML)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) <= sys.float_info.max or value <= 0:
+        raise InputError(f"optics: {name} must be a positive number, got {value!r:.80}")
 
 
 def _as_map(disparity: Any, name: str = "disparity") -> np.ndarray:

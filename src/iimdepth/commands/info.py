@@ -41,15 +41,31 @@ def _describe_decode_record(path: Path) -> list[str]:
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
         n, roi, k = d["views_per_lens"], d["roi_views"], d["star_interval"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise InputError(f"{path}: not the decode.json of iimdepth decode ({type(exc).__name__}: {exc})") from None
     frames = d.get("frames") or {}
+    # the fields printed below, as decode writes them (a list or a string there was a traceback)
+    bad = [f"{key} {value!r}" for key, value, ok in (
+        ("views_per_lens", n, isinstance(n, list) and len(n) == 2 and all(_whole(v) for v in n)),
+        ("roi_views", roi, _whole(roi)), ("star_interval", k, k is None or _whole(k)),
+        ("written_views", d.get("written_views", []),
+         isinstance(d.get("written_views", []), list) and all(_whole(v) for v in d.get("written_views", []))),
+        ("frames", frames, isinstance(frames, dict)), ("n_star", d.get("n_star", 9), _whole(d.get("n_star", 9))))
+        if not ok]
+    if bad:
+        raise InputError(f"{path}: not the decode.json of iimdepth decode (expected whole numbers and an object of "
+                         f"frames; got {'; '.join(bad)[:300]})")
     star = f"star interval {k}" if k else f"no star of {d.get('n_star', 9)} views fits"
     return [f"kind: decode record (iimdepth decode): {n[0]}x{n[1]} views per lens, {roi}x{roi} usable, "
             f"{star}; views written {'x'.join(map(str, d.get('written_views', [])))}; flat field "
             f"{'yes' if d.get('flat_field') else 'no'}, balanced {'yes' if d.get('balanced') else 'no'}",
             f"frames: capture {frames.get('eia')}; white {frames.get('white') or 'none'}; dark "
             f"{frames.get('dark') or 'none'}"]
+
+
+def _whole(v) -> bool:
+    """Whether `v` is a whole number of a JSON record (not a bool)."""
+    return isinstance(v, int) and not isinstance(v, bool)
 
 
 def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
@@ -231,8 +247,11 @@ def _capture_gt(cap) -> list[str]:
             f"per view step on {100 * np.isfinite(gt).mean():.0f} % of the pixels")
     t = cap.meta.get("traits")
     if t:
-        line += (f"; traits of seed {t['seed']}: {t['family']}, {t['usable_views']} of {t['views_per_lens']} views "
-                 f"usable, pitch {t['simulate']['pitch'][0]:.2f} px")
+        try:
+            line += (f"; traits of seed {t['seed']}: {t['family']}, {t['usable_views']} of {t['views_per_lens']} views "
+                     f"usable, pitch {float(t['simulate']['pitch'][0]):.2f} px")
+        except (KeyError, TypeError, IndexError, ValueError, OverflowError):  # a record edited by hand: said, not a traceback
+            line += "; traits: unreadable (meta.traits of capture.json is not what iimdepth synth writes)"
     return [line]
 
 

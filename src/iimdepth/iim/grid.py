@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -171,9 +172,12 @@ class Lattice:
     def from_dict(cls, d: dict) -> "Lattice":
         keys = ("pitch_x", "pitch_y", "rotation_deg", "offset", "n_lenses", "residual_px", "skew_deg",
                 "image_shape", "contrast", "distortion", "extra")
+        if not isinstance(d, dict):
+            raise InputError(f"lattice description must be an object of fields, got {type(d).__name__}")
         missing = [k for k in ("pitch_x", "pitch_y") if k not in d]
         if missing:
             raise InputError(f"lattice description lacks {', '.join(missing)}")
+        _check_description(d)
         return cls(**{k: d[k] for k in keys if k in d})
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -188,8 +192,58 @@ class Lattice:
             raise InputError(f"{p}: no such lattice file")
         try:
             return cls.from_dict(json.loads(p.read_text(encoding="utf-8")))
-        except (OSError, ValueError, TypeError, AttributeError) as exc:  # ValueError: bad JSON or not UTF-8
+        except (OSError, ValueError, TypeError, AttributeError, RecursionError) as exc:  # ValueError: bad JSON or not UTF-8
             raise InputError(f"{p}: not a lattice JSON file ({type(exc).__name__}: {exc})") from None
+
+
+#: The highest degree of a lattice's distortion polynomial that a description may give (fits use 3).
+MAX_DISTORTION_DEGREE = 8
+
+
+def _check_description(d: dict) -> None:
+    """`InputError` for a field of a lattice description (a lattice.json) that no fit writes: a number that is
+    not finite, lens counts or an image size that are not whole numbers >= 0 (or more lenses than the image
+    holds), a distortion that is not the polynomial `Lattice.displacement` evaluates. Such values were
+    tracebacks (OverflowError, KeyError) or hangs (a distortion of degree 1e20) where the lattice was used."""
+
+    def number(v) -> bool:
+        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and (
+            abs(v) <= sys.float_info.max and math.isfinite(v))
+
+    def numbers(v, n: int | None = None) -> bool:
+        return isinstance(v, (list, tuple)) and (n is None or len(v) == n) and all(number(x) for x in v)
+
+    def bad(key: str, what: str) -> InputError:
+        return InputError(f"lattice description: {key} must be {what}, got {d[key]!r:.80}")
+
+    for key in ("pitch_x", "pitch_y", "rotation_deg", "residual_px", "skew_deg", "contrast"):
+        if key in d and not number(d[key]):
+            raise bad(key, "a finite number")
+    if d.get("residual_px", 0) < 0:
+        raise bad("residual_px", "a number >= 0")
+    if "offset" in d and not numbers(d["offset"], 2):
+        raise bad("offset", "two finite numbers [x, y]")
+    for key in ("n_lenses", "image_shape"):
+        v = d.get(key, (0, 0))
+        if not (isinstance(v, (list, tuple)) and len(v) == 2
+                and all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) and x >= 0 for x in v)):
+            raise bad(key, "two whole numbers >= 0 [rows, columns]")
+    (rows, cols), (h, w) = d.get("n_lenses", (0, 0)), d.get("image_shape", (0, 0))
+    pitch = min(d["pitch_x"], d["pitch_y"])
+    if (h or w) and pitch > 0 and max(rows, cols) > math.hypot(h, w) / pitch + 1:
+        raise bad("n_lenses", f"lenses that fit the {w}x{h} px image at a pitch of {pitch:.4g} px")
+    for key in ("distortion", "extra"):
+        if not isinstance(d.get(key, {}), dict):
+            raise bad(key, "an object")
+    dist = d.get("distortion") or {}
+    if dist:
+        deg = dist.get("degree")
+        terms = (deg + 1) * (deg + 2) // 2 if isinstance(deg, int) and not isinstance(deg, bool) else -1
+        if not (0 <= terms and 0 <= deg <= MAX_DISTORTION_DEGREE and numbers(dist.get("centre"), 2)
+                and number(dist.get("scale")) and dist["scale"] > 0
+                and numbers(dist.get("cx"), terms) and numbers(dist.get("cy"), terms)):
+            raise bad("distortion", f"{{}} or {{degree: 0..{MAX_DISTORTION_DEGREE}, centre: [x, y], scale > 0, cx, cy: "
+                                    f"(degree + 1)(degree + 2)/2 coefficients each}}")
 
 
 def _poly_terms(u: np.ndarray, v: np.ndarray, degree: int) -> list[np.ndarray]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -322,8 +323,10 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         except UnicodeDecodeError as exc:
             raise InputError(f"{j}: not UTF-8 text (byte {exc.start}: {exc.object[exc.start:exc.start + 1]!r}); save "
                              f"it as UTF-8") from None
-        except (OSError, json.JSONDecodeError) as exc:
+        except (OSError, ValueError) as exc:  # ValueError: bad JSON, or an integer of over 4300 digits
             raise InputError(f"{j}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise InputError(f"{j}: not a capture description (nested too deeply to read)") from None
         if not isinstance(desc, dict) or "eia" not in desc:
             raise InputError(f"{j}: must be an object with an 'eia' file name")
         for key in ("eia", "white", "dark", "gt_disparity"):
@@ -334,9 +337,13 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         if not isinstance(desc.get("meta", {}), dict):
             raise InputError(f"{j}: 'meta' must be an object ({{\"key\": value, ...}}), got {desc['meta']!r}")
         meta = dict(desc.get("meta", {}))
+        for key in ("source", "frame_scaling"):  # records this reader adds to (a list there was a TypeError)
+            if key in meta and not isinstance(meta[key], dict):
+                raise InputError(f"{j}: meta.{key} must be an object ({{\"key\": value, ...}}), got {meta[key]!r}")
         json_level = meta.get("white_level")
+        # <= the largest float, not < inf: a 400-digit integer is below inf and overflowed float() below
         if json_level is not None and not (isinstance(json_level, (int, float)) and not isinstance(json_level, bool)
-                                           and 0 < json_level < float("inf")):
+                                           and 0 < json_level <= sys.float_info.max):
             raise InputError(f"{j}: meta.white_level must be a positive number (the sensor's full scale, e.g. "
                              f"4095 for 12-bit data), got {json_level!r}")
         if desc.get("gt_disparity"):

@@ -69,8 +69,13 @@ def is_hci_folder(path: str | os.PathLike) -> bool:
 
 
 def _number(text: str) -> int | float | str:
+    """A cfg value as int, float or the text; an integer too long for a float's range is read as a float
+    (inf), so the finiteness checks see it (a 400-digit integer overflowed them)."""
     try:
-        return int(text)
+        value = int(text)
+        if abs(value) < 2**63:
+            return value
+        return float(text)
     except ValueError:
         try:
             return float(text)
@@ -81,12 +86,15 @@ def _number(text: str) -> int | float | str:
 def read_cfg(path: str | os.PathLike) -> dict[str, dict[str, int | float | str]]:
     """Parse parameters.cfg into ``{section: {key: value}}`` and check the required fields."""
     path = Path(path)
-    parser = configparser.ConfigParser()
+    # no interpolation: a '%' in a value (an author's "100%") is text, not a syntax error raised on reading it
+    parser = configparser.ConfigParser(interpolation=None)
     try:
         with open(path, encoding="utf-8") as f:
             parser.read_file(f)
     except (configparser.Error, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: not a valid INI file ({exc.__class__.__name__}: {one_line(exc)})") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc})") from None
     params = {s: {k: _number(v) for k, v in parser[s].items()} for s in parser.sections()}
     missing = [
         f"[{s}] {k}" for s, keys in REQUIRED_FIELDS.items() for k in keys if k not in params.get(s, {})
@@ -95,8 +103,8 @@ def read_cfg(path: str | os.PathLike) -> dict[str, dict[str, int | float | str]]
         raise InputError(f"{path}: missing field(s) {', '.join(missing)}")
     for s, keys in REQUIRED_FIELDS.items():
         for k in keys:
-            if not isinstance(params[s][k], (int, float)):
-                raise InputError(f"{path}: [{s}] {k} must be a number, got {params[s][k]!r}")
+            if not isinstance(params[s][k], (int, float)) or not np.isfinite(params[s][k]):
+                raise InputError(f"{path}: [{s}] {k} must be a finite number, got {params[s][k]!r}")
     return params
 
 
@@ -106,7 +114,7 @@ NO_CAMERA_KINDS = ("iim-decoded", "no-camera")
 
 
 def write_cfg(path: str | os.PathLike, params: dict[str, dict]) -> None:
-    parser = configparser.ConfigParser()
+    parser = configparser.ConfigParser(interpolation=None)  # as read_cfg reads it: '%' is text
     for section, values in params.items():
         parser[section] = {k: repr(v) if isinstance(v, float) else str(v) for k, v in values.items()}
     with open(path, "w", encoding="utf-8") as f:
@@ -161,12 +169,15 @@ def read_hci(path: str | os.PathLike) -> LightField:
             )
         n_v = n_u = side
     n = n_v * n_u
-    missing = sorted(set(range(n)) - set(cams))
-    extra = sorted(set(cams) - set(range(n)))
-    star = star_cams(n_v, n_u)
-    if missing and not (n_v == n_u and n_v % 2 == 1 and star <= set(cams)):
-        names = ", ".join(f"input_Cam{i:03d}.png" for i in missing[:5]) + (" ..." if len(missing) > 5 else "")
-        raise InputError(f"{folder}: {len(missing)} of {n} views missing for a {n_v}x{n_u} grid: {names}")
+    # counted from the views found, not from range(n): a cfg grid of 99999999999 x 3 took all memory
+    extra = sorted(i for i in cams if i >= n)
+    n_missing = n - (len(cams) - len(extra))
+    missing = [i for i in range(min(n, len(cams) + 6)) if i not in cams]  # the first few, to name them
+    # a star has 4 n - 3 views: a grid too large for the views found has none (and is not enumerated)
+    star_fits = n_v == n_u and n_v % 2 == 1 and 4 * n_v - 3 <= len(cams) and star_cams(n_v, n_u) <= set(cams)
+    if n_missing and not star_fits:
+        names = ", ".join(f"input_Cam{i:03d}.png" for i in missing[:5]) + (" ..." if n_missing > 5 else "")
+        raise InputError(f"{folder}: {n_missing} of {n} views missing for a {n_v}x{n_u} grid: {names}")
     if extra:
         names = ", ".join(f"input_Cam{i:03d}.png" for i in extra[:5])
         raise InputError(f"{folder}: views beyond the {n_v}x{n_u} grid of {CFG_NAME}: {names}")
@@ -174,7 +185,7 @@ def read_hci(path: str | os.PathLike) -> LightField:
     first_cam = min(cams)
     first = read_image(cams[first_cam])
     # a star-only folder (EPINET's distribution): the missing views are NaN and `views_present` says so
-    views = np.full((n_v, n_u) + first.shape, np.nan, np.float32) if missing else np.empty((n_v, n_u) + first.shape, np.float32)
+    views = np.full((n_v, n_u) + first.shape, np.nan, np.float32) if n_missing else np.empty((n_v, n_u) + first.shape, np.float32)
     # OpenCV releases the GIL while decoding a PNG, so a small thread pool decodes views on every core
     # (a loop used one). map() yields in order, so the first bad view is the one reported.
     from concurrent.futures import ThreadPoolExecutor
@@ -202,7 +213,7 @@ def read_hci(path: str | os.PathLike) -> LightField:
     unit = _depth_unit(folder, params)
     if depth is not None and unit:  # without a unit the GT depth is kept but not scored (run compares units)
         meta["depth_unit"] = unit
-    if missing:
+    if n_missing:
         present = np.zeros((n_v, n_u), bool)
         present.flat[sorted(cams)] = True
         meta["views_present"] = present
@@ -221,7 +232,7 @@ def _depth_unit(folder: Path, params: dict) -> str | None:
 
         try:
             unit = json.loads(desc.read_text(encoding="utf-8")).get("depth_unit")
-        except (ValueError, OSError, AttributeError):
+        except (ValueError, OSError, AttributeError, RecursionError):  # RecursionError: nesting too deep
             return None
         return unit if isinstance(unit, str) and unit else None
     return None

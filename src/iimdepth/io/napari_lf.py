@@ -27,8 +27,8 @@ the value. Empty strings and nulls count as absent (napari-LF writes ``"calibrat
 from __future__ import annotations
 
 import json
-import math
 import os
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from iimdepth.errors import InputError
@@ -92,7 +92,9 @@ def _file(section: dict, sname: str, key: str, path: Path) -> Path | None:
 
 def _number(section: dict, key: str, unit: str, path: Path) -> float | None:
     v = _given(section, key)
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0):
+    # abs(v) <= the largest float: finite, and no OverflowError from math.isfinite on a 400-digit integer
+    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= sys.float_info.max
+                          or v <= 0):
         raise InputError(f"{path}: calibrate.{key} must be a positive number{f' ({unit})' if unit else ''}, "
                          f"got {v!r}")
     return None if v is None else float(v)
@@ -117,8 +119,10 @@ def read_lf_metadata(path: str | os.PathLike) -> LFMetadata:
                          f"it as UTF-8") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot be read ({exc})") from None
-    except json.JSONDecodeError as exc:
+    except ValueError as exc:  # invalid JSON, or an integer of over 4300 digits
         raise InputError(f"{path}: not napari-LF metadata (invalid JSON: {exc})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not napari-LF metadata (nested too deeply to read)") from None
     if not isinstance(data, dict):
         raise InputError(f"{path}: not napari-LF metadata (expected a JSON object of sections)")
     cal = _section(data, "calibrate", path)

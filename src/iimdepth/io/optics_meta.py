@@ -54,12 +54,16 @@ def readme_optics(path: str | os.PathLike) -> dict | None:
             break
         key = hit.group(1).lower().replace("_", "-")
         try:
-            values[key] = (float(hit.group(2)), hit.group(3).lower())
+            value = (float(hit.group(2)), hit.group(3).lower())
         except ValueError:
             if key not in _FIELDS_READ:  # another kind of line: the section has ended (as before)
                 break
             raise InputError(f"{path}: optical parameter line {line.strip()!r}: {hit.group(2)!r} is not a "
                              f"number") from None
+        if key in _FIELDS_READ and key in values and values[key] != value:  # the last one was taken unsaid
+            raise InputError(f"{path}: {key} is given twice, as {' '.join(map(str, values[key])).strip()} and "
+                             f"{' '.join(map(str, value)).strip()}; keep the right one")
+        values[key] = value
 
     def length_um(key: str) -> float:
         if key not in values:

@@ -22,16 +22,24 @@ _MAX_HEADER = 256  # bytes: three short text lines
 def _parse_header(path: Path, head: bytes) -> tuple[int, int, int, str, int]:
     """Return (width, height, channels, byteorder, header_length) or raise InputError."""
     # Three whitespace-separated tokens after the magic; the header ends after one whitespace byte.
-    m = re.match(rb"(P[Ff])\s+(\d+)\s+(\d+)\s+([-+]?[0-9]*\.?[0-9]+(?:[eE][-+]?\d+)?)\s", head)
-    if not m:
+    if not re.match(rb"P[Ff]\s", head):
         raise InputError(f"{path}: not a PFM file (bad or missing 'PF'/'Pf' header)")
+    m = re.match(rb"(P[Ff])\s+(\S{1,64})\s+(\S{1,64})\s+(\S{1,64})\s", head)
+    if not m:
+        raise InputError(f"{path}: not a PFM file (its header lacks the width, height and scale after "
+                         f"{head[:2].decode()})")
+    size, scale_text = (m.group(2), m.group(3)), m.group(4).decode("ascii", "replace")
+    if not all(re.fullmatch(rb"\d+", t) for t in size):
+        raise InputError(f"{path}: PFM width and height must be whole numbers, got "
+                         f"{' x '.join(t.decode('ascii', 'replace') for t in size)!r}")
     channels = 3 if m.group(1) == b"PF" else 1
-    width, height = int(m.group(2)), int(m.group(3))
-    scale = float(m.group(4))
+    width, height = int(size[0]), int(size[1])
+    # a decimal number: float() alone would also take 'nan', 'inf' and '1_0'
+    scale = float(scale_text) if re.fullmatch(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", scale_text) else 0.0
     if width < 1 or height < 1:
         raise InputError(f"{path}: PFM header declares an empty image ({width}x{height})")
     if scale == 0 or not np.isfinite(scale):
-        raise InputError(f"{path}: PFM scale must be a non-zero finite number, got {m.group(4).decode()}")
+        raise InputError(f"{path}: PFM scale must be a non-zero finite number, got {scale_text!r}")
     return width, height, channels, ("<" if scale < 0 else ">"), m.end()
 
 

@@ -16,5 +16,7 @@ def read_toml(path: str | os.PathLike, *, what: str = "TOML file") -> dict:
         raise InputError(f"{path}: no such {what}")
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except ValueError as exc:  # TOMLDecodeError, UnicodeDecodeError, or int()'s (an integer of over 4300 digits)
         raise InputError(f"{path}: not a valid TOML file ({exc})") from None
+    except RecursionError:
+        raise InputError(f"{path}: not a valid TOML file (arrays or tables nested too deeply to read)") from None
