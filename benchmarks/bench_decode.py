@@ -1,22 +1,32 @@
 """Decode speed and peak memory on the paper's EIA size: 4028 x 4028 px, 76 x 76 lenses of 53 px.
 
 Run: ``PYTHONPATH=src python benchmarks/bench_decode.py [--size 4028] [--pitch 53] [--repeat 3]``.
-Prints a table: wall time (best of `repeat`), peak extra memory (tracemalloc: numpy reports its
-buffers) relative to the float32 EIA, and the machine's memory-copy bandwidth for scale.
+Prints the machine's reference figures (`reference.py`, ``--reference FILE`` to reuse saved ones), then a
+table: wall time (best of `repeat`, after one untimed decode of a small capture that loads numba's
+compiled kernel), peak extra memory (tracemalloc: numpy reports its buffers) relative to the float32
+EIA, and the time one copy of the EIA takes at the reference copy bandwidth (array bytes per second, as
+`reference.py` counts it) for scale.
 """
 
 from __future__ import annotations
 
 import argparse
 import gc
+import sys
 import time
 import tracemalloc
+from pathlib import Path
 
 import numpy as np
 
-from iimdepth.iim.decode import decode
-from iimdepth.iim.grid import Lattice, estimate_lattice
-from iimdepth.io.capture import Capture
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from reference import (  # noqa: E402  (also puts src/ on the path)
+    add_reference_args, check_json_arg, format_reference, get_reference, positive_int, run_main, write_json,
+)
+
+from iimdepth.iim.decode import decode  # noqa: E402
+from iimdepth.iim.grid import Lattice, estimate_lattice  # noqa: E402
+from iimdepth.io.capture import Capture  # noqa: E402
 
 
 def make_capture(size: int, pitch: int, seed: int = 0) -> tuple[Capture, Lattice]:
@@ -35,18 +45,6 @@ def make_capture(size: int, pitch: int, seed: int = 0) -> tuple[Capture, Lattice
     cap = Capture(eia=eia.astype(np.float32), white=white.astype(np.float32), dark=dark,
                   meta={"white_level": 65535.0, "bits": 16})
     return cap, lattice
-
-
-def copy_bandwidth(nbytes: int = 256 * 2**20, repeat: int = 5) -> float:
-    """GB/s of np.copyto between two large float32 arrays (read + write counted once each)."""
-    a = np.ones(nbytes // 4, np.float32)
-    b = np.empty_like(a)
-    best = np.inf
-    for _ in range(repeat):
-        t = time.perf_counter()
-        np.copyto(b, a)
-        best = min(best, time.perf_counter() - t)
-    return 2 * nbytes / best / 1e9
 
 
 def measure(fn, repeat: int) -> tuple[float, int, object]:
@@ -114,20 +112,31 @@ def accuracy_table(seed: int = 0) -> None:
               f"| {psnr(out.views, lf.views):.1f} | {psnr(out.views[1:-1, 1:-1], lf.views[1:-1, 1:-1]):.1f} |")
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", type=int, default=4028)
-    ap.add_argument("--pitch", type=int, default=53)
-    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--size", type=positive_int, default=4028)
+    ap.add_argument("--pitch", type=positive_int, default=53)
+    ap.add_argument("--repeat", type=positive_int, default=3)
     ap.add_argument("--skip-estimate", action="store_true", help="do not time the lattice estimation")
     ap.add_argument("--accuracy", action="store_true", help="also print the accuracy on simulated captures")
-    args = ap.parse_args()
+    add_reference_args(ap)
+    args = ap.parse_args(argv)
+    check_json_arg(ap, args)
+    if args.size < 4 * args.pitch:
+        ap.error(f"--size {args.size} holds fewer than 4x4 lenses of --pitch {args.pitch} px")
+    ref = get_reference(args)
+    print("## Reference figures of this machine\n")
+    print(format_reference(ref) + "\n")
     if args.accuracy:
         accuracy_table()
         print()
+    # the process's first decode imports numba and loads the compiled kernel (about 1 s): not timed
+    small, small_lattice = make_capture(4 * args.pitch, args.pitch)
+    decode(small, lattice=small_lattice)
+    del small
     cap, lattice = make_capture(args.size, args.pitch)
     in_bytes = cap.eia.nbytes
-    bw = copy_bandwidth()
+    bw = ref["copy_Bps"]
     rows = []
     t, peak, lf = measure(lambda: decode(cap, lattice=lattice), args.repeat)
     assert lf.meta["exact"], "the benchmark lattice must take the exact-reshape path"
@@ -136,18 +145,23 @@ def main() -> None:
     rows.append(("decode, no white / dark, lattice given", t, peak, lf.views.shape))
     if not args.skip_estimate:
         t, peak, lat = measure(lambda: estimate_lattice(cap.white), 1)
-        assert abs(lat.pitch - args.pitch) < 0.01, lat
-        rows.append(("estimate_lattice (white frame), once per set-up", t, peak, lat.n_lenses))
+        step = "estimate_lattice (white frame), once per set-up"
+        if abs(lat.pitch - args.pitch) >= 0.01:  # timed all the same, but not a right answer
+            step = f"estimate_lattice: WRONG, pitch {lat.pitch:.2f} px at {lat.rotation_deg:.1f} deg"
+        rows.append((step, t, peak, lat.n_lenses))
     print(f"EIA {args.size}x{args.size} px float32 ({in_bytes / 2**20:.0f} MiB), pitch {args.pitch} px, "
           f"{args.size // args.pitch}x{args.size // args.pitch} lenses")
-    print(f"memory-copy bandwidth (np.copyto, 256 MiB): {bw:.1f} GB/s; one pass over the EIA: "
-          f"{2 * in_bytes / bw / 1e9 * 1e3:.0f} ms")
+    print(f"reference copy bandwidth (array bytes/s): {bw / 1e9:.2f} GB/s; one copy of the EIA: "
+          f"{in_bytes / bw * 1e3:.1f} ms")
     print()
     print(f"| {'step':<50} | {'time (s)':>8} | {'peak extra memory':>18} | {'x input':>7} | output |")
     print(f"|{'-' * 52}|{'-' * 10}|{'-' * 20}|{'-' * 9}|--------|")
     for name, t, peak, shape in rows:
         print(f"| {name:<50} | {t:8.3f} | {peak / 2**20:14.0f} MiB | {peak / in_bytes:7.2f} | {shape} |")
+    if args.json:
+        write_json(args.json, {"reference": ref, "eia_bytes": in_bytes, "pitch": args.pitch, "rows": [
+            {"step": n, "best_s": t, "peak_bytes": peak, "output": list(shape)} for n, t, peak, shape in rows]})
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_main(main))

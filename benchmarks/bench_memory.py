@@ -2,8 +2,9 @@
 
 Run ``PYTHONPATH=src python benchmarks/bench_memory.py`` (about 1-2 minutes on 2 idle cores at the
 default sizes 512, 1024, 2048). For each size it builds a seeded random 9-view star (4 x 9 x 3 x S x S
-float32: what `iimdepth.epi.star_tensor` hands the network) and runs `predict_star` (bf16, the default
-tile of 512 px) on it, reporting:
+float32: what `iimdepth.epi.star_tensor` hands the network) and runs `predict_star` (``--precision auto``:
+bf16 where it is fast, fp32 elsewhere -- never bf16 on a CPU without fast bf16 kernels, where it is
+emulated; the default tile of 512 px) on it, reporting:
 
 * the star's own size (input, already resident before the measurement);
 * the peak resident-set growth during `predict_star` (VmHWM, reset before each run) and the time;
@@ -26,21 +27,32 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from reference import PeakMemory, table, training_running  # noqa: E402
+from reference import (  # noqa: E402
+    PeakMemory, add_reference_args, check_json_arg, format_reference, get_reference, positive_int, run_main, table,
+    training_running, write_json,
+)
 
 
 def main(argv: list[str] | None = None) -> int:
     import torch
 
+    from iimdepth.compute import compute_path, describe
     from iimdepth.models import build_model
     from iimdepth.models.inference import predict_star
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--sizes", type=int, nargs="+", default=[512, 1024, 2048])
-    p.add_argument("--tile", type=int, default=512, help="predict_star tile (default 512, the default)")
-    p.add_argument("--precision", default="bf16", choices=["bf16", "fp32", "auto"])
+    p.add_argument("--sizes", type=positive_int, nargs="+", default=[512, 1024, 2048])
+    p.add_argument("--tile", type=positive_int, default=512, help="predict_star tile (default 512, the default)")
+    p.add_argument("--precision", default="auto", choices=["auto", "bf16", "fp32"],
+                   help="default auto: bf16 only where it is fast (iimdepth.compute.bf16_fast)")
     p.add_argument("--max-gib", type=float, default=8.0, help="skip stars larger than this (GiB)")
+    add_reference_args(p)
     args = p.parse_args(argv)
+    check_json_arg(p, args)
+    path = compute_path("cpu", args.precision)  # an InputError where bf16 does not run here
+    ref = get_reference(args)
+    print("## Reference figures of this machine\n")
+    print(format_reference(ref) + "\n")
     if training_running():
         print("** WARNING: an 'iimdepth train' process is running; times are not representative "
               "(memory figures are) **\n")
@@ -67,11 +79,15 @@ def main(argv: list[str] | None = None) -> int:
             note += f"; bound {bound:.0f} MiB: {'within' if pm.rss_delta_mib <= bound else 'EXCEEDED'}"
         rows.append([f"{s}x{s}", nbytes / 2**20, pm.rss_delta_mib, pm.rss_mib, dt, note])
         del star, out
-    print(f"## predict_star ({args.precision}, tile {args.tile}) on random 9-view stars, cnn3d2d paper widths, "
-          f"torch threads {torch.get_num_threads()}\n")
-    print(table(rows, ["size", "star MiB (input)", "peak RSS +MiB", "peak RSS MiB", "time s", "note"]))
+    print(f"## predict_star ({path['precision']}, tile {args.tile}) on random 9-view stars, cnn3d2d paper widths; "
+          f"{describe(path)}\n")
+    header = ["size", "star MiB (input)", "peak RSS +MiB", "peak RSS MiB", "time s", "note"]
+    print(table(rows, header))
+    if args.json:
+        write_json(args.json, {"reference": ref, "compute": path, "tile": args.tile,
+                               "rows": [dict(zip(header, r)) for r in rows]})
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    raise SystemExit(run_main(main))

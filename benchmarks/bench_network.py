@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import json
 import sys
 import time
 from pathlib import Path
@@ -36,7 +35,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from reference import (  # noqa: E402
-    PeakMemory, add_reference_args, best_time, format_reference, get_reference, table, training_running,
+    PeakMemory, add_reference_args, best_time, check_json_arg, format_reference, get_reference, positive_int,
+    run_main, table, training_running, write_json,
 )
 
 ANTINOUS = HERE.parent.parent / "shared" / "data" / "hci" / "antinous"
@@ -44,10 +44,14 @@ ANTINOUS = HERE.parent.parent / "shared" / "data" / "hci" / "antinous"
 
 # -- inputs ------------------------------------------------------------------------------------------
 def load_scene(size: int, *, scene: Path | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """Star tensor ``(4, 9, 3, size, size)``, its GT disparity (or None) and a description."""
-    from iimdepth.epi import star_tensor
+    """Star tensor ``(4, 9, 3, size, size)``, its GT disparity (or None) and a description.
 
-    scene = ANTINOUS if scene is None else scene
+    Random views stand in only for the default scene (antinous) where it is missing or too small; a
+    `scene` that was named and is smaller than `size` is an `InputError`."""
+    from iimdepth.epi import star_tensor
+    from iimdepth.errors import InputError
+
+    named, scene = scene is not None, ANTINOUS if scene is None else scene
     if scene.exists():
         from iimdepth.io.hci import read_hci
 
@@ -58,6 +62,9 @@ def load_scene(size: int, *, scene: Path | None = None) -> tuple[np.ndarray, np.
             star = star_tensor(lf.star(n_views=9, interval=1))[..., y0:y0 + size, x0:x0 + size]
             gt = None if lf.disparity is None else lf.disparity[y0:y0 + size, x0:x0 + size]
             return np.ascontiguousarray(star), gt, f"{scene.name} ({size}x{size} crop of {h}x{w}, 9x9 views)"
+        if named:
+            raise InputError(f"{scene}: its views are {h}x{w} px, smaller than the {size} px asked for "
+                             "(--size / --variant-size)")
     rng = np.random.default_rng(0)
     views = rng.random((9, 9, size, size, 3), dtype=np.float32)
     from iimdepth.lightfield import LightField
@@ -242,13 +249,13 @@ def main(argv: list[str] | None = None) -> int:
     from iimdepth.models.inference import predict_star
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--size", type=int, default=512, help="scene side (default 512)")
-    p.add_argument("--repeat", type=int, default=2, help="timed runs per mode (best kept; default 2)")
+    p.add_argument("--size", type=positive_int, default=512, help="scene side (default 512)")
+    p.add_argument("--repeat", type=positive_int, default=2, help="timed runs per mode (best kept; default 2)")
     p.add_argument("--no-fp32", action="store_true", help="skip the slow fp32 shipped-path timing")
     p.add_argument("--variants", action=argparse.BooleanOptionalAction, default=True)
-    p.add_argument("--variant-size", type=int, default=512, help="scene side for the variants (default 512)")
-    p.add_argument("--tiles", type=int, nargs="*", default=[128], help="tile sides tried as variants")
-    p.add_argument("--memory-tiles", type=int, nargs="*", default=[128, 256],
+    p.add_argument("--variant-size", type=positive_int, default=512, help="scene side for the variants (default 512)")
+    p.add_argument("--tiles", type=positive_int, nargs="*", default=[128], help="tile sides tried as variants")
+    p.add_argument("--memory-tiles", type=positive_int, nargs="*", default=[128, 256],
                    help="tile sides for the peak-memory table of predict_star (none: skip)")
     p.add_argument("--jit", action="store_true", help="also try torch.jit.trace + freeze")
     p.add_argument("--compile", action="store_true", help="also try torch.compile (slow to compile)")
@@ -256,6 +263,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--weights", type=Path, default=None, help="a .safetensors file (default: the shipped weights)")
     add_reference_args(p)
     args = p.parse_args(argv)
+    check_json_arg(p, args)
+    if args.scene is not None and not args.scene.is_dir():  # only the default falls back to random views
+        p.error(f"--scene {args.scene}: no such folder")
 
     ref = get_reference(args)
     print("## Reference figures of this machine\n")
@@ -380,11 +390,9 @@ def main(argv: list[str] | None = None) -> int:
                             "speed-up vs autocast" if has_bf16 else "speed-up vs fp32 forward",
                             "max |d| vs fp32 px", "|dMSE x100| vs fp32", "setup s", "note"]))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2, default=float))
-        print(f"\nwrote {args.json}")
+        write_json(args.json, results, default=float)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

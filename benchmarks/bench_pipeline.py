@@ -28,6 +28,7 @@ import argparse
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import tempfile
@@ -42,7 +43,8 @@ REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
 from reference import (  # noqa: E402
-    PeakMemory, add_reference_args, best_time, format_reference, get_reference, table, training_running,
+    PeakMemory, add_reference_args, best_time, check_json_arg, format_reference, get_reference, positive_int,
+    run_main, table, training_running, write_json,
 )
 
 ANTINOUS = REPO.parent / "shared" / "data" / "hci" / "antinous"
@@ -57,27 +59,47 @@ def child_env() -> dict[str, str]:
     return env
 
 
+# Linux starts a child's ru_maxrss at the high-water mark of the process that spawned it (carried through
+# vfork + exec), so a command started from this process (torch, the reference arrays: 0.2-1 GB) could never
+# read below this process's own peak. Each command is therefore forked by this small launcher (os, sys and
+# time only: about 9 MiB), which reports the command's wall time, exit code and rusage into argv[1].
+LAUNCHER = r"""
+import os, sys, time
+t0 = time.perf_counter()
+pid = os.fork()
+if pid == 0:
+    try:
+        os.execvp(sys.argv[2], sys.argv[2:])
+    finally:
+        os._exit(127)
+_, status, ru = os.wait4(pid, 0)
+wall = time.perf_counter() - t0
+with open(sys.argv[1], "w") as f:
+    f.write(f"{wall!r} {os.waitstatus_to_exitcode(status)} {ru.ru_maxrss} {ru.ru_utime + ru.ru_stime!r}")
+"""
+
+
 def run_child(cmd: list[str], *, timeout: float = 600) -> dict[str, Any]:
-    """Run `cmd`; return wall seconds, exit code, output and the child's peak RSS (MiB, from wait4)."""
-    with tempfile.TemporaryFile() as out:
+    """Run `cmd`; return wall seconds, exit code, output and the child's own peak RSS (MiB, from wait4
+    in `LAUNCHER`) and CPU seconds."""
+    with tempfile.TemporaryFile() as out, tempfile.TemporaryDirectory(prefix="iimdepth-bench-child-") as d:
+        stats = Path(d) / "rusage"
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=child_env(), cwd=REPO)
-        deadline = t0 + timeout
-        while True:
-            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.perf_counter() > deadline:
-                proc.kill()
-                pid, status, usage = os.wait4(proc.pid, 0)
-                break
-            time.sleep(0.005)
-        wall = time.perf_counter() - t0
-        proc.returncode = os.waitstatus_to_exitcode(status)
+        proc = subprocess.Popen([sys.executable, "-S", "-c", LAUNCHER, str(stats), *cmd], stdout=out,
+                                stderr=subprocess.STDOUT, env=child_env(), cwd=REPO, start_new_session=True)
+        try:
+            proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)  # the launcher's own session: it and the command
+            proc.wait()
+        if stats.is_file():
+            wall_s, rc, maxrss, cpu_s = stats.read_text().split()
+            wall, rc, rss, cpu = float(wall_s), int(rc), int(maxrss) / 1024.0, float(cpu_s)
+        else:  # killed at the timeout
+            wall, rc, rss, cpu = time.perf_counter() - t0, proc.returncode, float("nan"), float("nan")
         out.seek(0)
         text = out.read().decode(errors="replace")
-    return {"wall_s": wall, "rc": proc.returncode, "output": text, "rss_mib": usage.ru_maxrss / 1024.0,
-            "cpu_s": usage.ru_utime + usage.ru_stime}
+    return {"wall_s": wall, "rc": rc, "output": text, "rss_mib": rss, "cpu_s": cpu}
 
 
 def best_child(cmd: list[str], repeat: int) -> dict[str, Any]:
@@ -198,6 +220,7 @@ def synthetic_eia(size: int = 4028, pitch: int = 53, channels: int = 3, *, seed:
 
 
 def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: int = 53) -> dict[str, Any]:
+    from iimdepth.errors import InputError
     from iimdepth.io.capture import Capture
     from iimdepth.iim.decode import decode
     from iimdepth.iim.grid import Lattice
@@ -250,8 +273,12 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
              (f"non-integer pitch {pitch - 0.3:g} px (resampled), known lattice, white + dark",
               lambda: decode(cap_ff, lattice=fractional), 4)]
     for label, fn, frames in cases:
-        with PeakMemory(trace=False) as pm:
-            lf = fn()
+        try:
+            with PeakMemory(trace=False) as pm:
+                lf = fn()
+        except InputError as exc:  # e.g. too few lenses in a small --eia-size for the lattice fit
+            out["cases"].append({"case": label, "failed": str(exc)})
+            continue
         views_shape = lf.views.shape
         exact = lf.meta.get("exact")
         del lf
@@ -268,12 +295,15 @@ def bench_decode(ref: dict[str, Any], repeat: int, *, size: int = 4028, pitch: i
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scene", type=Path, default=ANTINOUS, help="512x512 9x9 HCI folder (default: antinous)")
-    p.add_argument("--repeat", type=int, default=2, help="runs per measurement, best kept (default 2)")
+    p.add_argument("--repeat", type=positive_int, default=2, help="runs per measurement, best kept (default 2)")
     p.add_argument("--skip", nargs="*", default=[], choices=SECTIONS, help="sections to leave out")
-    p.add_argument("--eia-size", type=int, default=4028)
-    p.add_argument("--pitch", type=int, default=53)
+    p.add_argument("--eia-size", type=positive_int, default=4028, help="EIA side in px (default 4028)")
+    p.add_argument("--pitch", type=positive_int, default=53, help="lens pitch in px (default 53)")
     add_reference_args(p)
     args = p.parse_args(argv)
+    check_json_arg(p, args)
+    if "decode" not in args.skip and args.eia_size < 4 * args.pitch:
+        p.error(f"--eia-size {args.eia_size} holds fewer than 4x4 lenses of --pitch {args.pitch} px")
     results: dict[str, Any] = {}
 
     ref = get_reference(args)
@@ -364,17 +394,17 @@ def main(argv: list[str] | None = None) -> int:
               f"with the flat field = two copies) per second, against the reference copy bandwidth. The "
               f"process's first decode (numba import, compiled kernel loaded) took {r['kernel_load']['s']:.2f} s "
               f"and +{r['kernel_load']['rss_delta_mib']:.0f} MiB RSS, before these rows\n")
+        nan = float("nan")
         rows = [[c["case"], c["best_s"], 100 * c["copy_ratio"], 100 * c["copy_alloc_ratio"],
                  100 * c["bandwidth_ratio"], c["rss_delta_mib"], c["rss_x_input"], "x".join(map(str, c["views"])),
-                 c["exact"]] for c in r["cases"]]
+                 c["exact"]] if "failed" not in c else [c["case"], nan, nan, nan, nan, nan, nan,
+                                                        "failed: " + c["failed"][:100], ""] for c in r["cases"]]
         print(table(rows, ["case", "best s", "% of copyto speed", "% of .copy() speed", "bandwidth %", "RSS +MiB",
                            "x input", "views", "exact reshape"]))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(results, indent=2, default=str))
-        print(f"\nwrote {args.json}")
+        write_json(args.json, results, default=str)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

@@ -4,12 +4,16 @@ Every ``Conv1d/2d/3d`` and ``Linear`` module gets a forward hook that reads the 
 output; one forward pass (on the ``meta`` device when the model allows it, so no arithmetic is done
 and a 512x512 scene costs nothing) then gives, per layer::
 
-    MACs(conv)   = numel(output) * (C_in / groups) * prod(kernel)
-    MACs(linear) = numel(output) * in_features
-    FLOP         = 2 * MACs            (one multiply + one add per MAC)
+    MACs(conv)           = numel(output) * (C_in / groups) * prod(kernel)
+    MACs(transposed conv) = numel(input) * (C_out / groups) * prod(kernel)   (each input scattered)
+    MACs(linear)         = numel(output) * in_features
+    FLOP                 = 2 * MACs            (one multiply + one add per MAC)
 
 Not counted: bias additions, ReLU, padding, normalisation, concatenation -- each one operation per
 output element or less, together below 0.1 % for the paper's network (``--extras`` prints them).
+Products computed outside these modules (``F.conv2d``, ``torch.einsum`` in a forward) are not seen by
+the hooks: the summary compares the total with `torch.utils.flop_counter`, which counts every aten
+matrix product and convolution, and prints the difference.
 
 For the paper's 3D-2D CNN at 512x512 with 9 views per direction (``python benchmarks/flops.py``)::
 
@@ -41,7 +45,9 @@ from typing import Any
 import torch
 from torch import nn
 
-HOOKED = (nn.Conv1d, nn.Conv2d, nn.Conv3d, nn.Linear)
+CONVS = (nn.Conv1d, nn.Conv2d, nn.Conv3d)
+TRANSPOSED = (nn.ConvTranspose1d, nn.ConvTranspose2d, nn.ConvTranspose3d)
+HOOKED = CONVS + TRANSPOSED + (nn.Linear,)
 
 
 @dataclass
@@ -64,8 +70,10 @@ def layer_macs(module: nn.Module, inp: torch.Tensor, out: torch.Tensor) -> int:
     """Multiply-accumulates of one call of a conv or linear `module` (shapes only)."""
     if isinstance(module, nn.Linear):
         return out.numel() * module.in_features
-    if isinstance(module, (nn.Conv1d, nn.Conv2d, nn.Conv3d)):
+    if isinstance(module, CONVS):
         return out.numel() * (module.in_channels // module.groups) * math.prod(module.kernel_size)
+    if isinstance(module, TRANSPOSED):  # every input value times its group's C_out x kernel weights
+        return inp.numel() * (module.out_channels // module.groups) * math.prod(module.kernel_size)
     raise TypeError(f"no FLOP rule for {type(module).__name__}")
 
 
@@ -75,7 +83,8 @@ def count_flops(model: nn.Module, *inputs: torch.Tensor, **kwargs: Any) -> list[
     Parameters
     ----------
     model : nn.Module
-        Any module; its Conv1d/2d/3d and Linear submodules are counted (the model itself included).
+        Any module; its Conv1d/2d/3d, ConvTranspose1d/2d/3d and Linear submodules are counted (the model
+        itself included).
     *inputs : tensors
         Forward arguments; ``meta`` tensors (with the model moved to ``meta``) avoid all arithmetic.
 
@@ -136,6 +145,22 @@ def model_flops(name: str, height: int, width_px: int, /, *, batch: int = 1, **o
         return count_flops(model, star_input(model, height, width_px, batch=batch))
 
 
+def aten_flops(name: str, height: int, width_px: int, /, *, batch: int = 1, **options: Any) -> int | None:
+    """FLOPs of every aten matrix product and convolution of one forward (`torch.utils.flop_counter`, on
+    ``meta``): the check on `model_flops`, which sees only the hooked modules. None where not possible."""
+    try:
+        from torch.utils.flop_counter import FlopCounterMode
+
+        from iimdepth.models import build_model
+
+        model = build_model(name, **options).eval().to("meta")
+        with FlopCounterMode(display=False) as fc, torch.no_grad():
+            model(star_input(model, height, width_px, batch=batch, device="meta"))
+        return int(fc.get_total_flops())
+    except (ImportError, NotImplementedError, RuntimeError):
+        return None
+
+
 def summarize(counts: list[LayerCount]) -> list[list[Any]]:
     """Rows (layer, kind, input shape, output shape, GMAC, share %) for printing."""
     tot = max(1, sum(c.macs for c in counts))
@@ -162,12 +187,12 @@ def _parse_options(items: list[str]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reference import table
+    from reference import positive_int, table
 
     p = argparse.ArgumentParser(description="FLOPs of a registered model from its layer shapes")
     p.add_argument("--model", default="cnn3d2d")
-    p.add_argument("--size", type=int, nargs=2, default=(512, 512), metavar=("H", "W"))
-    p.add_argument("--batch", type=int, default=1)
+    p.add_argument("--size", type=positive_int, nargs=2, default=(512, 512), metavar=("H", "W"))
+    p.add_argument("--batch", type=positive_int, default=1)
     p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE", help="model option")
     p.add_argument("--layers", action="store_true", help="print every layer")
     p.add_argument("--extras", action="store_true", help="also count bias additions")
@@ -184,6 +209,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"model {args.model} {args.option or ''} at {args.size[0]}x{args.size[1]}, batch {args.batch}: "
           f"{len(counts)} hooked layer calls")
     print(table(rows, ["kind", "GMAC", "TFLOP"]))
+    aten = aten_flops(args.model, *args.size, batch=args.batch, **_parse_options(args.option))
+    if aten is not None and aten != total_flops(counts):
+        print(f"torch.utils.flop_counter (every aten product): {aten / 1e12:.4g} TFLOP; "
+              f"{100 * (aten - total_flops(counts)) / aten:+.2f} % outside the hooked modules "
+              "(functional convolutions, einsum, matmul), not in the table")
     if args.extras:
         print(f"bias additions: {sum(c.bias_adds for c in counts) / 1e9:.3f} G "
               f"({100 * sum(c.bias_adds for c in counts) / max(1, total_flops(counts)):.3f} % of the FLOPs)")
@@ -191,4 +221,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference import run_main
+
+    sys.exit(run_main(main))

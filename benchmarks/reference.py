@@ -271,17 +271,27 @@ def measure_reference(*, quick: bool = False, repeat: int = 3) -> dict[str, Any]
 def load_reference(path: str | os.PathLike) -> dict[str, Any]:
     """Reference figures saved by ``reference.py --json`` (no re-measuring)."""
     with open(path) as f:
-        ref = json.load(f)
+        try:
+            ref = json.load(f)
+        except ValueError as exc:
+            raise ValueError(f"{path}: not JSON ({exc})") from None
+    if not isinstance(ref, dict):
+        raise ValueError(f"{path}: not a reference.py JSON (not an object)")
     for key in ("peak_fp32_flops", "copy_Bps", "machine"):
         if key not in ref:
             raise ValueError(f"{path}: not a reference.py JSON (missing {key!r})")
+    if not ref["peak_fp32_flops"] or not ref["copy_Bps"]:
+        raise ValueError(f"{path}: a zero peak or copy bandwidth (measured with --repeat 0?)")
     return ref
 
 
 def get_reference(args: argparse.Namespace) -> dict[str, Any]:
     """`load_reference` when ``args.reference`` names a file, otherwise a quick `measure_reference`."""
     if getattr(args, "reference", None):
-        return load_reference(args.reference)
+        try:
+            return load_reference(args.reference)
+        except (OSError, ValueError) as exc:  # a missing file, not JSON, not reference.py's
+            raise SystemExit(f"--reference: {exc}") from None
     return measure_reference(quick=True)
 
 
@@ -289,6 +299,49 @@ def add_reference_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", metavar="JSON", help="reference figures saved by reference.py --json "
                    "(default: measure them quickly now)")
     p.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number of at least 1 (repeats, sizes, tiles)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {n}")
+    return n
+
+
+def check_json_arg(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuse a ``--json`` file that cannot be written before the measurements, not after them."""
+    from iimdepth.errors import InputError
+    from iimdepth.io.atomic import check_output_file
+
+    if getattr(args, "json", None):
+        try:
+            check_output_file(args.json, what="--json file")
+        except InputError as exc:
+            p.error(str(exc))
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, default: Callable[[Any], Any] = float) -> None:
+    """`obj` as JSON in `path`, atomically (an interrupted run leaves no partial file), and say so."""
+    from iimdepth.io.atomic import write_text_atomic
+
+    write_text_atomic(path, json.dumps(obj, indent=2, default=default))
+    print(f"\nwrote {path}")
+
+
+def run_main(main: Callable[[], int | None]) -> int:
+    """``sys.exit(run_main(main))``: a user error (`iimdepth.errors.InputError`: unknown model, bad size,
+    missing file) ends in one line naming it, not a traceback."""
+    from iimdepth.errors import InputError
+
+    try:
+        return main() or 0
+    except InputError as exc:
+        print(f"{Path(sys.argv[0]).name}: error: {exc}", file=sys.stderr)
+        return 2
 
 
 def format_machine(m: dict[str, Any]) -> str:
@@ -325,17 +378,16 @@ def format_reference(ref: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="sizes 1024/2048 only and 256 MiB copies")
-    p.add_argument("--repeat", type=int, default=5, help="best of this many runs (default 5)")
+    p.add_argument("--repeat", type=positive_int, default=5, help="best of this many runs (default 5)")
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     args = p.parse_args(argv)
+    check_json_arg(p, args)
     ref = measure_reference(quick=args.quick, repeat=args.repeat)
     print(format_reference(ref))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(ref, indent=2))
-        print(f"\nwrote {args.json}")
+        write_json(args.json, ref)
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_main(main))

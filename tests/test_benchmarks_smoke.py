@@ -1,8 +1,10 @@
-"""Smoke test of the FLOP counter in benchmarks/flops.py against hand-computed counts (no timing)."""
+"""Smoke tests of benchmarks/: the FLOP counter against hand-computed counts, and the argument and file
+helpers every benchmark shares (no timing)."""
 
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -76,3 +78,89 @@ def test_paper_network_at_32x32_matches_layer_formula(flops):
     pair = 32 * 32 * 9 * sum(a * b for a, b in zip(maps2, maps2[1:]))
     merge = 32 * 32 * 2  # a learned 1x1 merge (2 -> 1), absent with the mean merge
     assert sum(c.macs for c in counts) - (4 * branch + 2 * pair) in (0, merge)
+
+
+def test_transposed_convolution_counts_each_input_times_its_kernel(flops):
+    up = nn.ConvTranspose2d(4, 6, kernel_size=3, stride=2, groups=2)  # (1,4,5,5) -> (1,6,11,11)
+    (c,) = flops.count_flops(up, torch.rand(1, 4, 5, 5))
+    assert c.macs == (4 * 5 * 5) * (6 // 2) * 9 == 2700
+
+
+def test_the_hooked_count_agrees_with_torch_flop_counter_on_the_paper_network(flops):
+    """The hooks see every product of the paper's network: torch's aten counter finds the same total."""
+    pytest.importorskip("iimdepth.models.paper")
+    aten = flops.aten_flops("cnn3d2d", 32, 32)
+    if aten is None:
+        pytest.skip("torch.utils.flop_counter cannot run this model on meta here")
+    assert aten == flops.total_flops(flops.model_flops("cnn3d2d", 32, 32))
+
+
+@pytest.fixture(scope="module")
+def reference():
+    sys.path.insert(0, str(BENCH))
+    try:
+        import reference as mod
+
+        yield mod
+    finally:
+        sys.path.remove(str(BENCH))
+
+
+def test_positive_int_refuses_zero_and_words(reference):
+    import argparse
+
+    assert reference.positive_int("3") == 3
+    for text in ("0", "-2", "two", "1.5"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            reference.positive_int(text)
+
+
+@pytest.mark.parametrize("text, words", [("{", "not JSON"), ("[1]", "not an object"),
+                                         ('{"machine": {}}', "missing 'peak_fp32_flops'"),
+                                         ('{"machine": {}, "peak_fp32_flops": 0, "copy_Bps": 1}', "zero peak")])
+def test_a_reference_file_that_is_not_reference_pys_is_named(reference, text, words, tmp_path):
+    import argparse
+
+    p = tmp_path / "ref.json"
+    p.write_text(text)
+    with pytest.raises(SystemExit, match=f"--reference: {p}: .*{words}"):
+        reference.get_reference(argparse.Namespace(reference=str(p)))
+
+
+def test_json_output_is_checked_before_and_written_whole(reference, tmp_path, capsys):
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="bench")
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(SystemExit):  # below a file: refused before any measurement
+        reference.check_json_arg(p, argparse.Namespace(json=str(tmp_path / "a_file" / "out.json")))
+    assert "a_file" in capsys.readouterr().err
+    reference.write_json(tmp_path / "out.json", {"x": 1.5})
+    assert json.loads((tmp_path / "out.json").read_text()) == {"x": 1.5}
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["a_file", "out.json"]  # no temporary left
+
+
+def test_run_main_turns_a_user_error_into_one_line_and_exit_2(reference, capsys):
+    from iimdepth.errors import InputError
+
+    def main():
+        raise InputError("--scene x: no such folder")
+
+    assert reference.run_main(main) == 2
+    assert capsys.readouterr().err.strip().endswith("error: --scene x: no such folder")
+    assert reference.run_main(lambda: None) == 0
+
+
+@pytest.mark.parametrize("script, args, words", [
+    ("bench_decode.py", ["--size", "100", "--pitch", "53"], "holds fewer than 4x4 lenses"),
+    ("bench_network.py", ["--repeat", "0"], "must be at least 1"),
+    ("bench_network.py", ["--scene", "/no/such/scene"], "no such folder"),
+])
+def test_a_benchmark_refuses_bad_arguments_before_measuring(script, args, words):
+    import subprocess
+
+    r = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True, text=True, timeout=120,
+                       env={**os.environ, "PYTHONPATH": str(BENCH.parent / "src")})
+    assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert "Reference figures" not in r.stdout  # refused before the machine was measured
