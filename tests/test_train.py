@@ -294,3 +294,50 @@ def test_bf16_asked_for_without_fast_bf16_trains_in_fp32_and_says_so_once(tmp_pa
     assert s["reason"] == "done"
     out = capsys.readouterr().out
     assert out.count("training and validation run in fp32") == 1 and FORCE_FP32_ENV in out
+
+
+def test_moving_average_of_the_weights_is_resumed_validated_and_exported(tmp_path, cache):
+    """[train] ema: the average follows decay * average + (1 - decay) * weights after every step from the
+    initial weights, survives --resume bit for bit, and is what the export writes."""
+    from iimdepth.models import build_model
+    from iimdepth.models.inference import load_weights
+    from iimdepth.train.loop import ema_weights, export_weights, load_checkpoint, save_state, train
+
+    one = make_cfg(tmp_path / "one", cache, ema=0.75)
+    train(one, progress=False, max_steps=1)
+    st = load_checkpoint(tmp_path / "one" / "run" / "checkpoint.pt")
+    torch.manual_seed(one.train.seed)
+    init = build_model(one.model.name, **one.model.options).state_dict()
+    avg = ema_weights(st)
+    for k, w in st["model"].items():
+        assert not torch.equal(w, init[k]) or k.endswith("bias"), k  # the step moved the weights
+        torch.testing.assert_close(avg[k], 0.75 * init[k] + 0.25 * w, rtol=1e-6, atol=1e-7)
+
+    a, b = make_cfg(tmp_path / "a", cache, ema=0.75), make_cfg(tmp_path / "b", cache, ema=0.75)
+    train(a, progress=False)
+    train(b, progress=False, max_steps=3)
+    train(b, resume=True, progress=False)
+    ea = ema_weights(load_checkpoint(tmp_path / "a" / "run" / "checkpoint.pt"))
+    eb = ema_weights(load_checkpoint(tmp_path / "b" / "run" / "checkpoint.pt"))
+    assert all(torch.equal(ea[k], eb[k]) for k in ea)
+
+    m = load_weights(export_weights(tmp_path / "a" / "run", tmp_path / "w.safetensors", which="checkpoint"))
+    assert m.weights_info["trained"]["ema"] == 0.75
+    for k, v in m.state_dict().items():  # stored as bfloat16 (save_weights' default)
+        torch.testing.assert_close(v, ea[k].to(torch.bfloat16).float(), rtol=0, atol=0)
+
+    # a checkpoint written before the setting existed resumes under a config that leaves it at its default
+    old = make_cfg(tmp_path / "old", cache)
+    train(old, progress=False, max_steps=1)
+    path = tmp_path / "old" / "run" / "checkpoint.pt"
+    st = load_checkpoint(path, ())
+    del st["config"]["train"]["ema"], st["ema"]
+    save_state(path, st)
+    assert train(old, resume=True, progress=False)["global_step"] == 4
+    with pytest.raises(InputError, match="train.ema"):
+        train(make_cfg(tmp_path / "old", cache, ema=0.5, epochs=3), resume=True, progress=False)
+
+
+def test_ema_out_of_range_is_refused(tmp_path, cache):
+    with pytest.raises(InputError, match="ema"):
+        make_cfg(tmp_path, cache, ema=1.0)

@@ -110,6 +110,10 @@ class TrainConfig:
     device: str = "auto"  # "auto" (CUDA when present), "cpu", "cuda"
     channels_last: bool = False
     grad_clip: float = 0.0
+    # Exponential moving average of the weights, decay per step (0 = off): validation, best.pt and the
+    # export use the average. At a plateau the last iterate wanders with the step noise (the validation
+    # of a converged stage swings by several points from epoch to epoch); the average sits in the middle.
+    ema: float = 0.0
     # Start from the weights of an earlier run (its checkpoint.pt / best.pt, or a .safetensors export)
     # instead of a fresh initialisation: a second training stage with its own data and schedule. The
     # optimiser, epoch count and learning-rate schedule start fresh; "" = fresh initialisation.
@@ -166,7 +170,8 @@ _POSITIVE, _NONNEG = (lambda v: v > 0, "a positive number"), (lambda v: v >= 0, 
 _TRAIN_RANGES = {"lr": _POSITIVE, "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
                  "lr_decay_every": (lambda v: v >= 1, "an integer >= 1"), "warmup_steps": _NONNEG,
                  "threads": (lambda v: 0 <= v <= 1024, "an integer in 0..1024"), "checkpoint_minutes": _POSITIVE,
-                 "max_minutes": _NONNEG, "budget_minutes": _NONNEG, "grad_clip": _NONNEG}
+                 "max_minutes": _NONNEG, "budget_minutes": _NONNEG, "grad_clip": _NONNEG,
+                 "ema": (lambda v: 0 <= v < 1, "a decay in [0, 1) (0 = off)")}
 _DATA_RANGES = {"patches_per_epoch": _NONNEG}
 _AUGMENT_RANGES = {"scale_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),
                    "grey_prob": (lambda v: 0 <= v <= 1, "a probability in [0, 1]"),

@@ -230,6 +230,7 @@ class _Session:
     out: Path
     steps_per_epoch: int
     val_scenes: list
+    ema: object = None  # torch.optim.swa_utils.AveragedModel of `model` on rank 0 when [train] ema > 0
     t0: float = field(default_factory=time.time)  # session start, for max_minutes
     last_ckpt: float = field(default_factory=time.time)
     steps: int = 0  # optimiser steps in this session, for max_steps
@@ -253,7 +254,13 @@ class _Session:
             "config_digest": self.cfg.digest(), "config_path": self.cfg.path, "model_name": self.cfg.model.name,
             "model_options": dict(self.model.options), "world_size": self.world,
             "sampler": None if d_cfg.workers else self.sampler.state(),  # worker streams are not resumed exactly
+            "ema": None if self.ema is None else self.ema.state_dict(),
         }
+
+    @property
+    def evaluated(self):
+        """The weights that are validated and exported: the moving average where there is one."""
+        return self.model if self.ema is None else self.ema.module
 
     def save_checkpoint(self, p: _Progress) -> None:
         save_state(self.checkpoint_path, self.snapshot(p))
@@ -290,7 +297,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
     s = _Session(cfg=cfg, model=model, net=net, opt=opt, sampler=sampler, batches=batches, device=device,
                  precision=precision, autocast=autocast, world=world, is_main=is_main, out=out,
-                 steps_per_epoch=steps_per_epoch, val_scenes=val_scenes)
+                 steps_per_epoch=steps_per_epoch, val_scenes=val_scenes,
+                 ema=_moving_average(model, t_cfg.ema, state) if is_main else None)
 
     stop_flag = {"stop": False}
 
@@ -356,6 +364,13 @@ def _checkpoint_to_resume(cfg: Config, ckpt_path: Path) -> dict:
 
     state = load_checkpoint(ckpt_path, _CHECKPOINT_KEYS)
     theirs, ours = strip_runtime(state.get("config", {})), cfg.math_dict()
+    # a setting added since the checkpoint was written (e.g. [train] ema) is what that run did at its default
+    defaults = Config().math_dict()
+    for sec, keys in ours.items():
+        if isinstance(keys, dict) and isinstance(theirs.get(sec), dict):
+            for k in set(keys) - set(theirs[sec]):
+                if k in defaults.get(sec, {}):
+                    theirs[sec][k] = defaults[sec][k]
     # more epochs extend a run: the schedule depends on the epoch only, so the history is unchanged
     theirs.get("train", {}).pop("epochs", None)
     ours.get("train", {}).pop("epochs", None)
@@ -393,6 +408,29 @@ def _model_and_optimiser(cfg: Config, device, state: dict | None) -> tuple:
         opt.load_state_dict(state["optimizer"])
         prog = _Progress.from_checkpoint(state)
     return model, opt, prog
+
+
+def _moving_average(model, decay: float, state: dict | None):
+    """`torch.optim.swa_utils.AveragedModel` of `model` with decay `decay` per step (None for 0),
+    continued from `state`'s average on resume; a new run's average starts at the initial weights."""
+    if decay <= 0:
+        return None
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+
+    ema = AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
+    if state is not None and state.get("ema") is not None:
+        ema.load_state_dict(state["ema"])
+    else:
+        ema.update_parameters(model)  # the first update copies: the average starts where training does
+    return ema
+
+
+def ema_weights(state: dict) -> dict | None:
+    """The model weights of a checkpoint's moving average (`_moving_average`), or None without one."""
+    ema = state.get("ema")
+    if not ema:
+        return None
+    return {k[len("module."):]: v for k, v in ema.items() if k.startswith("module.")}
 
 
 def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, state: dict | None,
@@ -509,6 +547,8 @@ def _train_step(s: _Session, lr: float) -> float:
     if t_cfg.grad_clip > 0:
         torch.nn.utils.clip_grad_norm_(s.model.parameters(), t_cfg.grad_clip)
     s.opt.step()
+    if s.ema is not None:
+        s.ema.update_parameters(s.model)
     return float(loss.detach())
 
 
@@ -554,7 +594,7 @@ def _end_epoch(s: _Session, p: _Progress, *, progress: bool) -> None:
     if s.val_scenes and (p.epoch % cfg.validation.every == 0 or p.epoch == t_cfg.epochs):
         tv = time.time()
         try:
-            metrics = validate(s.model, s.val_scenes, cfg, device=s.device, precision=s.precision)
+            metrics = validate(s.evaluated, s.val_scenes, cfg, device=s.device, precision=s.precision)
         except Exception as exc:  # a validation failure must not kill a long run
             if isinstance(exc, InputError) and not math.isfinite(p.best):
                 # the settings or scenes never validate (a star that does not fit, a bad border): every epoch
@@ -580,7 +620,8 @@ def _end_epoch(s: _Session, p: _Progress, *, progress: bool) -> None:
 
 def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which: str = "best",
                    extra: dict | None = None) -> Path:
-    """Write the weights of run `run_dir` (``best.pt`` or ``checkpoint.pt``) as a safetensors + JSON pair."""
+    """Write the weights of run `run_dir` (``best.pt`` or ``checkpoint.pt``) as a safetensors + JSON pair:
+    the moving average of the weights where the run kept one (``[train] ema``), else the weights."""
     from iimdepth.models import build_model
     from iimdepth.models.inference import save_weights
 
@@ -595,13 +636,15 @@ def export_weights(run_dir: str | os.PathLike, dest: str | os.PathLike, *, which
         raise InputError(f"{run_dir / f'{which}.pt'}: nothing to export: {hint}")
     st = load_checkpoint(run_dir / f"{which}.pt", _CHECKPOINT_KEYS)
     model = build_model(st["model_name"], **st["model_options"])
-    model.load_state_dict(st["model"])
+    averaged = ema_weights(st)
+    model.load_state_dict(st["model"] if averaged is None else averaged)
     last = st["log"][-1] if st["log"] else {}
     meta = {
         "trained": {
             "config": st["config_path"], "config_digest": st["config_digest"], "epoch": st["epoch"],
             "global_step": st["global_step"], "wall_s": round(st["wall_s"], 1), "checkpoint": which,
             "world_size": st.get("world_size", 1), "last_log": last,
+            **({} if averaged is None else {"ema": (st.get("config") or {}).get("train", {}).get("ema")}),
         }
     }
     teacher = (st.get("config") or {}).get("data", {}).get("teacher")
