@@ -7,6 +7,11 @@ What is measured (best of ``--repeat`` runs each, after one warm-up):
   (on CPUs with AMX, bf16 goes through oneDNN's AMX kernels; fp32 through AVX-512 or AVX2 FMA). bf16 is
   measured only where `iimdepth.compute.bf16_fast` holds: elsewhere a bf16 matmul is emulated and runs
   for minutes, and ``peak_bf16_flops`` is ``None`` with the reason in ``bf16_skipped``.
+* **1x1 convolution fp32 / bf16**: the same ``n x n`` products as a 1x1 ``conv2d``, which goes through
+  oneDNN (the library of the network's convolutions) where ``torch.mm`` in fp32 goes through MKL. The
+  peak is the better of the two: on AMD CPUs MKL's fp32 GEMM does not use AVX-512 and stays below oneDNN
+  (docs/performance.md, the Zen 5 section), so the matmul alone made the network run at "232 % of the
+  fp32 peak".
 * **copy bandwidth**: a large array copied into a preallocated one with ``numpy.copyto`` and with
   ``torch.Tensor.copy_`` (all threads). Reported as **array bytes per second** (each byte is read once
   and written once, so the memory traffic is twice that figure; STREAM's "Copy" counts both, i.e. 2x).
@@ -219,6 +224,24 @@ def matmul_throughput(dtype: str, sizes: tuple[int, ...], *, repeat: int = 3) ->
     return out
 
 
+def conv1x1_throughput(dtype: str, sizes: tuple[int, ...], *, repeat: int = 3) -> dict[int, float]:
+    """FLOP/s of the ``n x n`` products of `matmul_throughput` as 1x1 ``conv2d`` (oneDNN), best of `repeat`."""
+    import torch
+    import torch.nn.functional as F
+
+    tdt = {"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]
+    g = torch.Generator().manual_seed(0)
+    out: dict[int, float] = {}
+    for n in sizes:
+        x = torch.randn(1, n, n, 1, generator=g).to(tdt)  # n channels x n pixels
+        w = torch.randn(n, n, 1, 1, generator=g).to(tdt)
+        with torch.inference_mode():
+            t = best_time(lambda: F.conv2d(x, w), repeat=repeat)
+        out[n] = 2.0 * n**3 / t
+        del x, w
+    return out
+
+
 def copy_bandwidth(*, mib: int = 512, repeat: int = 5) -> dict[str, float]:
     """Array bytes per second copied by ``numpy.copyto`` and ``torch.Tensor.copy_`` (`mib` MiB arrays)."""
     import torch
@@ -252,8 +275,11 @@ def measure_reference(*, quick: bool = False, repeat: int = 3) -> dict[str, Any]
     has_bf16 = compute.bf16_fast(cpu)
     for dt in ("fp32", "bf16") if has_bf16 else ("fp32",):
         by_size = matmul_throughput(dt, sizes, repeat=repeat)
+        conv = conv1x1_throughput(dt, sizes, repeat=repeat)
         ref[f"matmul_{dt}"] = {str(k): v for k, v in by_size.items()}
-        ref[f"peak_{dt}_flops"] = max(by_size.values())
+        ref[f"conv1x1_{dt}"] = {str(k): v for k, v in conv.items()}
+        ref[f"peak_{dt}_flops"] = max(*by_size.values(), *conv.values())
+        ref[f"peak_{dt}_source"] = "matmul" if max(by_size.values()) >= max(conv.values()) else "conv1x1"
     if not has_bf16:
         ref.update(matmul_bf16={}, peak_bf16_flops=None, bf16_skipped=compute.why_not_bf16(cpu))
     threads = torch.get_num_threads()
@@ -364,7 +390,15 @@ def format_reference(ref: dict[str, Any]) -> str:
             rows.append([f"matmul {dt} peak", "not measured", ref.get(f"{dt}_skipped", "")])
             continue
         detail = ", ".join(f"{k}: {v / 1e12:.2f}" for k, v in sizes.items())
-        rows.append([f"matmul {dt} peak", f"{ref[f'peak_{dt}_flops'] / 1e12:.3f} TFLOP/s", f"n = {detail}"])
+        conv = ref.get(f"conv1x1_{dt}") or {}  # absent from files saved before it was measured
+        if not conv:
+            rows.append([f"matmul {dt} peak", f"{ref[f'peak_{dt}_flops'] / 1e12:.3f} TFLOP/s", f"n = {detail}"])
+            continue
+        rows.append([f"matmul {dt} (torch.mm)", f"{max(sizes.values()) / 1e12:.3f} TFLOP/s", f"n = {detail}"])
+        rows.append([f"1x1 conv {dt} (oneDNN)", f"{max(conv.values()) / 1e12:.3f} TFLOP/s",
+                     "n = " + ", ".join(f"{k}: {v / 1e12:.2f}" for k, v in conv.items())])
+        rows.append([f"{dt} peak", f"{ref[f'peak_{dt}_flops'] / 1e12:.3f} TFLOP/s",
+                     f"the better of the two ({ref.get(f'peak_{dt}_source', 'matmul')})"])
     if "peak_bf16_1thread_flops" in ref:
         rows.append(["matmul bf16, 1 thread", f"{ref['peak_bf16_1thread_flops'] / 1e12:.3f} TFLOP/s", "n = 2048"])
     c = ref["copy"]

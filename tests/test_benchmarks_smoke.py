@@ -164,3 +164,22 @@ def test_a_benchmark_refuses_bad_arguments_before_measuring(script, args, words)
                        env={**os.environ, "PYTHONPATH": str(BENCH.parent / "src")})
     assert r.returncode == 2 and words in r.stderr and "Traceback" not in r.stderr, r.stderr
     assert "Reference figures" not in r.stdout  # refused before the machine was measured
+
+
+def test_the_reference_table_shows_both_products_and_reads_older_files(reference):
+    machine = {"cpu_model": "x", "cores_visible": 2, "torch": "2", "torch_threads": 2, "torch_cpu_capability": "AVX2",
+               "mkldnn": True, "numpy": "2", "flags": {"avx2": True}, "time_utc": "t", "load_average": (0, 0, 0)}
+    copy = {"numpy_Bps": 1e10, "torch_Bps": 1e10, "array_MiB": 256, "eia_u8_copy_s": 0.003, "eia_u8_Bps": 1e10}
+    new = {"machine": machine, "copy": copy, "matmul_fp32": {"1024": 1.2e11}, "conv1x1_fp32": {"1024": 2.4e11},
+           "peak_fp32_flops": 2.4e11, "peak_fp32_source": "conv1x1", "matmul_bf16": {}}
+    import re
+
+    def row(text):  # a table's cells, padding dropped
+        return re.sub(r" *\| *", "|", text)
+
+    text = row(reference.format_reference(new))
+    assert "|matmul fp32 (torch.mm)|0.120 TFLOP/s|" in text and "|1x1 conv fp32 (oneDNN)|0.240 TFLOP/s|" in text
+    assert "|fp32 peak|0.240 TFLOP/s|the better of the two (conv1x1)|" in text
+    old = {"machine": machine, "copy": copy, "matmul_fp32": {"1024": 1.2e11}, "peak_fp32_flops": 1.2e11,
+           "matmul_bf16": {}}
+    assert "|matmul fp32 peak|0.120 TFLOP/s|" in row(reference.format_reference(old))
