@@ -304,3 +304,21 @@ def test_a_16_bit_map_reads_back_within_half_a_step(tmp_path):
     b = read_png16(write_png16(tmp_path / "d.png", a))
     scale = json.loads((tmp_path / "d.png.json").read_text())["scale"]
     assert np.abs(b.astype(np.float64) - a).max() <= 0.5 * scale * (1 + 1e-3)
+
+
+def test_an_image_beyond_opencvs_pixel_limit_names_the_limit_and_how_to_raise_it(tmp_path):
+    """OpenCV refuses images of more than OPENCV_IO_MAX_IMAGE_PIXELS (2**30 by default; read once per
+    process, so a subprocess with a small limit stands in for a 40000 x 40000 px mosaic)."""
+    import os
+    import subprocess
+    import sys
+
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "mosaic.png"), np.zeros((20, 20), np.uint8))
+    code = ("from iimdepth.io.images import read_image\nfrom iimdepth.errors import InputError\n"
+            "try:\n    read_image('mosaic.png')\nexcept InputError as e:\n    print(e)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "OPENCV_IO_MAX_IMAGE_PIXELS": "100"})
+    assert "mosaic.png: the image has more pixels than OpenCV reads (100)" in r.stdout, r.stdout + r.stderr
+    assert "set OPENCV_IO_MAX_IMAGE_PIXELS" in r.stdout

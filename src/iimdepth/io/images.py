@@ -42,6 +42,11 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
     except InputError:
         raise
     except Exception as exc:  # decoders raise many types; the user needs the file and the reason
+        if "CV_IO_MAX_IMAGE_PIXELS" in str(exc):  # OpenCV's guard against decompression bombs
+            limit = os.environ.get("OPENCV_IO_MAX_IMAGE_PIXELS", str(2**30))
+            raise InputError(f"{path}: the image has more pixels than OpenCV reads ({limit}); if it is a real "
+                             f"image, set OPENCV_IO_MAX_IMAGE_PIXELS to its width x height in the environment, "
+                             f"or save it as TIFF") from None
         raise InputError(f"{path}: cannot read image ({type(exc).__name__}: {one_line(exc)})") from None
     a = np.asarray(a)
     if a.ndim not in (2, 3) or a.size == 0:
