@@ -264,3 +264,23 @@ def test_info_describes_decodes_lattice_and_record(tmp_path):
     (tmp_path / "x.json").write_text("{}")
     r = run_cli("info", tmp_path / "x.json")
     assert r.returncode == 2 and "does not describe .json files" in r.stderr
+
+
+def test_running_out_of_memory_is_one_line_and_exit_1(tmp_path, monkeypatch):
+    """A MemoryError where an input is allocated (numpy's 'Unable to allocate 37.3 GiB ...') is said in one
+    line with what to do, not as a traceback."""
+    from click.testing import CliRunner
+
+    import iimdepth.commands.info as info
+    from iimdepth.cli import cli
+
+    def too_large(path, pattern):
+        raise MemoryError("Unable to allocate 37.3 GiB for an array with shape (100000, 100000) and data type float32")
+
+    monkeypatch.setattr(info, "describe", too_large)
+    (tmp_path / "x.png").write_bytes(b"")
+    r = CliRunner().invoke(cli, ["info", str(tmp_path / "x.png")])
+    assert r.exit_code == 1 and "Traceback" not in r.output
+    assert r.stderr.strip() == ("iimdepth: error: out of memory (Unable to allocate 37.3 GiB for an array with shape "
+                                "(100000, 100000) and data type float32): the input is too large for this machine; "
+                                "crop or bin it, or use a machine with more memory")

@@ -322,3 +322,17 @@ def test_an_image_beyond_opencvs_pixel_limit_names_the_limit_and_how_to_raise_it
                        env={**os.environ, "OPENCV_IO_MAX_IMAGE_PIXELS": "100"})
     assert "mosaic.png: the image has more pixels than OpenCV reads (100)" in r.stdout, r.stdout + r.stderr
     assert "set OPENCV_IO_MAX_IMAGE_PIXELS" in r.stdout
+
+
+def test_a_tiff_larger_than_the_memory_available_is_refused_before_reading(tmp_path, monkeypatch):
+    import tifffile
+
+    import iimdepth.io.images as images
+
+    tifffile.imwrite(tmp_path / "big.tif", np.zeros((64, 50), np.uint16))
+    assert read_image(tmp_path / "big.tif").shape[:2] == (64, 50)
+    monkeypatch.setattr(images, "available_memory", lambda: 64 * 50 * 6 - 1)  # one byte short of uint16 + float32
+    with pytest.raises(InputError, match=r"big.tif: a 64 x 50 uint16 image needs 0.0 GiB to read .* crop or bin"):
+        read_image(tmp_path / "big.tif")
+    monkeypatch.setattr(images, "available_memory", lambda: None)  # unknown: read
+    assert read_image(tmp_path / "big.tif").shape[:2] == (64, 50)

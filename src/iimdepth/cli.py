@@ -30,6 +30,10 @@ class _Group(click.Group):
         except KeyboardInterrupt:
             click.echo("iimdepth: interrupted", err=True)
             ctx.exit(130)
+        except MemoryError as exc:  # an input too large for this machine, found where it is allocated
+            click.echo(f"iimdepth: error: out of memory ({one_line(exc) or 'MemoryError'}): the input is too large "
+                       f"for this machine; crop or bin it, or use a machine with more memory", err=True)
+            ctx.exit(1)
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})

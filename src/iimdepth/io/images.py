@@ -72,6 +72,7 @@ def _read_tiff(path: Path) -> np.ndarray:
             what = ", ".join(f"{n} along {_TIFF_AXES.get(ax, ax)}" for ax, n in stacked)
             raise InputError(f"{path}: a stack of images ({what}; TIFF axes {axes}, shape {shape}); "
                              f"iimdepth reads one frame per file: save the frame to use on its own")
+        _check_fits_in_memory(path, shape, series.dtype)
         a = series.asarray()
         if len(tif.series) > 1:
             from iimdepth.errors import InputWarning
@@ -83,6 +84,31 @@ def _read_tiff(path: Path) -> np.ndarray:
     if keep and keep[0] in "CS" and len(keep) == 3:  # planar colour: channels last
         a = np.moveaxis(a, 0, -1)
     return a
+
+
+def available_memory() -> int | None:
+    """Bytes of memory the system can give without swapping (Linux ``MemAvailable``), None where unknown."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _check_fits_in_memory(path: Path, shape: tuple, dtype) -> None:
+    """`InputError` for an image whose samples, as stored and as the float32 copy every reader makes, need
+    more memory than is available: a header can claim 100000 x 100000 px in a sparse file, and reading it
+    took a minute of system time before numpy's MemoryError."""
+    n = int(np.prod(shape, dtype=np.float64))
+    need = n * (np.dtype(dtype).itemsize + 4)
+    avail = available_memory()
+    if avail is not None and need > avail:
+        raise InputError(f"{path}: a {' x '.join(map(str, shape))} {np.dtype(dtype).name} image needs "
+                         f"{need / 2**30:.1f} GiB to read (as stored and as float32), more than the "
+                         f"{avail / 2**30:.1f} GiB of memory available here; crop or bin it first")
 
 
 #: tifffile's axis letters, as a user reads them
