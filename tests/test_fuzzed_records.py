@@ -115,6 +115,16 @@ def test_a_capture_json_edited_by_hand_is_refused_by_field(edit, words, capture_
     assert "capture.json" in str(e.value)
 
 
+@pytest.mark.parametrize("entry, words", [(".", "not a file"), ("capture.json", "cannot read image"),
+                                          ("gone.png", "no such file")])
+def test_a_capture_json_naming_no_image_says_which_entry(entry, words, capture_folder):
+    from iimdepth.io.capture import read_capture
+
+    _edit_capture(capture_folder, lambda d: d.update(eia=entry))
+    with pytest.raises(InputError, match=f"capture.json: its 'eia' is '{entry}': .*{words}"):
+        read_capture(capture_folder)
+
+
 # -- parameters.cfg of an HCI folder -------------------------------------------------------------------
 
 

@@ -252,7 +252,13 @@ def _load(src, name: str, base: Path | None = None) -> tuple[np.ndarray | None, 
     p = Path(src)
     if base is not None and not p.is_absolute():
         p = base / p
-    raw = read_raw(p)
+    try:
+        raw = read_raw(p)
+    except InputError as exc:
+        if base is None:
+            raise
+        # named in capture.json: say which entry (a folder or the JSON itself there was "cap: not a file")
+        raise InputError(f"{base / CAPTURE_JSON}: its {name!r} is {str(src)!r}: {exc}") from None
     bits = 8 if raw.dtype == np.uint8 else 16 if raw.dtype == np.uint16 else None
     return raw, str(p), bits
 
