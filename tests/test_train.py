@@ -90,6 +90,7 @@ def test_gpu_stage3_config_continues_the_shipped_weights():
     assert Path(cfg.train.init) == root / "src" / "iimdepth" / "models" / "weights" / "cnn3d2d.safetensors"
     assert cfg.data.workers > 0 and cfg.data.sampling == "random" and cfg.train.device == "auto"
     assert cfg.validation.scenes[0].endswith("antinous") and all(s.kind == "synthetic" for s in cfg.data.sources)
+    assert 0 < cfg.train.ema < 1  # the export is the moving average
     model = load_weights(cfg.train.init)
     state = initial_weights(cfg.train.init, model)
     assert set(state) == set(model.state_dict())
