@@ -185,6 +185,15 @@ def _snapshot(p: Path):
     return {str(f.relative_to(p)): (f.read_bytes() if f.is_file() else None) for f in sorted(p.rglob("*"))}
 
 
+def _copy(src: Path, dst: Path) -> Path:
+    """A copy of the file or folder `src` at `dst` (parents made): an input a case may put at risk."""
+    import shutil
+
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    (shutil.copytree if src.is_dir() else shutil.copy)(src, dst)
+    return dst
+
+
 def _readonly(root: Path, *argv: str) -> tuple[list[str], list[str], list]:
     """(argv with ``{ro}`` replaced by a new folder in a read-only one, names to expect, nothing watched)."""
     out = str(_readonly_folder(root) / "o")
@@ -313,6 +322,14 @@ CASES = [
     ("decode-out-read-only", lambda i, t: _readonly(t, "decode", str(i["capture"]), "--out", "{ro}"), 2),
     ("decode-out-not-empty", lambda i, t: (["decode", str(i["capture"]), "--out", str(_folder(t / "full", "x"))],
                                            ["full"], [t / "full"]), 2),
+    ("decode-overwrite-onto-its-capture", lambda i, t: (["decode", str(_copy(i["capture"], t / "c")), "--out",
+                                                        str(t / "c"), "--overwrite"], ["is the input"], [t / "c"]), 2),
+    ("decode-overwrite-onto-a-folder-holding-it", lambda i, t: (
+        ["decode", str(_copy(i["capture"], t / "above" / "c")), "--out", str(t / "above"), "--overwrite"],
+        ["holds the input"], [t / "above"]), 2),
+    ("decode-overwrite-onto-the-white-frames-folder", lambda i, t: (
+        ["decode", str(i["eia"]), "--white", str(_copy(i["flat_white"], t / "w" / "white.png")), "--out", str(t / "w"),
+         "--overwrite"], ["white.png"], [t / "w"]), 2),
     ("decode-views-folder", lambda i, t: (["decode", str(i["hci"]), "--out", str(t / "o")], ["scene"], [t / "o"]), 2),
     ("decode-5x5-px", lambda i, t: (["decode", str(i["tiny"]), "--out", str(t / "o")], ["tiny.png"], [t / "o"]), 2),
     ("decode-bad-lattice", lambda i, t: (["decode", str(i["capture"]), "--lattice", str(i["bad_lattice"]), "--out",

@@ -43,12 +43,14 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
     from iimdepth.iim.figures import lens_overlay, view_grid_sheet
     from iimdepth.iim.grid import Lattice
-    from iimdepth.io.atomic import atomic_dir, check_output_dir, clean_stale_parts, write_json_atomic
+    from iimdepth.io.atomic import (atomic_dir, check_output_dir, check_output_spares, clean_stale_parts,
+                                    write_json_atomic)
     from iimdepth.io.capture import read_capture
     from iimdepth.io.hci import DECODE_SUMMARY, write_hci
     from iimdepth.io.images import write_image
 
     out_dir = check_output_dir(out_dir, what="--out folder")
+    check_output_spares(out_dir, (capture, white, dark, lattice_file), what="--out folder")
     clean_stale_parts(out_dir)  # what a killed decode left beside it
     if out_dir.exists() and not overwrite and (not out_dir.is_dir() or any(out_dir.iterdir())):
         raise InputError(f"{out_dir}: already exists (use --overwrite to replace it)")

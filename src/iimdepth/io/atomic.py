@@ -101,6 +101,20 @@ def check_output_dir(path: str | os.PathLike, *, what: str = "output folder") ->
     return target
 
 
+def check_output_spares(path: str | os.PathLike, inputs, *, what: str = "output folder") -> None:
+    """Refuse an output folder that is replaced whole (``--overwrite``) when it is one of `inputs` (files or
+    folders; None entries are skipped) or holds one: the swap would delete the user's data with the
+    result written in its place."""
+    target = Path(path).resolve()
+    for given in inputs:
+        if given is None:
+            continue
+        p = Path(given).resolve()
+        if p == target or target in p.parents:
+            raise InputError(f"{path}: the {what} {'is' if p == target else 'holds'} the input {given}; writing "
+                             f"the result there would delete it: choose another folder")
+
+
 def _probe(base: Path, target: Path, what: str) -> None:
     """Create and remove a hidden folder in `base`: permissions do not tell everything (/proc and other
     pseudo file systems refuse new entries to root too), and this must fail before the work, not after."""
