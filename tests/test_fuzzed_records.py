@@ -260,3 +260,24 @@ def test_info_refuses_a_decode_record_with_lists_for_numbers(tmp_path):
     (tmp_path / "decode.json").write_text(json.dumps({**good, "roi_views": [7], "frames": "white.png"}))
     with pytest.raises(InputError, match=r"roi_views \[7\]; frames 'white.png'"):
         _describe_decode_record(tmp_path / "decode.json")
+
+
+def test_a_stray_file_named_like_a_view_is_named_not_enumerated(hci_folder, tmp_path):
+    """A screenshot named with its date and time beside 9x9 views spans a 20240102 x 123457 grid: counted
+    and named at once (listing its holes took all memory)."""
+    import shutil
+
+    from iimdepth.io.views import read_view_folder
+
+    grid = tmp_path / "grid"
+    grid.mkdir()
+    for v in range(9):
+        for u in range(9):
+            shutil.copy(hci_folder / f"input_Cam{9 * v + u:03d}.png", grid / f"view_{v:02d}_{u:02d}.png")
+    assert read_view_folder(grid).views.shape[:2] == (9, 9)
+    shutil.copy(hci_folder / "input_Cam000.png", grid / "Screenshot_20240101_123456.png")
+    t = time.perf_counter()
+    with pytest.raises(InputError, match=r"2498782272532 view\(s\) missing from the 20240102x123457 grid: "
+                                         r"\(v=0, u=9\).*because of Screenshot_20240101_123456.png"):
+        read_view_folder(grid)
+    assert time.perf_counter() - t < 5.0

@@ -110,10 +110,19 @@ def read_view_folder(path: str | os.PathLike, *, pattern: str | None = None) -> 
     us = sorted({u for _, u in found})
     v0, u0 = vs[0], us[0]
     n_v, n_u = vs[-1] - v0 + 1, us[-1] - u0 + 1
-    missing = [(v, u) for v in range(v0, v0 + n_v) for u in range(u0, u0 + n_u) if (v, u) not in found]
-    if missing:
-        shown = ", ".join(f"(v={v}, u={u})" for v, u in missing[:5]) + (" ..." if len(missing) > 5 else "")
-        raise InputError(f"{folder}: {len(missing)} view(s) missing from the {n_v}x{n_u} grid: {shown}")
+    # counted, not listed: one stray file named like a view (a screenshot's date and time) spans a grid of
+    # 20240102 x 123457 indices, and listing its holes took all memory
+    n_missing = n_v * n_u - len(found)
+    if n_missing:
+        from itertools import islice
+
+        holes = ((v, u) for v in range(v0, v0 + n_v) for u in range(u0, u0 + n_u) if (v, u) not in found)
+        shown = ", ".join(f"(v={v}, u={u})" for v, u in islice(holes, 5)) + (" ..." if n_missing > 5 else "")
+        spread = ""
+        if n_missing > len(found):  # mostly holes: name the files at the far corner, the likely strays
+            far = sorted({found[k].name for k in found if k[0] == vs[-1] or k[1] == us[-1]})[:3]
+            spread = f"; the grid reaches that far because of {', '.join(far)}: move stray files out"
+        raise InputError(f"{folder}: {n_missing} view(s) missing from the {n_v}x{n_u} grid: {shown}{spread}")
     first_path = found[(v0, u0)]
     first = read_image(first_path)
     views = np.empty((n_v, n_u) + first.shape, np.float32)
