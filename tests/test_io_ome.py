@@ -186,3 +186,18 @@ def test_a_cut_short_ome_map_is_called_cut_short_not_a_plain_tiff(tmp_path, rng,
             read_ome_map(path)
     else:  # whole, it reads
         assert read_ome_map(path)[0].shape == (60, 70)
+
+
+@pytest.mark.parametrize("pixel_size_um", [1e-7, 1e14])
+def test_a_pixel_size_beyond_a_tiff_rational_keeps_its_ome_size_only(tmp_path, pixel_size_um):
+    """TIFF resolution is two 32-bit integers: optics with a 1e8x objective (1e-7 um pixels) gave tifffile's
+    ValueError as a traceback at the end of a run; the OME-XML still records the size."""
+    p = write_ome_map(tmp_path / "m.ome.tif", np.ones((3, 4), np.float32), quantity="depth", unit="um",
+                      pixel_size_um=pixel_size_um)
+    assert read_ome_map(p)[1]["pixel_size_um"] == pytest.approx(pixel_size_um)
+    with tifffile.TiffFile(p) as tif:
+        assert tif.pages[0].tags["XResolution"].value == (1, 1)  # tifffile's default: no resolution given
+    ok = write_ome_map(tmp_path / "ok.ome.tif", np.ones((3, 4), np.float32), quantity="depth", unit="um",
+                       pixel_size_um=6.25)
+    with tifffile.TiffFile(ok) as tif:
+        assert tif.pages[0].tags["XResolution"].value == (1600, 1)

@@ -96,8 +96,12 @@ def write_ome_map(path: str | os.PathLike, a: np.ndarray, *, quantity: str, unit
     if pixel_size_um is not None:
         metadata.update(PhysicalSizeX=float(pixel_size_um), PhysicalSizeXUnit="µm",
                         PhysicalSizeY=float(pixel_size_um), PhysicalSizeYUnit="µm")
-        # TIFF resolution (pixels per centimetre) for readers that do not parse OME-XML
-        options.update(resolution=(1e4 / pixel_size_um, 1e4 / pixel_size_um), resolutionunit="CENTIMETER")
+        # TIFF resolution (pixels per centimetre) for readers that do not parse OME-XML; a TIFF rational is
+        # two 32-bit integers, so a resolution beyond them (optics with a 1e8x objective gave 1e-7 um pixels
+        # and tifffile's ValueError) is left to the OME-XML alone
+        per_cm = 1e4 / float(pixel_size_um)
+        if 2.0**-31 < per_cm < 2.0**31:
+            options.update(resolution=(per_cm, per_cm), resolutionunit="CENTIMETER")
     with atomic_path(path) as tmp:
         tifffile.imwrite(tmp, data, ome=True, photometric="minisblack",
                          metadata=metadata, **options)
