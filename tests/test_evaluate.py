@@ -305,3 +305,15 @@ def test_no_reference_scores_leave_nan_out(rng):
     d[10:20, 10:20] = np.nan
     assert score(d, None, border=0)["de"] == pytest.approx(M.discrete_entropy(d))
     assert score(d, None, border=0)["de"] != pytest.approx(M.discrete_entropy(M.to_8bit(d)))
+
+
+def test_rank_correlation_of_maps_all_equally_wrong_is_undefined_without_a_warning(recwarn):
+    """Every map 100 % bad (a capture whose GT lies outside the searched range): no order to compare, so
+    None, not scipy's ConstantInputWarning on the console."""
+    from iimdepth.evaluate import Row, rank_correlations
+
+    rows = [Row("s", m, False, 1.0, {"heldout_mae": h, "badpix_0.07": 100.0, "mse_x100": e})
+            for m, h, e in (("a", 0.01, 5.0), ("b", 0.02, 7.0), ("c", 0.03, 9.0))]
+    rc = rank_correlations(rows)["s"]
+    assert rc["badpix_0.07"] is None and rc["mse_x100"] == pytest.approx(1.0)
+    assert not [w for w in recwarn if "constant" in str(w.message).lower()]

@@ -103,6 +103,7 @@ def _edit_capture(folder, edit):
     (lambda d: d.setdefault("meta", {}).update(source=[1, 2]), "meta.source must be an object"),
     (lambda d: d.setdefault("meta", {}).update(frame_scaling="x"), "meta.frame_scaling must be an object"),
     (lambda d: d.setdefault("meta", {}).update(white_level=HUGE), "meta.white_level must be a positive number"),
+    (lambda d: d.setdefault("meta", {}).update(white_level=1e300), "meta.white_level must be a positive number up"),
     ('{"eia": "eia.png", "meta": {"white_level": ' + TOO_LONG + "}}", "not valid JSON"),
     (DEEP, "nested too deeply"),
 ])

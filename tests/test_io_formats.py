@@ -336,3 +336,11 @@ def test_a_tiff_larger_than_the_memory_available_is_refused_before_reading(tmp_p
         read_image(tmp_path / "big.tif")
     monkeypatch.setattr(images, "available_memory", lambda: None)  # unknown: read
     assert read_image(tmp_path / "big.tif").shape[:2] == (64, 50)
+
+
+def test_a_complex_valued_tiff_is_refused_by_name(tmp_path):
+    import tifffile
+
+    tifffile.imwrite(tmp_path / "c64.tif", np.ones((8, 8), np.complex64))
+    with pytest.raises(InputError, match=r"c64.tif: a complex-valued image \(complex64\)"):
+        read_raw(tmp_path / "c64.tif")

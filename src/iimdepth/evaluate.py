@@ -605,7 +605,11 @@ def rank_correlations(rows: Sequence[Row], *, wmf: bool | None = False) -> dict[
         score_ = [r.metrics["heldout_mae"] for r in sel]
         entry: dict[str, Any] = {"rows": [r.label for r in sel]}
         for key in ("badpix_0.07", "mse_x100"):
-            rho = spearmanr(score_, [r.metrics[key] for r in sel]).statistic
+            truth = [r.metrics[key] for r in sel]
+            if len(set(score_)) < 2 or len(set(truth)) < 2:  # no order to compare (every map 100 % bad):
+                entry[key] = None  # undefined, said as such rather than scipy's ConstantInputWarning
+                continue
+            rho = spearmanr(score_, truth).statistic
             entry[key] = None if not np.isfinite(rho) else float(rho)
         out[scene] = entry
     return out

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -32,6 +31,8 @@ if TYPE_CHECKING:
     from iimdepth.io.napari_lf import LFMetadata
 
 CAPTURE_JSON = "capture.json"
+#: The largest full scale a capture may declare (a 32-bit sensor's): beyond it float32 images overflow.
+MAX_WHITE_LEVEL = float(2**32)
 #: File of a capture folder's ground truth (the HCI benchmark's name for the centre view's disparity).
 GT_NAME = "gt_disp_lowres.pfm"
 
@@ -347,11 +348,11 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
             if key in meta and not isinstance(meta[key], dict):
                 raise InputError(f"{j}: meta.{key} must be an object ({{\"key\": value, ...}}), got {meta[key]!r}")
         json_level = meta.get("white_level")
-        # <= the largest float, not < inf: a 400-digit integer is below inf and overflowed float() below
+        # at most MAX_WHITE_LEVEL: 1e300 passed a finiteness test and overflowed the float32 images it scales
         if json_level is not None and not (isinstance(json_level, (int, float)) and not isinstance(json_level, bool)
-                                           and 0 < json_level <= sys.float_info.max):
-            raise InputError(f"{j}: meta.white_level must be a positive number (the sensor's full scale, e.g. "
-                             f"4095 for 12-bit data), got {json_level!r}")
+                                           and 0 < json_level <= MAX_WHITE_LEVEL):
+            raise InputError(f"{j}: meta.white_level must be a positive number up to {MAX_WHITE_LEVEL:.0f} (the "
+                             f"sensor's full scale, e.g. 4095 for 12-bit data), got {json_level!r:.80}")
         if desc.get("gt_disparity"):
             from iimdepth.io.pfm import read_pfm
 
@@ -373,8 +374,9 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
         # the file's full scale, unless capture.json gives the sensor's (12-bit data in 16-bit files)
         meta["white_level"] = float(meta["white_level"]) if meta.get("white_level") else float(2**bits - 1)
     if white_level is not None:
-        if not (isinstance(white_level, (int, float)) and white_level > 0):
-            raise InputError(f"white_level (--white-level) must be a positive number, got {white_level!r}")
+        if not (isinstance(white_level, (int, float)) and 0 < white_level <= MAX_WHITE_LEVEL):
+            raise InputError(f"white_level (--white-level) must be a positive number up to {MAX_WHITE_LEVEL:.0f}, "
+                             f"got {white_level!r}")
         meta["white_level"] = float(white_level)
     level = meta.get("white_level") or _guess_level(np.asarray(eia, np.float32))
     wh = _in_eia_units(wh, wh_bits, bits, level, "white", meta)

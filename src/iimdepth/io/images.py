@@ -51,6 +51,9 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
     a = np.asarray(a)
     if a.ndim not in (2, 3) or a.size == 0:
         raise InputError(f"{path}: expected a 2-D image (grey or RGB), got an array of shape {a.shape}")
+    if np.iscomplexobj(a):  # cast to float it lost its imaginary part with only numpy's ComplexWarning
+        raise InputError(f"{path}: a complex-valued image ({a.dtype}); iimdepth reads intensities: save the "
+                         f"magnitude or the real part")
     return a
 
 
