@@ -199,3 +199,36 @@ def test_frames_of_another_bit_depth_are_read_in_the_eia_units(tmp_path, eia_bit
     np.testing.assert_allclose(other.white, same.white, atol=step)
     np.testing.assert_allclose(other.dark, same.dark, atol=step)
     assert other.white_level == top[eia_bits] and set(other.meta["frame_scaling"]) == {"white", "dark"}
+
+
+def test_float_frames_of_fractions_beside_an_integer_eia_are_scaled_or_named(tmp_path):
+    """ImageJ saves normalised frames as 32-bit float (0..1): beside a 16-bit EIA a white of at most 1 count
+    is no white frame, so it (and a float dark beside it) is read as fractions of full scale; a float dark
+    of fractions beside a white in counts is kept in counts, and both are said."""
+    import tifffile
+
+    from iimdepth.errors import InputWarning
+
+    rng = np.random.default_rng(0)
+    eia = (rng.random((40, 40)) * 30000 + 20000).astype(np.uint16)
+    write_image(tmp_path / "eia.png", eia, bits=16)
+    tifffile.imwrite(tmp_path / "white.tif", np.full((40, 40), 0.9, np.float32))
+    tifffile.imwrite(tmp_path / "dark.tif", np.full((40, 40), 0.002, np.float32))
+    tifffile.imwrite(tmp_path / "white_counts.tif", np.full((40, 40), 59000.0, np.float32))
+    with pytest.warns(InputWarning, match=r"white.tif, .*dark.tif: float frame\(s\) with values in 0..1 beside a "
+                                          r"16-bit EIA: read as fractions of its full scale \(65535\)"):
+        cap = read_capture(tmp_path / "eia.png", white=tmp_path / "white.tif", dark=tmp_path / "dark.tif")
+    np.testing.assert_allclose(cap.white, 0.9 * 65535, rtol=1e-6)
+    np.testing.assert_allclose(cap.dark, 0.002 * 65535, rtol=1e-5)
+    assert cap.meta["frame_scaling"] == {"white": 65535.0, "dark": 65535.0}
+    with pytest.warns(InputWarning, match=r"dark.tif: a float dark frame with values in 0..1 .* taken in the EIA's "
+                                          r"counts"):
+        cap = read_capture(tmp_path / "eia.png", white=tmp_path / "white_counts.tif", dark=tmp_path / "dark.tif")
+    np.testing.assert_allclose(cap.dark, 0.002, rtol=1e-6)
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # frames in counts, or arrays: taken as they are, nothing said
+        cap = read_capture(tmp_path / "eia.png", white=tmp_path / "white_counts.tif",
+                           dark=np.full((40, 40), 0.5, np.float32))
+    assert float(cap.dark.max()) == 0.5 and "frame_scaling" not in cap.meta

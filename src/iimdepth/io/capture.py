@@ -278,6 +278,38 @@ def _in_eia_units(frame, frame_bits: int | None, eia_bits: int | None, eia_level
     return np.asarray(frame, np.float32) * np.float32(factor)
 
 
+def _fractional_frames(white, white_file, dark, dark_file, eia_bits, eia_level, meta):
+    """(white, dark) where float frame *files* beside an integer EIA hold fractions of full scale (0..1, as
+    ImageJ and numpy pipelines save normalised frames): a white frame of at most 1 count is no white frame,
+    so such a white (and a float dark of at most 1 beside it) is scaled to the EIA's units, with a warning;
+    a float dark of at most 1 beside a white in counts is kept in counts, with a warning. Taken as counts,
+    the first gave "the white frame is not brighter than the dark frame" and the second a dark
+    subtraction of nothing, without a word."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    def fractional(frame, file):
+        return file is not None and frame is not None and 0 < float(np.max(frame)) <= 1.0
+
+    if eia_bits is None or eia_level <= 1.0:
+        return white, dark
+    scale = np.float32(eia_level)
+    if fractional(white, white_file):
+        scaled = [white_file] + ([dark_file] if fractional(dark, dark_file) else [])
+        warnings.warn(f"{', '.join(map(str, scaled))}: float frame(s) with values in 0..1 beside a {eia_bits}-bit "
+                      f"EIA: read as fractions of its full scale ({eia_level:g}); save the frames in the EIA's "
+                      f"bit depth to be exact", InputWarning, stacklevel=3)
+        for name in ("white", "dark")[:len(scaled)]:
+            meta.setdefault("frame_scaling", {})[name] = float(eia_level)
+        return white * scale, (dark * scale if len(scaled) == 2 else dark)
+    if fractional(dark, dark_file):
+        warnings.warn(f"{dark_file}: a float dark frame with values in 0..1 beside a {eia_bits}-bit EIA: taken in "
+                      f"the EIA's counts (at most 1 of {eia_level:g}); if it holds fractions of full scale, save "
+                      f"it in the EIA's bit depth", InputWarning, stacklevel=3)
+    return white, dark
+
+
 def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level: float | None = None) -> Capture:
     """Read a capture: an image file, or a folder written by `write_capture`.
 
@@ -381,6 +413,8 @@ def read_capture(path: str | os.PathLike, *, white=None, dark=None, white_level:
     level = meta.get("white_level") or _guess_level(np.asarray(eia, np.float32))
     wh = _in_eia_units(wh, wh_bits, bits, level, "white", meta)
     dk = _in_eia_units(dk, dk_bits, bits, level, "dark", meta)
+    wh, dk = _fractional_frames(wh, wh_src if wh_bits is None else None, dk, dk_src if dk_bits is None else None,
+                                bits, level, meta)
     meta.setdefault("source", {})
     meta["source"] = {**meta.get("source", {}), "eia": eia_src or str(p), "white": wh_src, "dark": dk_src}
     try:
