@@ -344,3 +344,10 @@ def test_a_complex_valued_tiff_is_refused_by_name(tmp_path):
     tifffile.imwrite(tmp_path / "c64.tif", np.ones((8, 8), np.complex64))
     with pytest.raises(InputError, match=r"c64.tif: a complex-valued image \(complex64\)"):
         read_raw(tmp_path / "c64.tif")
+
+
+@pytest.mark.parametrize("name", ["view.png", "frame.tif"])
+def test_an_empty_image_file_is_called_empty(tmp_path, name):
+    (tmp_path / name).write_bytes(b"")
+    with pytest.raises(InputError, match=rf"{name}: an empty file \(0 bytes\), not an image"):
+        read_raw(tmp_path / name)

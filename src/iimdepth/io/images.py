@@ -25,6 +25,8 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: no such file")
     if not path.is_file():
         raise InputError(f"{path}: not a file")
+    if path.stat().st_size == 0:  # said plainly, not as OpenCV's "!buf.empty()" assertion
+        raise InputError(f"{path}: an empty file (0 bytes), not an image")
     try:
         if path.suffix.lower() in _TIFF:
             a = _read_tiff(path)
