@@ -150,3 +150,25 @@ def test_saturated_capture_warns_in_one_line_naming_the_file(tmp_path):
     assert warn == [f"iimdepth: warning: {eia}: 400 of 400 lenses have more than 1% of their pixels at full scale "
                     "(255); their views are clipped (reduce the exposure)"]
     assert "warnings.warn" not in r.stderr and "CaptureWarning" not in r.stderr
+
+
+@pytest.mark.parametrize("args, words", [(["--views", "2"], "only 1x1 usable views per lens: too few for depth"),
+                                         (["--roi-threshold", "1"], "only 1x1 usable views per lens")])
+def test_decode_says_when_its_views_cannot_give_depth(tmp_path, args, words):
+    """decode --views 2 or a strict --roi-threshold wrote 1x1 usable views with 'star interval 0' and exit 0;
+    the run on them failed. It still writes them, and says so."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.io.capture import write_capture
+    from iimdepth.synth import generate
+
+    lf = generate(3, size=24, views=9, family="specimen", disparity_range=(-1.0, 1.0), supersample=1)
+    cap = write_capture(simulate_capture(lf, seed=3), tmp_path / "capture")
+    from iimdepth.errors import InputWarning
+
+    with pytest.warns(InputWarning, match=words):
+        r = CliRunner().invoke(cli, ["decode", str(cap), "--out", str(tmp_path / "o"), "--quiet", *args])
+    assert r.exit_code == 0, r.output
+    assert "usable 1x1, no star of 9 views fits" in r.stderr

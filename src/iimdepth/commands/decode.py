@@ -83,9 +83,12 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         f"lattice: pitch {lat.pitch_x:.3f} x {lat.pitch_y:.3f} px, rotation {lat.rotation_deg:.3f} deg, "
         f"{lat.n_lenses[0]}x{lat.n_lenses[1]} lenses, residual {lat.residual_px:.2f} px; "
         f"{lf.grid[0]}x{lf.grid[1]} views ({'exact reshape' if lf.meta['exact'] else 'resampled'}), "
-        f"usable {lf.meta['roi_views']}x{lf.meta['roi_views']}, star interval {lf.meta['star_interval']}",
+        f"usable {lf.meta['roi_views']}x{lf.meta['roi_views']}, "
+        + (f"star interval {lf.meta['star_interval']}" if lf.meta["star_interval"] else
+           f"no star of {lf.meta['n_star']} views fits"),
         err=True,
     )
+    _warn_if_too_few_views(lf.meta["roi_views"], lf.meta["n_star"], lf.meta["star_interval"], roi_threshold)
     balanced = wants_balance("off" if no_balance else balance, lf)
     if balanced:
         lf = balance_views(lf)
@@ -120,3 +123,21 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         write_image(tmp / "contact_sheet.png", sheet)
         write_image(tmp / "lens_overlay.png", lens_overlay(frame, lat))
     click.echo(f"wrote {out_dir}", err=False)
+
+
+def _warn_if_too_few_views(usable: int, n_star: int, interval: int, roi_threshold: float) -> None:
+    """Say so where the views written cannot give depth as they are: fewer than 3 usable per side, or no
+    star of `n_star` views (`run` and `predict` then need a smaller ``--views``). Decode wrote them
+    without a word and the next command failed on them."""
+    import warnings
+
+    from iimdepth.errors import InputWarning
+
+    if usable < 3:
+        warnings.warn(f"only {usable}x{usable} usable views per lens: too few for depth (3 per side at least); "
+                      f"lower --roi-threshold (now {roi_threshold:g}) or leave --views at its default", InputWarning,
+                      stacklevel=2)
+    elif not interval:
+        odd = usable if usable % 2 else usable - 1
+        warnings.warn(f"no star of {n_star} views fits the {usable}x{usable} usable views: run and predict on the "
+                      f"result need --views {odd} or fewer", InputWarning, stacklevel=2)
