@@ -342,3 +342,17 @@ def test_moving_average_of_the_weights_is_resumed_validated_and_exported(tmp_pat
 def test_ema_out_of_range_is_refused(tmp_path, cache):
     with pytest.raises(InputError, match="ema"):
         make_cfg(tmp_path, cache, ema=1.0)
+
+
+def test_a_new_run_refuses_a_folder_of_other_files(tmp_path, cache):
+    from iimdepth.train.loop import train
+
+    cfg = make_cfg(tmp_path, cache)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "my_config.toml").write_text("x")
+    with pytest.raises(InputError, match=r"run: \[train\] out holds other files \(my_config.toml\)"):
+        train(cfg, progress=False, max_steps=1)
+    (run / "my_config.toml").unlink()
+    (run / "log.csv").write_text("")  # a run's own file (an earlier run without a checkpoint): fine
+    assert train(cfg, progress=False, max_steps=1)["global_step"] == 1

@@ -287,6 +287,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     if not resume and is_main and (out / "checkpoint.pt").exists():
         raise InputError(f"{out / 'checkpoint.pt'}: a run already exists there; pass --resume to continue it, "
                          "or change [train] out")
+    if not resume and is_main:
+        _check_run_folder(out)
     model, opt, prog = _model_and_optimiser(cfg, device, state)
     sampler, batches, steps_per_epoch = _patch_stream(cfg, world, rank, device, prog, state, progress)
     val_scenes = _validation_scenes(cfg) if is_main else []
@@ -333,6 +335,21 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     return {"epoch": prog.epoch, "global_step": prog.global_step, "wall_s": prog.wall_s,
             "reason": reason if prog.epoch < t_cfg.epochs else "done", "best_val_mse_x100": prog.best,
             "steps_per_epoch": steps_per_epoch, "out": str(out), "world_size": world}
+
+
+#: What a run writes into ``[train] out`` (the only entries a new run's folder may already hold).
+RUN_FILES = ("checkpoint.pt", "best.pt", "log.csv", "curves.png")
+
+
+def _check_run_folder(out: Path) -> None:
+    """`InputError` for a new run's folder that holds anything but run files: ``out = "."`` wrote
+    checkpoints among the user's configs and data."""
+    if not out.is_dir():
+        return
+    others = sorted(p.name for p in out.iterdir() if p.name not in RUN_FILES and not p.name.startswith("."))
+    if others:
+        shown = ", ".join(others[:3]) + (" ..." if len(others) > 3 else "")
+        raise InputError(f"{out}: [train] out holds other files ({shown}); name a new or empty folder for the run")
 
 
 def _start_processes(t_cfg) -> tuple:
