@@ -148,3 +148,11 @@ def test_files_that_are_not_checkpoints_are_named(tmp_path):
         load_checkpoint(tmp_path / "partial.pt", _CHECKPOINT_KEYS)
     with pytest.raises(InputError, match="no such run folder"):
         export_weights(tmp_path / "nothing", tmp_path / "w.safetensors")
+
+
+def test_a_star_wider_than_the_renderer_names_the_config_keys(tmp_path):
+    raw = {"data": {"cache": str(tmp_path / "cache"), "n_views": 9, "interval": 4,
+                    "sources": [{"kind": "synthetic", "count": 1, "size": 32}]}}
+    with pytest.raises(InputError, match=r"\[data\] n_views = 9 at interval = 4 needs synthetic scenes of 33x33 "
+                                         r"views; the renderer makes at most 31x31"):
+        load_scenes(_load(raw, tmp_path).data, progress=False)

@@ -194,6 +194,9 @@ def load_scenes(data_cfg, *, progress: bool = True) -> list[Scene]:
         raise InputError("the config has no training data: add [[data.sources]]")
     _check_writable(Path(data_cfg.cache))
     views = (data_cfg.n_views - 1) * data_cfg.interval + 1
+    if views > 31 and any(kind == "synthetic" for kind, _, _ in jobs):  # synth's largest grid, said in config keys
+        raise InputError(f"[data] n_views = {data_cfg.n_views} at interval = {data_cfg.interval} needs synthetic "
+                         f"scenes of {views}x{views} views; the renderer makes at most 31x31: lower one of them")
 
     def synth_kw(src) -> dict:
         return {"size": src.size, "views": views, "family": src.family, "cache": data_cfg.cache,
