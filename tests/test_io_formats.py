@@ -351,3 +351,18 @@ def test_an_empty_image_file_is_called_empty(tmp_path, name):
     (tmp_path / name).write_bytes(b"")
     with pytest.raises(InputError, match=rf"{name}: an empty file \(0 bytes\), not an image"):
         read_raw(tmp_path / name)
+
+
+def test_palette_tiffs_read_as_their_colours_and_cmyk_is_refused(tmp_path):
+    from PIL import Image
+
+    g = (np.random.default_rng(0).random((20, 30)) * 255).astype(np.uint8)
+    Image.fromarray(np.stack([g, 255 - g, g // 2], -1)).convert("P", palette=Image.Palette.ADAPTIVE).save(
+        tmp_path / "pal.tif")
+    want = np.asarray(Image.open(tmp_path / "pal.tif").convert("RGB"))
+    got = read_raw(tmp_path / "pal.tif")
+    assert got.shape == (20, 30, 3) and got.dtype == np.uint16
+    np.testing.assert_array_equal(got >> 8, want)  # TIFF colour maps are 16-bit (PIL stores value x 256)
+    Image.fromarray(g).convert("CMYK").save(tmp_path / "cmyk.tif")
+    with pytest.raises(InputError, match="cmyk.tif: a CMYK TIFF"):
+        read_raw(tmp_path / "cmyk.tif")

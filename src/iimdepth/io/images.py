@@ -78,7 +78,12 @@ def _read_tiff(path: Path) -> np.ndarray:
             raise InputError(f"{path}: a stack of images ({what}; TIFF axes {axes}, shape {shape}); "
                              f"iimdepth reads one frame per file: save the frame to use on its own")
         _check_fits_in_memory(path, shape, series.dtype)
+        page = tif.pages[0]
+        if page.photometric == tifffile.PHOTOMETRIC.SEPARATED:  # ink densities: no intensity to read
+            raise InputError(f"{path}: a CMYK TIFF (ink separations, not intensities); save it as grey or RGB")
         a = series.asarray()
+        # a palette TIFF holds indices into its colour map: read them as the colours they stand for
+        colormap = page.colormap if page.photometric == tifffile.PHOTOMETRIC.PALETTE else None
         if len(tif.series) > 1:
             from iimdepth.errors import InputWarning
 
@@ -88,6 +93,8 @@ def _read_tiff(path: Path) -> np.ndarray:
     a = a.reshape([n for ax, n in zip(axes, shape) if ax in keep])
     if keep and keep[0] in "CS" and len(keep) == 3:  # planar colour: channels last
         a = np.moveaxis(a, 0, -1)
+    if colormap is not None and a.ndim == 2:
+        a = np.ascontiguousarray(np.moveaxis(np.asarray(colormap)[:, a], 0, -1))  # (H, W, 3), 16-bit colours
     return a
 
 
