@@ -356,3 +356,21 @@ def test_a_new_run_refuses_a_folder_of_other_files(tmp_path, cache):
     (run / "my_config.toml").unlink()
     (run / "log.csv").write_text("")  # a run's own file (an earlier run without a checkpoint): fine
     assert train(cfg, progress=False, max_steps=1)["global_step"] == 1
+
+
+def test_running_out_of_memory_in_training_names_the_batch_settings(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import iimdepth.train.loop as loop
+    from iimdepth.cli import cli
+
+    def too_large(*a, **k):
+        raise MemoryError("Unable to allocate 90.0 GiB for an array")
+
+    monkeypatch.setattr(loop, "train", too_large)
+    cfg = tmp_path / "big.toml"
+    cfg.write_text(f'[model]\nname = "cnn3d2d"\n[train]\nbatch_size = 100000\nout = "{tmp_path / "run"}"\n')
+    r = CliRunner().invoke(cli, ["train", "--config", str(cfg), "--max-steps", "1", "--quiet"])
+    assert r.exit_code == 2, r.output
+    assert "big.toml: out of memory while training (Unable to allocate 90.0 GiB for an array); lower [train] " \
+           "batch_size (now 100000)" in r.stderr

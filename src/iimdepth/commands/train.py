@@ -81,7 +81,12 @@ def command(config_path: Path, resume: bool, max_steps: int | None, max_minutes:
     _check_training(max_steps, cfg.train.out)
     from iimdepth.train.loop import train
 
-    summary = train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
+    try:
+        summary = train(cfg, resume=resume, progress=not quiet, max_steps=max_steps)
+    except MemoryError as exc:  # the batch, not the input, is what the user can change here
+        raise InputError(f"{cfg.path or 'config'}: out of memory while training ({exc or 'MemoryError'}); lower "
+                         f"[train] batch_size (now {cfg.train.batch_size}) or [data] patch / context (now "
+                         f"{cfg.data.patch} / {cfg.data.context})") from None
     if summary.get("world_size", 1) == 1 or int(os.environ.get("RANK", "0")) == 0:
         click.echo(
             f"stopped ({summary['reason']}) at epoch {summary['epoch']}, step {summary['global_step']}, "
