@@ -112,8 +112,8 @@ def available_memory() -> int | None:
 
 def _check_fits_in_memory(path: Path, shape: tuple, dtype) -> None:
     """`InputError` for an image whose samples, as stored and as the float32 copy every reader makes, need
-    more memory than is available: a header can claim 100000 x 100000 px in a sparse file, and reading it
-    took a minute of system time before numpy's MemoryError."""
+    more memory than is available: a header can claim 100000 x 100000 px in a sparse file, which was read
+    to its end before numpy's MemoryError."""
     n = int(np.prod(shape, dtype=np.float64))
     need = n * (np.dtype(dtype).itemsize + 4)
     avail = available_memory()
