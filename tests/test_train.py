@@ -374,3 +374,15 @@ def test_running_out_of_memory_in_training_names_the_batch_settings(tmp_path, mo
     assert r.exit_code == 2, r.output
     assert "big.toml: out of memory while training (Unable to allocate 90.0 GiB for an array); lower [train] " \
            "batch_size (now 100000)" in r.stderr
+
+
+def test_a_star_of_other_views_than_the_network_reads_names_both_keys(tmp_path, cache):
+    from iimdepth.train.loop import train
+
+    raw = {"model": {"width": 0.125}, "data": {"cache": str(tmp_path / "cache"), "n_views": 7, "patch": 16},
+           "train": {"out": str(tmp_path / "run"), "bf16": False}}
+    cfg = config_from_dict(_with_source(raw, cache), base=tmp_path)
+    with pytest.raises(InputError, match=r"\[data\] n_views = 7, but the cnn3d2d network reads 9 views per direction "
+                                         r"\(\[model\] n_views\)"):
+        train(cfg, progress=False, max_steps=1)
+    assert not (tmp_path / "run").exists()  # refused before any work

@@ -290,6 +290,9 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     if not resume and is_main:
         _check_run_folder(out)
     model, opt, prog = _model_and_optimiser(cfg, device, state)
+    if getattr(model, "n_views", cfg.data.n_views) != cfg.data.n_views:  # said at the first step, without the keys
+        raise InputError(f"{cfg.path or 'config'}: [data] n_views = {cfg.data.n_views}, but the {cfg.model.name} "
+                         f"network reads {model.n_views} views per direction ([model] n_views): set both alike")
     sampler, batches, steps_per_epoch = _patch_stream(cfg, world, rank, device, prog, state, progress)
     val_scenes = _validation_scenes(cfg) if is_main else []
     net = model
