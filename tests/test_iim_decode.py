@@ -475,3 +475,26 @@ def test_a_white_frame_without_lens_structure_is_warned_about():
     with warnings.catch_warnings():
         warnings.simplefilter("error", InputWarning)
         decode(simulate_capture(lf, pitch=14.3, rotation_deg=3.0, aperture=0.8, psf_sigma=0.5, flat_residual=0.05))
+
+
+def test_a_pitch_hint_at_a_harmonic_is_named_where_the_ground_truth_does_not_fit():
+    """The GT has one pixel per lens: at half the pitch the views are twice its size, and the hint, not the
+    GT, is what is wrong."""
+    import warnings
+
+    from iimdepth.errors import InputError
+    from iimdepth.iim.decode import decode
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.synth import generate
+
+    import dataclasses
+
+    lf = generate(3, size=24, views=9, family="specimen", disparity_range=(-1.0, 1.0), supersample=1)
+    cap = dataclasses.replace(simulate_capture(lf, seed=3), disparity=lf.disparity)  # as synth --eia writes it
+    assert decode(cap).disparity.shape == (24, 24)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the harmonic warning before it
+        with pytest.raises(InputError, match=r"the decoded views are 48x48 px \(one per lens of the fitted lattice, "
+                                             r"pitch 4.500 px\), but the ground truth is 24x24; was the pitch hint "
+                                             r"\(4.5 px\) right\?"):
+            decode(cap, pitch=4.5)

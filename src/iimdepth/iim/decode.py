@@ -306,8 +306,12 @@ def decode(
         # views per lens a view step is pitch / n_u, so the same shift is native / n_u times as many steps
         gt = (gt * np.float32(native_u / n_u)).astype(np.float32)
     if gt is not None and gt.shape != views.shape[2:4]:
-        raise InputError(f"{eia_name}: the ground truth is {gt.shape[1]}x{gt.shape[0]} but the decoded views are "
-                         f"{views.shape[3]}x{views.shape[2]} px (one per lens of the fitted lattice)")
+        # the GT has one pixel per lens: a lattice of another lens count is the likelier fault (a pitch hint
+        # at a harmonic), said first
+        hint = f"; was the pitch hint ({pitch:g} px) right?" if pitch is not None else ""
+        raise InputError(f"{eia_name}: the decoded views are {views.shape[3]}x{views.shape[2]} px (one per lens of "
+                         f"the fitted lattice, pitch {lattice.pitch:.3f} px), but the ground truth is "
+                         f"{gt.shape[1]}x{gt.shape[0]}{hint}")
     return LightField(views=views, disparity=gt, meta=meta)
 
 
