@@ -976,3 +976,13 @@ def test_run_on_one_image_takes_the_frames_beside_it(tmp_path):
     given = run(sample / "eia.png", tmp_path / "given", RunSettings(method="cost-volume", dark=str(sample / "dark.png"),
                                                                     white=str(sample / "white.png"), progress=False))
     assert given.metrics["input"]["fingerprint"] == one["input"]["fingerprint"]  # the same files either way
+
+
+def test_optics_that_flatten_the_relief_are_warned_about():
+    """sensor_size_mm = 1e-300 in a cfg mapped every disparity onto one depth without a word."""
+    from iimdepth.pipeline import flat_depth_note
+
+    disp = np.linspace(-2, 3, 100, dtype=np.float32).reshape(10, 10)
+    assert "disparities of -2 .. 3 px onto one depth (6.123 m)" in flat_depth_note(disp, np.full_like(disp, 6.123), "m")
+    assert flat_depth_note(disp, 5.0 + disp * 0.01, "m") is None  # a relief, however shallow
+    assert flat_depth_note(np.full_like(disp, 1.0), np.full_like(disp, 6.0), "m") is None  # a flat scene is flat

@@ -768,6 +768,20 @@ def wide_filter_note(radius: int, size: tuple[int, int]) -> str | None:
             f"{default_radius(size)}): the filter flattens depth edges")
 
 
+def flat_depth_note(disp: np.ndarray, depth: np.ndarray, unit: str) -> str | None:
+    """A warning where the optics turn a varying disparity into one depth (to float32's precision): optics
+    far off (``sensor_size_mm = 1e-300`` in a cfg) gave a constant depth map and an empty entropy, silently."""
+    d, z = disp[np.isfinite(disp)], depth[np.isfinite(depth)]
+    if d.size < 2 or z.size < 2 or float(np.ptp(d)) < 0.01:
+        return None
+    spread = float(np.ptp(z))
+    if spread > 1e-6 * max(float(np.abs(z).max()), 1e-30):
+        return None
+    return (f"the optics map disparities of {float(d.min()):.3g} .. {float(d.max()):.3g} px onto one depth "
+            f"({float(z.mean()):.4g} {unit}): the depth map carries no relief; check the optics (sensor size, "
+            f"pixel size, focal lengths and their units)")
+
+
 def to_depth(disp: np.ndarray, optics: Any, view_step: float) -> tuple[np.ndarray, np.ndarray]:
     """(depth (H, W) float32 in the optics' unit, coordinates (H, W, 3)) of a disparity map."""
     depth = optics.depth_from_disparity(disp, view_step_px=view_step).astype(np.float32)
@@ -1104,6 +1118,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
         _warn(loaded, wide_filter_note(wmf_radius, lf.size) if settings.wmf else None)
         with stages("depth"):
             depth, xyz = to_depth(disp, optics, view_step)
+            _warn(loaded, flat_depth_note(disp, depth, optics.unit))
         with stages("reconstruct"):
             clouds = reconstruct(xyz, centre, settings, unit=optics.unit, confidence=confidence)
             # on the pixels with signal (`clouds.signal`); the GT's own warning, where there is one, says it exactly
