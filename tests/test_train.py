@@ -386,3 +386,13 @@ def test_a_star_of_other_views_than_the_network_reads_names_both_keys(tmp_path, 
                                          r"\(\[model\] n_views\)"):
         train(cfg, progress=False, max_steps=1)
     assert not (tmp_path / "run").exists()  # refused before any work
+
+
+def test_a_network_of_other_channels_than_the_scenes_names_the_key(tmp_path, cache):
+    from iimdepth.train.loop import train
+
+    cfg = config_from_dict(_with_source({"model": {"width": 0.125, "channels": 1},
+                                         "data": {"cache": str(tmp_path / "cache"), "patch": 16},
+                                         "train": {"out": str(tmp_path / "run"), "bf16": False}}, cache), base=tmp_path)
+    with pytest.raises(InputError, match=r"\[model\] channels = 1, but the training scene .* has 3 channel\(s\)"):
+        train(cfg, progress=False, max_steps=1)

@@ -293,7 +293,8 @@ def train(cfg: Config, *, resume: bool = False, progress: bool = True, max_steps
     if getattr(model, "n_views", cfg.data.n_views) != cfg.data.n_views:  # said at the first step, without the keys
         raise InputError(f"{cfg.path or 'config'}: [data] n_views = {cfg.data.n_views}, but the {cfg.model.name} "
                          f"network reads {model.n_views} views per direction ([model] n_views): set both alike")
-    sampler, batches, steps_per_epoch = _patch_stream(cfg, world, rank, device, prog, state, progress)
+    sampler, batches, steps_per_epoch = _patch_stream(cfg, world, rank, device, prog, state, progress,
+                                                      channels=getattr(model, "channels", None))
     val_scenes = _validation_scenes(cfg) if is_main else []
     net = model
     if world > 1:
@@ -454,7 +455,7 @@ def ema_weights(state: dict) -> dict | None:
 
 
 def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, state: dict | None,
-                  progress: bool) -> tuple:
+                  progress: bool, channels: int | None = None) -> tuple:
     """``(sampler, batches, steps_per_epoch)``: this rank's stream of training batches, continued where
     `state` left it."""
     import torch.distributed as dist
@@ -473,6 +474,7 @@ def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, s
         raise naming(f"{cfg.path or 'config'} [data]", exc) from None
     if world > 1 and is_main:
         dist.barrier()
+    _check_channels(cfg, scenes, channels)
     seed = stream_seed(t_cfg.seed, rank, prog.global_step)
     sampler = PatchSampler(scenes, d_cfg, cfg.augment, seed=seed)
     if state is not None and is_main and state.get("sampler") is not None and not d_cfg.workers:
@@ -484,6 +486,17 @@ def _patch_stream(cfg: Config, world: int, rank: int, device, prog: _Progress, s
     batches = batch_stream(sampler, d_cfg, cfg.augment, per_rank, seed=seed, pin_memory=device.type == "cuda")
     per_epoch = d_cfg.patches_per_epoch or sampler.grid_patches
     return sampler, batches, max(1, math.ceil(per_epoch / t_cfg.batch_size))
+
+
+def _check_channels(cfg: Config, scenes: list, want: int | None) -> None:
+    """`InputError` naming ``[model] channels`` where the training scenes have another channel count than
+    the network reads (`want`; it was "this network reads 1 channel(s), got 3" at the first step)."""
+    if want is None:
+        return
+    for sc in scenes:
+        if sc.views.shape[-1] != want:
+            raise InputError(f"{cfg.path or 'config'}: [model] channels = {want}, but the training scene {sc.name} "
+                             f"has {sc.views.shape[-1]} channel(s): set [model] channels to match the data")
 
 
 def _validation_scenes(cfg: Config) -> list:
