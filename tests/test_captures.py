@@ -369,3 +369,21 @@ def test_against_baseline_counts_the_issue_19_rule():
     assert got["scenes_without_gt"] == 1 and got["lower_heldout_mae"] == ["real"]
     assert against_baseline(rows, wmf=True) == {}
     assert "| new | no | 1 of 2: a | 1 of 1: real |" in _baseline_section(rows)
+
+
+def test_evaluate_warns_as_run_does_where_the_gt_lies_beyond_the_searched_range(tmp_path):
+    """A capture's +-3 px GT against the +-1 px searched on captures: run warned, evaluate scored 100 %
+    BadPix without a word."""
+    import dataclasses
+
+    from iimdepth.errors import InputWarning
+    from iimdepth.evaluate import evaluate
+    from iimdepth.iim.simulate import simulate_capture
+    from iimdepth.synth import generate
+
+    lf = generate(0, size=32, views=9, disparity_range=(-3.0, 3.0), supersample=1)
+    cap = dataclasses.replace(simulate_capture(lf, seed=0), disparity=lf.disparity)
+    folder = write_capture(cap, tmp_path / "wide")
+    with pytest.warns(InputWarning, match=r"wide \(cost-volume\): \d+ % of the ground truth .* lies outside the "
+                                          r"searched -1 .. 1: widen it with --option cost-volume.disparity_range"):
+        evaluate([folder], ["cost-volume"], progress=False, keep_maps=False)

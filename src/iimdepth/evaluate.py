@@ -176,8 +176,15 @@ class _CapturePath:
 
     def estimate(self, method, lf: LightField, source: str):
         """(disparity, seconds, confidence, interval) through `iimdepth.pipeline.estimate`."""
-        from iimdepth.pipeline import estimate
+        import warnings
 
+        from iimdepth.errors import InputWarning
+        from iimdepth.pipeline import estimate, ground_truth_beyond_range
+
+        name = getattr(method, "name", type(method).__name__)
+        note = ground_truth_beyond_range(lf, method, option=f"--option {name}.disparity_range")  # as run warns
+        if note:
+            warnings.warn(f"{source} ({name}): {note}", InputWarning, stacklevel=2)
         t0 = time.perf_counter()
         d, interval, conf = estimate(method, lf, self.settings, source=source)
         return d, time.perf_counter() - t0, conf, interval

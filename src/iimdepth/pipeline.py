@@ -592,10 +592,11 @@ def _builds_without(candidate: str) -> bool:
     return True
 
 
-def ground_truth_beyond_range(lf: LightField, method: Any) -> str | None:
+def ground_truth_beyond_range(lf: LightField, method: Any, *, option: str = "-o disparity_range") -> str | None:
     """A warning where more than 5 % of the ground truth lies outside the method's search range (a
     simulated capture whose disparities exceed the +-1 px per view step searched on captures): the
-    estimate then piles up inside the range and its scores say little. None otherwise."""
+    estimate then piles up inside the range and its scores say little. None otherwise. `option` is how
+    the command at hand sets the range."""
     rng = getattr(method, "disparity_range", None)
     if lf.disparity is None or rng is None:
         return None
@@ -605,7 +606,7 @@ def ground_truth_beyond_range(lf: LightField, method: Any) -> str | None:
     if outside <= 0.05:
         return None
     return (f"{100 * outside:.0f} % of the ground truth ({float(gt.min()):.2f} .. {float(gt.max()):.2f} px per view "
-            f"step) lies outside the searched {lo:g} .. {hi:g}: widen it with -o disparity_range=[a, b]")
+            f"step) lies outside the searched {lo:g} .. {hi:g}: widen it with {option}=[a, b]")
 
 
 def estimate_at_range_edge(raw: np.ndarray, method: Any, interval: int, signal: np.ndarray | None = None) -> str | None:
