@@ -282,3 +282,20 @@ def test_a_stray_file_named_like_a_view_is_named_not_enumerated(hci_folder, tmp_
                                          r"\(v=0, u=9\).*because of Screenshot_20240101_123456.png"):
         read_view_folder(grid)
     assert time.perf_counter() - t < 5.0
+
+
+# -- training configs ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("raw, words", [
+    ({"train": {"lr": HUGE}}, r"\[train\]: lr must be a positive number"),
+    ({"augment": {"gamma": [1, HUGE]}}, r"\[augment\]: gamma must be"),
+    ({"data": {"sources": [{"kind": "synthetic", "count": 1, "weight": HUGE}]}}, r"#1: weight must be > 0"),
+    ({"data": {"sources": [{"kind": "synthetic", "count": 1, "disparity_range": [-HUGE, 1]}]}}, "disparity_range"),
+])
+def test_a_training_config_number_beyond_a_float_is_refused_by_key(raw, words, tmp_path):
+    """TOML reads a 400-digit integer; math.isfinite raised OverflowError on it (a traceback)."""
+    from iimdepth.train.config import config_from_dict
+
+    with pytest.raises(InputError, match=words):
+        config_from_dict(raw, base=tmp_path)

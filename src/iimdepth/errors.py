@@ -1,6 +1,7 @@
 """Exceptions. `InputError` is a user error: the CLI prints its message and exits with code 2."""
 
 import re
+import sys
 
 
 class IimdepthError(Exception):
@@ -24,6 +25,12 @@ def naming(source: object, exc: Exception) -> InputError:
     # As a whole name, not a substring: a folder called "a" is not named by every word with an a in it.
     named = not name or re.search(rf"(?<![\w.-]){re.escape(name)}(?![\w-]|\.\w)", text)
     return InputError(text if named else f"{name}: {text}")
+
+
+def finite_number(v: object) -> bool:
+    """Whether a value read from a user's file is a real number (int or float, not a bool) within the range
+    of a float: JSON and TOML read a 400-digit integer, on which ``math.isfinite`` raises OverflowError."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) <= sys.float_info.max
 
 
 class InputWarning(UserWarning):

@@ -45,9 +45,7 @@ Every optics object provides ``depth_from_disparity``, ``disparity_from_depth``,
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
-import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -55,7 +53,7 @@ from typing import Any, Union
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 from iimdepth.io.tomlfile import read_toml
 
 __all__ = [
@@ -74,8 +72,7 @@ __all__ = [
 def _positive(name: str, value: Any, *, allow_none: bool = False) -> None:
     if value is None and allow_none:
         return
-    # abs(value) <= the largest float: finite, where math.isfinite overflowed on a 400-digit integer (JSON, TOML)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not abs(value) <= sys.float_info.max or value <= 0:
+    if not finite_number(value) or value <= 0:
         raise InputError(f"optics: {name} must be a positive number, got {value!r:.80}")
 
 

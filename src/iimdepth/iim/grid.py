@@ -30,13 +30,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 
 #: The smallest lens pitch (px) that the decoder accepts.
 MIN_PITCH = 3.0
@@ -206,9 +205,8 @@ def _check_description(d: dict) -> None:
     holds), a distortion that is not the polynomial `Lattice.displacement` evaluates. Such values were
     tracebacks (OverflowError, KeyError) or hangs (a distortion of degree 1e20) where the lattice was used."""
 
-    def number(v) -> bool:
-        return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and (
-            abs(v) <= sys.float_info.max and math.isfinite(v))
+    def number(v) -> bool:  # numpy scalars too: `Lattice.to_dict` of a fit holds them
+        return finite_number(v) or (isinstance(v, (np.integer, np.floating)) and bool(np.isfinite(v)))
 
     def numbers(v, n: int | None = None) -> bool:
         return isinstance(v, (list, tuple)) and (n is None or len(v) == n) and all(number(x) for x in v)

@@ -28,10 +28,9 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 
 __all__ = ["METADATA_NAME", "LFMetadata", "read_lf_metadata", "find_lf_metadata"]
 
@@ -92,9 +91,7 @@ def _file(section: dict, sname: str, key: str, path: Path) -> Path | None:
 
 def _number(section: dict, key: str, unit: str, path: Path) -> float | None:
     v = _given(section, key)
-    # abs(v) <= the largest float: finite, and no OverflowError from math.isfinite on a 400-digit integer
-    if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not abs(v) <= sys.float_info.max
-                          or v <= 0):
+    if v is not None and (not finite_number(v) or v <= 0):
         raise InputError(f"{path}: calibrate.{key} must be a positive number{f' ({unit})' if unit else ''}, "
                          f"got {v!r}")
     return None if v is None else float(v)

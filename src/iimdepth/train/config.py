@@ -14,13 +14,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 from iimdepth.io.tomlfile import read_toml
 
 
@@ -252,7 +251,7 @@ def _check_method_targets(src: SourceConfig, where: str) -> None:
     if bad:
         raise InputError(f"{where}: target_options {', '.join(bad)} are not options of {src.targets!r} "
                          f"({', '.join(names)})")
-    if not (math.isfinite(src.keep) and 0 < src.keep <= 1):
+    if not (finite_number(src.keep) and 0 < src.keep <= 1):
         raise InputError(f"{where}: keep must be in (0, 1], got {src.keep!r}")
     if not methods.gives_confidence(src.targets):
         raise InputError(f"{where}: targets = {src.targets!r} gives no confidence, which the pseudo-labels need "
@@ -331,11 +330,10 @@ def config_from_dict(
         if src.kind == "synthetic" and src.count < 1:
             raise InputError(f"{where} [[data.sources]] #{i + 1}: a synthetic source needs count >= 1")
         if src.disparity_range and (len(src.disparity_range) != 2
-                                    or not all(isinstance(t, (int, float)) and not isinstance(t, bool)
-                                               and math.isfinite(t) for t in src.disparity_range)
+                                    or not all(finite_number(t) for t in src.disparity_range)
                                     or not src.disparity_range[0] < src.disparity_range[1]):
             raise InputError(f"{where} [[data.sources]] #{i + 1}: disparity_range must be [min, max] with min < max")
-        if not (math.isfinite(src.weight) and src.weight > 0):
+        if not (finite_number(src.weight) and src.weight > 0):
             raise InputError(f"{where} [[data.sources]] #{i + 1}: weight must be > 0, got {src.weight!r}")
         if src.targets or src.keep != 1.0 or src.target_options:
             _check_method_targets(src, f"{where} [[data.sources]] #{i + 1}")
@@ -371,8 +369,7 @@ def config_from_dict(
     aug = _build(AugmentConfig, raw.get("augment", {}), f"{where} [augment]")
     for k in ("scale_range", "gamma"):
         v = getattr(aug, k)
-        if len(v) != 2 or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t)
-                                  and t > 0 for t in v) or v[0] > v[1]:
+        if len(v) != 2 or not all(finite_number(t) and t > 0 for t in v) or v[0] > v[1]:
             raise InputError(f"{where} [augment]: {k} must be [low, high] with 0 < low <= high, got {list(v)}")
     aug = dataclasses.replace(aug, scale_range=tuple(float(t) for t in aug.scale_range),
                               gamma=tuple(float(t) for t in aug.gamma))
@@ -396,8 +393,8 @@ def config_from_dict(
                                 ("train", train, _TRAIN_RANGES), ("validation", val, _VALIDATION_RANGES)):
         for key, (ok, what) in rules.items():
             v = getattr(obj, key)
-            if not (math.isfinite(v) and ok(v)):  # NaN, inf and out-of-range values refused at load
-                raise InputError(f"{where} [{section}]: {key} must be {what}, got {v!r}")
+            if not (finite_number(v) and ok(v)):  # NaN, inf, 400-digit and out-of-range values refused at load
+                raise InputError(f"{where} [{section}]: {key} must be {what}, got {v!r:.80}")
     if data.n_views < 3 or data.n_views % 2 == 0 or data.interval < 1:
         raise InputError(f"{where} [data]: need an odd n_views >= 3 and interval >= 1, got {data.n_views} / "
                          f"{data.interval}")
