@@ -771,8 +771,14 @@ def test_a_corrupt_png_gives_one_line_on_the_real_stderr(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "OPENCV_LOG_LEVEL"}
     r = subprocess.run([sys.executable, "-m", "iimdepth", "info", str(bad)], capture_output=True, text=True, env=env)
     assert r.returncode == 2
-    assert r.stderr.strip().splitlines() == [f"iimdepth: error: {bad}: cannot read image (ValueError: not a "
-                                             f"decodable image)"], r.stderr
+    assert r.stderr.strip().splitlines() == [f"iimdepth: error: {bad}: a corrupt PNG: a PNG signature without "
+                                             f"the header chunk (IHDR) that must follow it"], r.stderr
+    # a file that is no PNG past its name reaches OpenCV, whose own log lines stay silent
+    bad.write_bytes(b"GIF89a and then nothing")
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "info", str(bad)], capture_output=True, text=True, env=env)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"iimdepth: error: {bad}: cannot read image: a corrupt file, or not "
+                                             f"the format its name says"], r.stderr
 
 
 def test_result_folders_are_described_and_not_run_as_batches(tmp_path):
@@ -810,3 +816,47 @@ def test_option_values_are_read_alike_by_run_and_evaluate(text, value):
     assert _parse_option(f"k={text}") == ("k", value)
     got = _parse_options((f"m.k={text}",))["m"]["k"]
     assert got == (tuple(value) if isinstance(value, list) else value)
+
+
+def _png_bytes(seed: int = 0) -> bytes:
+    import cv2
+
+    img = (np.random.default_rng(seed).random((64, 48, 3)) * 255).astype(np.uint8)
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+@pytest.mark.parametrize("damage, words", [
+    (lambda b: b[:len(b) // 2], "a PNG cut short: the file ends at"),
+    (lambda b: b[:-12], "a PNG cut short"),                        # only the end chunk missing
+    (lambda b: b[:len(b) // 2] + bytes([b[len(b) // 2] ^ 1]) + b[len(b) // 2 + 1:], "a corrupt PNG: its IDAT chunk"),
+])
+def test_a_damaged_png_is_named_in_one_line_without_libpngs_own(tmp_path, damage, words):
+    """A PNG cut short printed 'libpng error: PNG input buffer is incomplete' on stderr (from the C library,
+    beside our message) and was called 'not a decodable image'. It is checked chunk by chunk first."""
+    bad = tmp_path / "view.png"
+    bad.write_bytes(damage(_png_bytes()))
+    r = subprocess.run([sys.executable, "-m", "iimdepth", "info", str(bad)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().splitlines() == [r.stderr.strip()], r.stderr  # one line: no libpng, no [ERROR]
+    assert r.stderr.startswith(f"iimdepth: error: {bad}: {words}"), r.stderr
+
+
+def test_an_intact_png_and_a_jpeg_with_bytes_after_its_end_still_read(tmp_path):
+    import cv2
+
+    from iimdepth.io.images import read_raw
+
+    png = tmp_path / "a.png"
+    png.write_bytes(_png_bytes())
+    assert read_raw(png).shape == (64, 48, 3)
+    img = (np.random.default_rng(1).random((40, 40, 3)) * 255).astype(np.uint8)
+    jpg = tmp_path / "a.jpg"
+    jpg.write_bytes(cv2.imencode(".jpg", img)[1].tobytes() + b"trailer some cameras append")
+    assert read_raw(jpg).shape == (40, 40, 3)
+    cut = tmp_path / "cut.jpg"
+    cut.write_bytes(cv2.imencode(".jpg", img)[1].tobytes()[:300])
+    from iimdepth.errors import InputError
+
+    with pytest.raises(InputError, match="a JPEG cut short"):
+        read_raw(cut)

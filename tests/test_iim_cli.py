@@ -172,3 +172,7 @@ def test_decode_says_when_its_views_cannot_give_depth(tmp_path, args, words):
         r = CliRunner().invoke(cli, ["decode", str(cap), "--out", str(tmp_path / "o"), "--quiet", *args])
     assert r.exit_code == 0, r.output
     assert "usable 1x1, no star of 9 views fits" in r.stderr
+    # info on the record it wrote says it in the same words (one phrase for both: iim.decode.describe_star)
+    info = CliRunner().invoke(cli, ["info", str(tmp_path / "o" / "decode.json")])
+    assert info.exit_code == 0, info.output
+    assert "1x1 usable, no star of 9 views fits" in info.output

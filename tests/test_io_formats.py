@@ -89,7 +89,10 @@ def test_grey_and_alpha_images(tmp_path):
 def test_corrupt_image_rejected(tmp_path):
     p = tmp_path / "x.png"
     p.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
-    with pytest.raises(InputError, match="x.png: cannot read image"):
+    with pytest.raises(InputError, match="x.png: a corrupt PNG: a PNG signature without the header chunk"):
+        read_image(p)
+    p.write_bytes(b"not an image at all")
+    with pytest.raises(InputError, match="x.png: cannot read image: a corrupt file, or not the format its name"):
         read_image(p)
 
 

@@ -40,7 +40,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
     """
     import numpy as np
 
-    from iimdepth.iim.decode import balance_views, decode, roi, wants_balance
+    from iimdepth.iim.decode import balance_views, decode, describe_star, roi, wants_balance
     from iimdepth.iim.figures import lens_overlay, view_grid_sheet
     from iimdepth.iim.grid import Lattice
     from iimdepth.io.atomic import (atomic_dir, check_output_dir, check_output_spares, clean_stale_parts,
@@ -84,8 +84,7 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
         f"{lat.n_lenses[0]}x{lat.n_lenses[1]} lenses, residual {lat.residual_px:.2f} px; "
         f"{lf.grid[0]}x{lf.grid[1]} views ({'exact reshape' if lf.meta['exact'] else 'resampled'}), "
         f"usable {lf.meta['roi_views']}x{lf.meta['roi_views']}, "
-        + (f"star interval {lf.meta['star_interval']}" if lf.meta["star_interval"] else
-           f"no star of {lf.meta['n_star']} views fits"),
+        + describe_star(lf.meta["star_interval"], lf.meta["n_star"]),
         err=True,
     )
     _warn_if_too_few_views(lf.meta["roi_views"], lf.meta["n_star"], lf.meta["star_interval"], roi_threshold)

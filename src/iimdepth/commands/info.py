@@ -55,7 +55,9 @@ def _describe_decode_record(path: Path) -> list[str]:
     if bad:
         raise InputError(f"{path}: not the decode.json of iimdepth decode (expected whole numbers and an object of "
                          f"frames; got {'; '.join(bad)[:300]})")
-    star = f"star interval {k}" if k else f"no star of {d.get('n_star', 9)} views fits"
+    from iimdepth.iim.decode import describe_star
+
+    star = describe_star(k, d.get("n_star", 9))
     return [f"kind: decode record (iimdepth decode): {n[0]}x{n[1]} views per lens, {roi}x{roi} usable, "
             f"{star}; views written {'x'.join(map(str, d.get('written_views', [])))}; flat field "
             f"{'yes' if d.get('flat_field') else 'no'}, balanced {'yes' if d.get('balanced') else 'no'}",

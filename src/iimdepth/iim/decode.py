@@ -24,6 +24,12 @@ from iimdepth.errors import InputError
 from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
+def describe_star(interval: int, n_star: int) -> str:
+    """How a decode's record says whether a star of `n_star` views fits its usable views (decode's summary
+    line and ``iimdepth info`` on a decode.json print the same words)."""
+    return f"star interval {interval}" if interval else f"no star of {n_star} views fits"
+
+
 #: A lattice fitted on a capture without its white frame, or on a white frame, whose lens centres sit further
 #: than this (px RMS) from it is warned about: the specimen, or a frame without lens structure, shaped the fit
 #: (measured: docs/decisions.md).

@@ -36,9 +36,16 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
             # bytes are not valid UTF-8 (a legal Linux file name).
             import cv2
 
-            a = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_UNCHANGED)
+            data = np.fromfile(path, np.uint8)
+            head = data[:len(_PNG_SIGNATURE)].tobytes()
+            if head == _PNG_SIGNATURE and (fault := _cut_or_corrupt(data.tobytes())):
+                # checked first: libpng prints its own line on stderr for a PNG cut short or damaged
+                raise InputError(f"{path}: {fault}")
+            a = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)  # its [ERROR] lines: the CLI sets OPENCV_LOG_LEVEL
             if a is None:
-                raise ValueError("not a decodable image")
+                # a JPEG may carry bytes after its end marker, so it is judged cut short only when it fails
+                why = _cut_or_corrupt(data.tobytes()) or "cannot read image: a corrupt file, or not the format its name says"
+                raise InputError(f"{path}: {why}")
             if a.ndim == 3 and a.shape[2] >= 3:
                 a = cv2.cvtColor(a, cv2.COLOR_BGRA2RGBA if a.shape[2] == 4 else cv2.COLOR_BGR2RGB)
     except InputError:
@@ -57,6 +64,41 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
         raise InputError(f"{path}: a complex-valued image ({a.dtype}); iimdepth reads intensities: save the "
                          f"magnitude or the real part")
     return a
+
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _cut_or_corrupt(data: bytes) -> str | None:
+    """Why `data`, a PNG or JPEG file, is cut short (an interrupted copy or download) or corrupt, or None.
+    A PNG is walked chunk by chunk to its end chunk, each chunk's CRC checked (zlib's crc32: ~5 ms for a
+    7 MB capture); a JPEG must end with its end-of-image marker. OpenCV only says it cannot decode them,
+    and libpng prints a line of its own on stderr."""
+    if data.startswith(_PNG_SIGNATURE):
+        import zlib
+
+        pos = len(_PNG_SIGNATURE)
+        if len(data) >= pos + 8 and data[pos + 4:pos + 8] != b"IHDR":
+            return "a corrupt PNG: a PNG signature without the header chunk (IHDR) that must follow it"
+        while pos + 12 <= len(data):
+            length = int.from_bytes(data[pos:pos + 4], "big")
+            kind = data[pos + 4:pos + 8]
+            end = pos + 8 + length
+            if end + 4 > len(data):
+                break
+            if zlib.crc32(data[pos + 4:end]) != int.from_bytes(data[end:end + 4], "big"):
+                name = kind.decode("latin-1") if kind.isalpha() else repr(kind)
+                return (f"a corrupt PNG: its {name} chunk at byte {pos} fails its checksum (CRC); the file was "
+                        f"damaged in a copy or on disk")
+            if kind == b"IEND":
+                return None
+            pos = end + 4
+        return (f"a PNG cut short: the file ends at {len(data)} bytes, before the image's end chunk "
+                f"(an interrupted copy or download?)")
+    if data.startswith(b"\xff\xd8\xff") and not data.rstrip(b"\0").endswith(b"\xff\xd9"):
+        return (f"a JPEG cut short: the file ends at {len(data)} bytes, without the image's end marker "
+                f"(an interrupted copy or download?)")
+    return None
 
 
 def _read_tiff(path: Path) -> np.ndarray:
