@@ -369,3 +369,20 @@ def test_palette_tiffs_read_as_their_colours_and_cmyk_is_refused(tmp_path):
     Image.fromarray(g).convert("CMYK").save(tmp_path / "cmyk.tif")
     with pytest.raises(InputError, match="cmyk.tif: a CMYK TIFF"):
         read_raw(tmp_path / "cmyk.tif")
+
+
+def test_an_ome_tiff_whose_metadata_claims_missing_frames_is_named(tmp_path):
+    """OME-XML claiming 3 time points over a file of one page: tifffile fills the two missing frames with
+    zeros (a warning on its logger), and the reader called it 'a stack of images'."""
+    import tifffile
+
+    one = tmp_path / "one.ome.tif"
+    tifffile.imwrite(one, np.ones((16, 16), np.uint16), ome=True, metadata={"axes": "YX"})
+    with tifffile.TiffFile(one) as t:
+        xml = t.ome_metadata.replace('SizeT="1"', 'SizeT="3"')
+    bad = tmp_path / "bad.ome.tif"
+    tifffile.imwrite(bad, np.ones((16, 16), np.uint16), description=xml, metadata=None)
+    with pytest.raises(InputError, match=r"bad.ome.tif: its OME metadata describes 3 frames \(3 along time\) but "
+                                         r"the file holds 1 of them"):
+        read_image(bad)
+    assert read_image(one).shape == (16, 16, 1)  # the same frame with true metadata reads

@@ -114,6 +114,12 @@ def _read_tiff(path: Path) -> np.ndarray:
         series = tif.series[0]
         axes, shape = series.axes, tuple(series.shape)
         stacked = [(ax, n) for ax, n in zip(axes, shape) if ax not in "YXS" and n > 1]
+        missing = sum(p is None for p in series.pages)  # tifffile fills frames its metadata lists but the file lacks
+        if missing:
+            what = ", ".join(f"{n} along {_TIFF_AXES.get(ax, ax)}" for ax, n in stacked) or "one"
+            raise InputError(f"{path}: its OME metadata describes {len(series.pages)} frames ({what}) but the file "
+                             f"holds {len(series.pages) - missing} of them (a file cut short, or the metadata of "
+                             f"another file); fix the metadata or save the frame on its own")
         colour_planes = stacked == [("C", 3)] or stacked == [("C", 4)]
         if stacked and not colour_planes:
             what = ", ".join(f"{n} along {_TIFF_AXES.get(ax, ax)}" for ax, n in stacked)
