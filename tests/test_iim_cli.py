@@ -33,6 +33,15 @@ def _run(*args):
     return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
 
 
+def _eia_alone(capture_dir, tmp_path) -> Path:
+    """The capture's EIA image in a folder of its own: an image beside its white and dark frames is decoded
+    with them (as run does), so a decode without them needs the image alone."""
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "eia.png").write_bytes((capture_dir / "eia.png").read_bytes())
+    return alone / "eia.png"
+
+
 def test_decode_writes_views_lattice_sheet_overlay(capture_dir, tmp_path):
     out = tmp_path / "out"
     r = _run("decode", capture_dir, "--out", out)
@@ -53,7 +62,8 @@ def test_decode_writes_views_lattice_sheet_overlay(capture_dir, tmp_path):
     assert read_hci(out / "views").grid == (9, 9)
     # calibrate once, decode again with the saved lattice
     again = tmp_path / "again"
-    r = _run("decode", capture_dir / "eia.png", "--lattice", out / "lattice.json", "--out", again, "--no-balance")
+    r = _run("decode", _eia_alone(capture_dir, tmp_path), "--lattice", out / "lattice.json", "--out", again,
+             "--no-balance")
     assert r.exit_code == 0, r.output
     assert json.loads((again / "lattice.json").read_text())["offset"] == lat["offset"]
     assert not json.loads((again / "decode.json").read_text())["flat_field"]
@@ -75,7 +85,7 @@ def test_decode_balances_as_run_does(capture_dir, tmp_path):
 
     with_white, without = tmp_path / "w", tmp_path / "n"
     assert _run("decode", capture_dir, "--out", with_white, "--bits", "16").exit_code == 0
-    assert _run("decode", capture_dir / "eia.png", "--out", without).exit_code == 0
+    assert _run("decode", _eia_alone(capture_dir, tmp_path), "--out", without).exit_code == 0
     assert json.loads((with_white / "decode.json").read_text())["balanced"] is False
     assert json.loads((without / "decode.json").read_text())["balanced"] is True
     ran = _load_capture(Path(capture_dir), RunSettings(progress=False)).lightfield  # what run reads
@@ -89,7 +99,8 @@ def test_decode_balances_as_run_does(capture_dir, tmp_path):
 def test_decode_user_errors_write_nothing(capture_dir, tmp_path):
     eia = read_image(capture_dir / "eia.png")
     write_image(tmp_path / "small_white.png", eia[:-5], bits=16)
-    write_image(tmp_path / "noise.png", np.random.default_rng(0).random((200, 200)), bits=16)
+    (tmp_path / "elsewhere").mkdir()  # not beside small_white.png, which it would take for its white frame
+    write_image(tmp_path / "elsewhere" / "noise.png", np.random.default_rng(0).random((200, 200)), bits=16)
     cases = [
         (("--white", tmp_path / "small_white.png"), "white frame is"),
         (("--pitch", "2"), "below the smallest"),
@@ -103,10 +114,10 @@ def test_decode_user_errors_write_nothing(capture_dir, tmp_path):
         assert r.exit_code == 2 and msg in r.output, r.output
         assert not out.exists()
     out = tmp_path / "o"
-    r = _run("decode", tmp_path / "noise.png", "--out", out)
+    r = _run("decode", tmp_path / "elsewhere" / "noise.png", "--out", out)
     assert r.exit_code == 2 and "lattice" in r.output
     assert not out.exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["noise.png", "small_white.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["elsewhere", "small_white.png"]
 
 
 def _frames(tmp_path, eia_value):

@@ -725,6 +725,35 @@ def _eia_series(root: Path, seeds, *, name: str = "eia{seed}.png", white: str | 
     return root
 
 
+def test_decode_of_an_image_file_takes_the_frames_beside_it_as_run_does(tmp_path):
+    """decode image.png went without the white and dark frames beside it while run image.png used them:
+    two commands, two sets of views from one capture. Both now find them by name; --white still wins."""
+    from click.testing import CliRunner
+
+    from iimdepth.cli import cli
+    from iimdepth.io.hci import read_hci
+
+    root = _eia_series(tmp_path / "cap", (9,), name="specimen.png", white="radiometry_frame.png",
+                       dark="dark_frame.tif")
+    r = CliRunner().invoke(cli, ["decode", str(root / "specimen.png"), "--out", str(tmp_path / "d"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "white frame: radiometry_frame.png, dark frame: dark_frame.tif" in r.stderr
+    summary = json.loads((tmp_path / "d" / "decode.json").read_text())
+    assert summary["flat_field"] is True
+    assert summary["frames"]["white"].endswith("radiometry_frame.png")
+    assert summary["frames"]["dark"].endswith("dark_frame.tif")
+    views_file = read_hci(tmp_path / "d" / "views").views
+    r = CliRunner().invoke(cli, ["decode", str(root), "--out", str(tmp_path / "f"), "--quiet"])  # its folder
+    assert r.exit_code == 0, r.output
+    np.testing.assert_array_equal(read_hci(tmp_path / "f" / "views").views, views_file)
+    other = tmp_path / "other_white.png"
+    other.write_bytes((root / "radiometry_frame.png").read_bytes())
+    r = CliRunner().invoke(cli, ["decode", str(root / "specimen.png"), "--white", str(other), "--out",
+                                 str(tmp_path / "g"), "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert "white frame: other_white.png, dark frame: dark_frame.tif" in r.stderr
+
+
 def test_batch_of_image_files_sharing_one_calibration(tmp_path):
     """A folder of raw EIA images with one white and one dark frame beside them (CLI, one worker)."""
     from click.testing import CliRunner

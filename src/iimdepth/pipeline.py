@@ -463,12 +463,12 @@ def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]
     return lattice, how
 
 
-def calibration_frames(path: Path, settings: RunSettings) -> tuple[str | None, str | None, list[str]]:
-    """(white, dark, notes) a capture at `path` is decoded with: those given, else for an image file each
-    missing one from the frames beside it, known by name (`iimdepth.io.capture.folder_frames`; none where
-    `path` is itself a frame). Where the folder leaves it ambiguous (two white frames) the frame is left
-    out and a note says why, as before frames were looked for."""
-    white, dark = settings.white, settings.dark
+def calibration_frames(path: Path, white=None, dark=None) -> tuple[str | None, str | None, list[str]]:
+    """(white, dark, notes) a capture at `path` is decoded with (by `run` and `decode` alike): those given,
+    else for an image file each missing one from the frames beside it, known by name
+    (`iimdepth.io.capture.folder_frames`; none where `path` is itself a frame). Where the folder leaves it
+    ambiguous (two white frames) the frame is left out and a note says why, as before frames were looked
+    for."""
     notes: list[str] = []
     p = Path(path)
     if not p.is_file() or (white is not None and dark is not None):
@@ -498,7 +498,7 @@ def _load_capture(path: Path, settings: RunSettings) -> LoadedInput:
     brightness balance between views. An image file without ``--white``/``--dark`` takes the frames beside
     it, known by name (`calibration_frames`), as a batch of its folder and the napari reader
     do (``run image.png`` decoded without them and got other views than ``run`` on its folder)."""
-    white, dark, frame_notes = calibration_frames(path, settings)
+    white, dark, frame_notes = calibration_frames(path, settings.white, settings.dark)
     capture = read_capture(path, white=white, dark=dark)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -1077,7 +1077,7 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
                          f"makes one)")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
-    frames = calibration_frames(src, settings)[:2] if src.is_file() else (settings.white, settings.dark)
+    frames = calibration_frames(src, settings.white, settings.dark)[:2]  # as given where src is no image file
     fingerprint = input_fingerprint(src, *frames, settings.optics)  # of the files as this run finds them
     stale = clean_stale_parts(out)  # what a killed run left beside the folder
     check_result_dir(out, legacy=legacy_result_entries)

@@ -64,13 +64,27 @@ def command(capture, white, dark, pitch, lattice_file, white_level, views_per_le
                              f"capture (use 'iimdepth run' or 'iimdepth predict' on views)")
     if no_balance and balance == "on":  # before the decode (it was refused after the whole lattice fit)
         raise InputError("--no-balance and --balance on contradict each other")
+    from iimdepth.pipeline import calibration_frames, capture_optics
+
+    # an image file takes the white and dark frames beside it, as run does (decode went without them)
+    white, dark, frame_notes = calibration_frames(Path(capture), white, dark)
+    if frame_notes:
+        import warnings
+
+        from iimdepth.errors import InputWarning
+
+        for note in frame_notes:
+            warnings.warn(note, InputWarning, stacklevel=2)
     cap = read_capture(capture, white=white, dark=dark, white_level=white_level)
-    from iimdepth.pipeline import capture_optics
 
     optics, optics_file = capture_optics(cap, Path(capture) if Path(capture).is_dir() else Path(capture).parent)
     given = Lattice.load(lattice_file) if lattice_file is not None else None
-    click.echo(f"capture {cap.shape[1]}x{cap.shape[0]} px, white frame: {'yes' if cap.white is not None else 'no'}, "
-               f"dark frame: {'yes' if cap.dark is not None else 'no'}; optics: "
+    def frame(kind: str, image) -> str:  # the file's name where it was one (an array given from Python: 'yes')
+        src = cap.meta["source"].get(kind)
+        return "none" if image is None else Path(src).name if src else "yes"
+
+    click.echo(f"capture {cap.shape[1]}x{cap.shape[0]} px, white frame: {frame('white', cap.white)}, "
+               f"dark frame: {frame('dark', cap.dark)}; optics: "
                f"{optics.name if optics is not None else 'none found'}", err=True)
     lf = decode(cap, lattice=given, pitch=pitch, views_per_lens=views_per_lens, roi_threshold=roi_threshold,
                 progress=not quiet)
