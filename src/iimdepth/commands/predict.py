@@ -22,8 +22,12 @@ from iimdepth.commands import VIEW_PATTERN_HELP, OutFolder, quiet_option
               help="auto, paper, slim or a .safetensors file. auto: the paper's network (the slim one on CPUs "
                    "that run it in fp32 once it is as accurate); slim: the distilled half-width network, 1/4 of "
                    "the work, less accurate so far (docs/model_card_cnn3d2d_slim.md).")
-@click.option("--interval", type=int, default=None, help="Star view interval (default: the largest that fits).")
-@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True)
+@click.option("--interval", type=int, default=None,
+              help="Star view interval (default: the largest within the disparity the network was trained for, "
+                   "else 1).")
+@click.option("--precision", type=click.Choice(["auto", "bf16", "fp32"]), default="auto", show_default=True,
+              help="Arithmetic of the network: auto = bf16 where the device runs it fast (iimdepth info says "
+                   "whether this CPU does), else fp32.")
 @click.option("--tile", type=int, default=512, show_default=True, help="Output tile side (bounds memory).")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu or cuda.")
 @click.option("--pattern", default=None, help=VIEW_PATTERN_HELP)

@@ -43,7 +43,9 @@ def _parse_option(text: str):
 @click.option("--views", "n_views", type=int, default=None,
               help="Star views per direction, read by the method (default 9; a network reads its own fixed "
                    "number and refuses another).")
-@click.option("--interval", type=int, help="Star view interval (default: the largest that fits).")
+@click.option("--interval", type=int,
+              help="Star view interval (default: the largest that fits; for the networks and epi-st the largest "
+                   "within the disparity they were made for, else 1).")
 @click.option("--min-signal", type=float,
               help="Leave pixels below this fraction of the way from the background to the 99th percentile "
                    "of the centre view out of the clouds (default: 0.15 for dark-field images, else 0).")
