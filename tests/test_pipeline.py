@@ -377,6 +377,7 @@ def test_a_series_of_captures_named_like_a_grid_is_still_a_batch(tmp_path):
     from iimdepth.batch import _refuse_a_view_grid
     from iimdepth.iim.simulate import simulate_capture
     from iimdepth.io.images import write_image
+    from iimdepth.io.views import view_grid_pattern
     from iimdepth.synth import generate
 
     eia = simulate_capture(generate(1, size=16, views=9), seed=0).eia
@@ -386,7 +387,8 @@ def test_a_series_of_captures_named_like_a_grid_is_still_a_batch(tmp_path):
         for z in range(3):
             files.append(tmp_path / f"t{t}_z{z}.png")
             write_image(files[-1], eia)
-    _refuse_a_view_grid(tmp_path, files)  # the first image holds a lens lattice: no refusal
+    assert view_grid_pattern(files) == ("t{v}_z{u}.png", 3, 3)  # the names alone look like a 3x3 view grid ...
+    assert _refuse_a_view_grid(tmp_path, files) is None  # ... but the first image holds a lens lattice: no refusal
 
 
 def test_an_estimate_piled_at_the_search_ends_is_warned_without_ground_truth():
@@ -752,6 +754,19 @@ def test_decode_of_an_image_file_takes_the_frames_beside_it_as_run_does(tmp_path
                                  str(tmp_path / "g"), "--quiet"])
     assert r.exit_code == 0, r.output
     assert "white frame: other_white.png, dark frame: dark_frame.tif" in r.stderr
+    # info on the image says which frames those commands take, and on a frame what it is by its name
+    r = CliRunner().invoke(cli, ["info", str(root / "specimen.png")])
+    assert ("as a capture: run and decode take the white frame radiometry_frame.png and dark frame dark_frame.tif "
+            "beside it") in r.output, r.output
+    r = CliRunner().invoke(cli, ["info", str(root / "dark_frame.tif")])
+    assert "by its name a dark frame" in r.output, r.output
+    r = CliRunner().invoke(cli, ["info", str(other)])  # its own name makes it one
+    assert "by its name a white frame" in r.output, r.output
+    plain = tmp_path / "plain" / "scan.png"
+    plain.parent.mkdir()
+    plain.write_bytes((root / "specimen.png").read_bytes())
+    r = CliRunner().invoke(cli, ["info", str(plain)])  # no frame beside it: no such line
+    assert "as a capture" not in r.output and "by its name" not in r.output, r.output
 
 
 def test_batch_of_image_files_sharing_one_calibration(tmp_path):

@@ -207,7 +207,29 @@ def describe(path: Path, pattern: str | None = None) -> list[str]:
     a = read_raw(path)
     h, w = a.shape[:2]
     c = 1 if a.ndim == 2 else a.shape[2]
-    return lines + [f"kind: image, {w} x {h} px, {c} channel(s), dtype {a.dtype}", f"values: {_range(a.astype('float64'))}"]
+    return lines + [f"kind: image, {w} x {h} px, {c} channel(s), dtype {a.dtype}",
+                    f"values: {_range(a.astype('float64'))}"] + _frames_beside(path)
+
+
+def _frames_beside(path: Path) -> list[str]:
+    """The line on the white and dark frames `run` and `decode` take from beside an image (none if none)."""
+    from iimdepth.errors import InputError
+    from iimdepth.io.capture import folder_frames
+    from iimdepth.pipeline import calibration_frames
+
+    try:
+        frames = folder_frames(path.parent)
+    except InputError as exc:  # a name that says both white and dark: said, as run would say it
+        return [f"as a capture: {exc}"]
+    resolved = path.resolve()
+    for kind, found in (("white", frames.whites), ("dark", frames.darks)):
+        if resolved in (f.resolve() for f in found):
+            return [f"by its name a {kind} frame: run and decode calibrate the captures beside it with it"]
+    white, dark, notes = calibration_frames(path)
+    if white is None and dark is None:
+        return [f"as a capture: {note}" for note in notes]
+    found = " and ".join(f"{kind} frame {Path(f).name}" for kind, f in (("white", white), ("dark", dark)) if f)
+    return [f"as a capture: run and decode take the {found} beside it (--white/--dark choose others)"]
 
 
 def _star_line(lf) -> str:
