@@ -38,8 +38,8 @@ def series(tmp_path_factory) -> Path:
 
 
 def test_scheduler_names():
-    assert [check_scheduler(s) for s in ("processes", "dask", "tcp://10.0.0.5:8786", "tcp://node-3.lab:8786",
-                                         "tcp://[::1]:8786")]
+    good = ("processes", "dask", "tcp://10.0.0.5:8786", "tcp://node-3.lab:8786", "tcp://[::1]:8786")
+    assert [check_scheduler(s) for s in good] == list(good)  # accepted, and returned as given
     # these passed and then raised inside Dask (audit 2026-12-23): a port that is no number, a broken IPv6
     # address, protocols the command line cannot configure
     for bad in ("threads", "dask://x", "tcp://", "localhost:8786", "tcp://host:abc", "tcp://[::1", "tcp://h:0",

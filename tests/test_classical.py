@@ -81,9 +81,12 @@ def test_occluding_square(rng, name):
 def test_interval_is_divided_out(rng, name):
     lf = _layered(rng, n=17, h=40, w=40, d_bg=0.45)
     m = get_method(name)
-    auto = m.estimate(lf)  # the largest interval that fits: 2
+    # interval 2 asked for: left to itself epi-st reads at 1 here (no known disparity bound), so the
+    # automatic choice would compare interval 1 with itself
+    two = m.estimate(lf, interval=2)
     one = m.estimate(lf, interval=1)
-    for est in (auto, one):
+    assert not np.array_equal(two, one)  # another baseline really was read
+    for est in (two, one):
         assert abs(float(np.median(est[10:-10, 10:-10])) - 0.45) < 0.03
 
 

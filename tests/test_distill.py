@@ -267,4 +267,9 @@ def test_the_weights_file_a_method_reads_keys_its_pseudo_labels(tmp_path):
     a.write_bytes(b"one")
     b.write_bytes(b"two")
     assert method_targets_key("cnn3d2d-cv", {"weights": str(a)}) != method_targets_key("cnn3d2d-cv", {"weights": str(b)})
+    # the same path and option, the file rewritten: another key (the paths above differ in the options anyway)
+    before = method_targets_key("cnn3d2d-cv", {"weights": str(a)})
+    assert method_targets_key("cnn3d2d-cv", {"weights": str(a)}) == before  # unchanged weights: the same entry
+    a.write_bytes(b"retrained")
+    assert method_targets_key("cnn3d2d-cv", {"weights": str(a)}) != before
     assert method_targets_key("cost-volume", {}) == method_targets_key("cost-volume", {})

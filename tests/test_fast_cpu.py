@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from iimdepth.models import build_model
-from iimdepth.models.fast_cpu import TwoStageCNN3D2D, fast_cpu_model, fuse_conv_relu, supports_two_stage
+from iimdepth.models.fast_cpu import (FusedConvReLU, TwoStageCNN3D2D, fast_cpu_model, fuse_conv_relu,
+                                      supports_two_stage)
 from iimdepth.models.inference import predict_star
 
 
@@ -67,6 +68,8 @@ def test_fused_model_equals_forward(star):
     net = _net()
     fused = fast_cpu_model(net, dtype="fp32")
     assert fuse_conv_relu(build_model("cnn3d2d", width=0.25)) == 4 * 4 + 2 * 6  # every conv+ReLU pair
+    # the model compared below is fused itself (an unfused copy would equal the forward trivially)
+    assert sum(isinstance(m, FusedConvReLU) for m in fused.modules()) == 4 * 4 + 2 * 6
     with torch.inference_mode():
         assert (fused(star) - net(star)).abs().max().item() < 1e-4
 

@@ -75,10 +75,10 @@ def test_errors(scene):
 
 
 def test_registered():
-    from iimdepth.methods import available
+    from iimdepth.methods import _factory, available
 
     assert "cnn3d2d-cv" in available()
-    assert isinstance(LightField, type)
+    assert _factory("cnn3d2d-cv") is NetworkCostVolume  # the name resolves to the class tested here
 
 
 def _dense_windowed(cv, lf, base, half, step):

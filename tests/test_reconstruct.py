@@ -194,7 +194,10 @@ def test_render_views_and_exaggeration():
                                                           z_exaggeration=zx))
     flat = PointCloud(np.array([[0, 0, 0], [100, 100, 1e-3]], np.float32), np.zeros((2, 3), np.uint8))
     assert auto_z_exaggeration(flat) >= 1000
-    assert auto_z_exaggeration(pc) == 1.0 or auto_z_exaggeration(pc) >= 1.0
+    # depth 5.5 over 29 px: 0.3 x 29 / 5.5 = 1.6, rounded down to the "nice" 1; half the depth: 3.2 -> 2
+    assert zx == auto_z_exaggeration(pc) == 1.0
+    half = PointCloud((pc.points * np.float32([1, 1, 0.5])).astype(np.float32), pc.colours)
+    assert auto_z_exaggeration(half) == 2.0
 
 
 @pytest.mark.parametrize(

@@ -218,7 +218,7 @@ def test_height_field_rays_converge():
             d, a = s.solve(xx, yy, du, dv)
             f = s.field_.sample(xx + d * du, yy + d * dv)
             res = np.abs(f[..., 0] - d)[a >= 0.5]
-            assert res.size == 0 or res.max() < 1e-3
+            assert res.size > 0 and res.max() < 1e-3  # the surface is met in every corner view (none skipped)
 
 
 def test_noise_is_separable_and_deterministic():

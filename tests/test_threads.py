@@ -81,8 +81,10 @@ def test_cost_slices_in_threads_equal_one_thread(scene, monkeypatch, residual):
     cv = cvm.StarCostVolume(n_labels=15, disparity_range=(-2.0, 2.0))
     base = scene.disparity.astype(np.float32) + 0.1 if residual else None
     labels = np.linspace(-0.3, 0.3, 7) if residual else cv.labels
-    threaded = cv.cost_volume(scene, base=base, labels=labels)
     real = cvm.ordered_map
+    # two threads whatever OpenCV's thread setting here (on one core the default would be one thread)
+    monkeypatch.setattr(cvm, "ordered_map", lambda fn, items, **kw: real(fn, items, workers=2))
+    threaded = cv.cost_volume(scene, base=base, labels=labels)
     monkeypatch.setattr(cvm, "ordered_map", lambda fn, items, **kw: real(fn, items, workers=1))
     single = cv.cost_volume(scene, base=base, labels=labels)
     assert threaded.shape == (labels.size, 64, 64)
