@@ -93,7 +93,9 @@ def test_config_keys_are_checked(scenes, tmp_path):
                           base=tmp_path).train.loss == "log"
 
 
-def test_training_lowers_the_error_resumes_exactly_and_exports(scenes, tmp_path):
+def test_training_resumes_exactly_and_exports(scenes, tmp_path):
+    """24 steps are too few to promise a lower error (0.079 -> 0.093 px measured); that the training lowers
+    it is test_training_beats_the_cost_volume_it_refines (150 steps)."""
     from iimdepth.train.refiner import export, train
 
     torch.set_num_threads(1)
