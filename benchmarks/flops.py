@@ -157,7 +157,7 @@ def aten_flops(name: str, height: int, width_px: int, /, *, batch: int = 1, **op
         with FlopCounterMode(display=False) as fc, torch.no_grad():
             model(star_input(model, height, width_px, batch=batch, device="meta"))
         return int(fc.get_total_flops())
-    except (ImportError, NotImplementedError, RuntimeError):
+    except (ImportError, NotImplementedError):  # no flop counter, or an op without a meta kernel; a model bug raises
         return None
 
 
