@@ -347,6 +347,17 @@ def evaluate(
     """
     from tqdm import tqdm
 
+    for name, what, value in (("scenes", "paths", scenes), ("methods", "names", methods)):
+        if isinstance(value, (str, bytes, os.PathLike)):  # one name was read letter by letter
+            raise InputError(f"{name} must be a list of {what}, got the single {value!r}; pass [{value!r}]")
+    for name, value in (("wmf_options", wmf_options), ("method_options", method_options)):
+        if value is not None and not isinstance(value, dict):
+            raise InputError(f"{name} must be a dict, got {type(value).__name__}")
+    bad = [k for k, v in (method_options or {}).items() if not isinstance(v, dict)]
+    if bad:
+        raise InputError(f"method_options[{bad[0]!r}] must be a dict of options, got "
+                         f"{type(method_options[bad[0]]).__name__}")
+    scenes = list(scenes)  # read twice below: a generator was used up by the first reading ("no scene given")
     if not methods:
         raise InputError("no method given")
     for m in methods:

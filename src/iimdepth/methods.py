@@ -30,7 +30,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 from iimdepth.lightfield import LightField
 
 
@@ -125,7 +125,7 @@ def available() -> list[str]:
 
 
 def _factory(name: str):
-    if name not in _REGISTRY:
+    if not isinstance(name, str) or name not in _REGISTRY:  # a list is no name (and not hashable)
         raise InputError(f"unknown method {name!r}; available: {', '.join(available()) or 'none'}")
     module_name, _, factory_name = _REGISTRY[name].partition(":")
     return getattr(importlib.import_module(module_name), factory_name)
@@ -144,14 +144,25 @@ def get_method(name: str, /, **options: Any) -> DepthMethod:
         if key in options and not isinstance(options[key], (bool, np.bool_)):
             raise InputError(f"{name}: option {key} must be true or false, got {options[key]!r}")
     try:
-        return factory(**options)
+        method = factory(**options)  # first: its own checks say more (the range) than the one below
     except TypeError as exc:
         raise InputError(f"{name}: bad options {sorted(options)} ({exc})") from None
+    for key in _number_options(name):  # what a factory let through: 'x', [1, 2], true or nan reached
+        v = options.get(key)           # OpenCV or numpy as a traceback when the method ran
+        if key in options and not finite_number(v.item() if isinstance(v, np.generic) else v):
+            raise InputError(f"{name}: option {key} must be a finite number, got {v!r:.80}")
+    return method
 
 
 def _boolean_options(name: str) -> list[str]:
     """The options of method `name` whose default is true or false (read from the factory's signature)."""
     return [p.name for p in _parameters(name) or () if isinstance(p.default, bool)]
+
+
+def _number_options(name: str) -> list[str]:
+    """The options of method `name` whose default is a number (not true or false)."""
+    return [p.name for p in _parameters(name) or ()
+            if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)]
 
 
 def gives_confidence(name: str) -> bool:

@@ -274,6 +274,8 @@ class CameraGridOptics:
     def __post_init__(self) -> None:
         for f in ("baseline_mm", "focal_length_mm", "sensor_size_mm", "width_px", "focus_distance_m"):
             _positive(f, getattr(self, f))
+        if self.width_px != int(self.width_px):  # a count of pixels: 24.5 was taken as it was
+            raise InputError(f"optics: width_px must be a whole number of pixels, got {self.width_px!r}")
 
     @property
     def f_px(self) -> float:
@@ -360,7 +362,7 @@ def optics_from_dict(data: dict, *, source: str = "optics") -> Optics:
         raise InputError(f"{source}: expected a table of optics fields, got {type(data).__name__}")
     data = dict(data)
     kind = data.pop("kind", "iim")
-    if kind not in _KINDS:
+    if not isinstance(kind, str) or kind not in _KINDS:  # a list or table is no kind (and not hashable)
         raise InputError(f"{source}: unknown optics kind {kind!r}; expected one of {', '.join(_KINDS)}")
     cls = _KINDS[kind]
     fields_ = {f.name: f for f in dataclasses.fields(cls) if f.init}
@@ -374,7 +376,10 @@ def optics_from_dict(data: dict, *, source: str = "optics") -> Optics:
     if missing:
         raise InputError(f"{source}: missing optics field(s) {', '.join(missing)} for kind {kind!r}")
     for k, v in data.items():
-        if k != "name" and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
+        if k == "name":
+            if not isinstance(v, str):  # a label for reports: 5 or [1, 2] went into them as it was
+                raise InputError(f"{source}: optics field name must be a string, got {v!r:.80}")
+        elif not (isinstance(v, (int, float)) and not isinstance(v, bool)):
             raise InputError(f"{source}: optics field {k} must be a number, got {v!r}")
     try:
         return cls(**data)

@@ -219,6 +219,12 @@ class RunSettings:
                 raise InputError(f"{name} must be a string (a name or a path), got {v!r}")
         if not isinstance(self.method_options, dict):
             raise InputError(f"method_options must be a mapping, got {type(self.method_options).__name__}")
+        keys = [k for k in self.method_options if not isinstance(k, str)]
+        if keys:  # reached the method's factory as "keywords must be strings", a TypeError
+            raise InputError(f"method_options: option names must be strings, got {keys[0]!r}")
+        for name in ("optics", "white", "dark", "method"):  # --optics "" (an unset shell variable) was ignored
+            if isinstance(getattr(self, name), str) and not getattr(self, name).strip():
+                raise InputError(f"{name} (--{name}) is an empty string; name it or leave it out")
         given = self.method_options.get("n_views")
         if self.n_views is None:
             object.__setattr__(self, "n_views", 9 if given is None else given)
@@ -1075,6 +1081,9 @@ def run(input_path: str | os.PathLike | None, out_dir: str | os.PathLike, settin
     if not isinstance(settings, RunSettings):
         raise InputError(f"settings must be a RunSettings, got {type(settings).__name__} (RunSettings(**your_dict) "
                          f"makes one)")
+    for name, value in (("input_path", input_path), ("out_dir", out_dir)):
+        if not isinstance(value, (str, os.PathLike)) and not (name == "input_path" and value is None):
+            raise InputError(f"{name} must be a path (str or os.PathLike), got {type(value).__name__}")
     src = Path(input_path) if input_path is not None else default_input()
     out = Path(out_dir)
     frames = calibration_frames(src, settings.white, settings.dark)[:2]  # as given where src is no image file

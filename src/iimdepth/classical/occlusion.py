@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from iimdepth.classical import check_lightfield, check_range, grey, shift_image
 from iimdepth.classical.cost_volume import subpixel_argmin
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, finite_number
 from iimdepth.lightfield import LightField
 from iimdepth.threads import ordered_map, per_thread
 
@@ -180,10 +180,14 @@ class OcclusionCostVolume:
             raise InputError(f"label_step must be in (0, 1] px, got {self.label_step!r}")
         if not (isinstance(self.truncation, (int, float)) and self.truncation > 0):
             raise InputError(f"truncation must be a positive number, got {self.truncation!r}")
-        for name in ("radius", "refine_radius", "refine_iterations"):
+        for name in ("radius", "refine_radius", "refine_iterations", "residual_labels"):
             v = getattr(self, name)
-            if not isinstance(v, int) or v < 0:
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+        for name in ("eps", "refine_eps"):  # eps -1 failed in OpenCV's guided filter, with a traceback
+            v = getattr(self, name)
+            if not (finite_number(v.item() if isinstance(v, np.generic) else v) and v >= 0):
+                raise InputError(f"{name} must be a number >= 0, got {v!r}")
         if self.refine_interp not in ("cubic", "linear"):
             raise InputError(f"refine_interp must be 'cubic' or 'linear', got {self.refine_interp!r}")
         lo, hi = self.disparity_range

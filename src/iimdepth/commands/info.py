@@ -21,9 +21,14 @@ def _range(a) -> str:
     return f"{f.min():.4g} .. {f.max():.4g} (mean {f.mean():.4g}{rest})"
 
 
-def _num(v) -> str:
-    """A number of a record as people read it (4 significant digits), anything else as it is."""
-    return f"{v:.4g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v)
+def _num(v, spec: str = ".4g") -> str:
+    """A number of a record as people read it (4 significant digits, or `spec`), anything else as it is."""
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        try:
+            return format(v, spec)
+        except OverflowError:  # a 400-digit integer (valid JSON) is no float
+            pass
+    return str(v)[:80]
 
 
 def _describe_decode_record(path: Path) -> list[str]:
@@ -79,18 +84,24 @@ def _describe_metrics(path: Path, *, folder: bool = False) -> list[str]:
     try:
         m = json.loads(path.read_text(encoding="utf-8"))
         inp, method, depth = m["input"], m["method"], m["depth"]
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, RecursionError) as exc:
         raise InputError(f"{path}: not the metrics.json of an iimdepth run ({type(exc).__name__}: {exc})") from None
+    # the parts read below, as run writes them (a string or a list there, edited by hand, was a traceback)
+    c, truth = m.get("consistency") or {}, m.get("ground_truth") or {}
+    gt = truth.get("raw") if isinstance(truth, dict) else None
+    bad = [key for key, value in (("input", inp), ("method", method), ("depth", depth), ("consistency", c),
+                                  ("ground_truth", truth), ("ground_truth.raw", gt or {}))
+           if not isinstance(value, dict)]
+    if bad:
+        raise InputError(f"{path}: not the metrics.json of an iimdepth run ({', '.join(bad)}: not a JSON object)")
     lines = [f"kind: {'result folder' if folder else 'metrics.json'} of an iimdepth run ({m.get('status')}, "
              f"iimdepth {m.get('iimdepth_version')})",
              f"input: {inp.get('path')} ({inp.get('kind')}); method {method.get('name')} ({method.get('choice')})",
              f"depth: {_num(depth.get('min'))} .. {_num(depth.get('max'))} {depth.get('unit')}"]
-    c = m.get("consistency") or {}
     if c.get("heldout_views_mae") is not None:
-        lines.append(f"held-out views MAE: {c['heldout_views_mae']:.5f}")
-    gt = (m.get("ground_truth") or {}).get("raw")
+        lines.append(f"held-out views MAE: {_num(c['heldout_views_mae'], '.5f')}")
     if gt:
-        lines.append("vs GT (raw): " + ", ".join(f"{k} {v:.4f}" for k, v in gt.items()))
+        lines.append("vs GT (raw): " + ", ".join(f"{k} {_num(v, '.4f')}" for k, v in gt.items()))
     return lines
 
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iimdepth.errors import InputError
+from iimdepth.errors import InputError, one_line
 from iimdepth.io.atomic import atomic_path
 
 __all__ = ["PointCloud", "write_ply", "read_ply"]
@@ -90,7 +90,10 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
     end = raw.find(b"end_header")
     if not raw.startswith(b"ply") or end < 0:
         raise InputError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
-    body_start = raw.index(b"\n", end) + 1
+    newline = raw.find(b"\n", end)
+    if newline < 0:  # 'end_header' as the file's last bytes: no line of vertices follows
+        raise InputError(f"{path}: truncated PLY (nothing after 'end_header')")
+    body_start = newline + 1
     lines = raw[:end].decode("ascii", "replace").splitlines()
     fmt, unit = None, ""
     elements: list[list] = []  # [name, count, [(property, type) or (property, None) for a list]]
@@ -99,14 +102,17 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
         if not tok:
             continue
         if tok[0] == "format":
-            fmt = tok[1]
+            fmt = tok[1] if len(tok) > 1 else ""  # a bare 'format' line: unsupported, said below
         elif tok[0] == "comment" and len(tok) >= 3 and tok[1] == "unit":
             unit = tok[2]
         elif tok[0] == "element" and len(tok) >= 3:
             try:
-                elements.append([tok[1], int(tok[2]), []])
+                count = int(tok[2])
             except ValueError:
                 raise InputError(f"{path}: bad element line {line!r}") from None
+            if count < 0:  # numpy reads count -1 as 'all there is': a negative count was read as the whole file
+                raise InputError(f"{path}: bad element line {line!r} (a negative count)")
+            elements.append([tok[1], count, []])
         elif tok[0] == "property" and elements and len(tok) >= 3:
             kind = None if tok[1] == "list" else _PLY_TYPES.get(tok[1], "?")
             elements[-1][2].append((tok[-1], kind))
@@ -131,7 +137,14 @@ def read_ply(path: str | os.PathLike) -> PointCloud:
         rec = np.frombuffer(raw, dtype=dt, count=n, offset=offset)
     elif fmt == "ascii":
         skip = sum(count for _, count, _ in before)  # one line per item of each element before the vertices
-        table = np.loadtxt(raw[body_start:].decode("ascii").splitlines()[skip : skip + n], ndmin=2)
+        rows = [r for r in raw[body_start:].split(b"\n")[skip : skip + n] if r.strip()]
+        try:  # no rows (no vertices): no table for numpy to warn about ("input contained no data")
+            table = np.loadtxt([r.decode("ascii") for r in rows], ndmin=2) if rows else np.zeros((0, len(props)))
+        except ValueError as exc:  # words for numbers, rows of unequal length, bytes beyond ASCII
+            raise InputError(f"{path}: ASCII PLY vertices unreadable ({one_line(exc)[:200]})") from None
+        if table.shape[1] != len(props):
+            raise InputError(f"{path}: ASCII PLY vertices have {table.shape[1]} values each, the header declares "
+                             f"{len(props)} properties")
         if table.shape[0] < n:
             raise InputError(f"{path}: truncated PLY ({n} vertices declared, {table.shape[0]} found)")
         rec = {name: table[:, i] for i, (name, _) in enumerate(props)}
