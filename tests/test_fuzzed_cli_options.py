@@ -275,3 +275,23 @@ def test_evaluate_takes_its_scenes_from_a_generator(scene):
 
     ev = evaluate((s for s in [scene]), ["epi-st"], progress=False, border=0, wmf=False)
     assert [r.method for r in ev.rows if r.method == "epi-st"] == ["epi-st"]
+
+
+def test_a_fractional_image_width_in_parameters_cfg_is_refused_not_cut(scene, tmp_path):
+    """image_resolution_x_px = 24.5 went through int() to 24 (the depth scale of a sensor 24 px wide) with
+    only the size-mismatch warning; a whole 24.0 is still the count 24."""
+    import shutil
+
+    copy = tmp_path / "scene"
+    shutil.copytree(scene, copy)
+    cfg = copy / "parameters.cfg"
+    text = cfg.read_text()
+    assert "image_resolution_x_px = 24" in text
+    cfg.write_text(text.replace("image_resolution_x_px = 24", "image_resolution_x_px = 24.5"))
+    _refused(_run(copy, tmp_path / "o"), "parameters.cfg: image_resolution_x_px must be a whole number of "
+             "pixels, got 24.5", [copy])
+    from iimdepth.optics import optics_from_hci_params
+
+    params = {"intrinsics": {"focal_length_mm": 100.0, "sensor_size_mm": 35.0, "image_resolution_x_px": 24.0},
+              "extrinsics": {"baseline_mm": 1.0, "focus_distance_m": 1.0}}
+    assert optics_from_hci_params(params).width_px == 24 and isinstance(optics_from_hci_params(params).width_px, int)

@@ -276,6 +276,7 @@ class CameraGridOptics:
             _positive(f, getattr(self, f))
         if self.width_px != int(self.width_px):  # a count of pixels: 24.5 was taken as it was
             raise InputError(f"optics: width_px must be a whole number of pixels, got {self.width_px!r}")
+        object.__setattr__(self, "width_px", int(self.width_px))  # 512.0 from a cfg is the count 512
 
     @property
     def f_px(self) -> float:
@@ -429,7 +430,7 @@ def optics_from_hci_params(params: dict, *, width_px: int | None = None,
             baseline_mm=float(extr["baseline_mm"]),
             focal_length_mm=float(intr["focal_length_mm"]),
             sensor_size_mm=float(intr["sensor_size_mm"]),
-            width_px=int(width_px if width_px is not None else intr["image_resolution_x_px"]),
+            width_px=width_px if width_px is not None else intr["image_resolution_x_px"],  # 24.5: refused, not cut
             focus_distance_m=float(extr["focus_distance_m"]),
             name=str(params.get("meta", {}).get("scene", "HCI scene")),
         )
