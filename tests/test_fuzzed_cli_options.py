@@ -295,3 +295,13 @@ def test_a_fractional_image_width_in_parameters_cfg_is_refused_not_cut(scene, tm
     params = {"intrinsics": {"focal_length_mm": 100.0, "sensor_size_mm": 35.0, "image_resolution_x_px": 24.0},
               "extrinsics": {"baseline_mm": 1.0, "focus_distance_m": 1.0}}
     assert optics_from_hci_params(params).width_px == 24 and isinstance(optics_from_hci_params(params).width_px, int)
+
+
+@pytest.mark.parametrize("name", ["cost-volume", "occlusion-cv", "epi-st"])
+def test_a_search_range_beyond_any_light_field_is_refused(name):
+    """-o disparity_range=[-1e300,1e300] ran to exit 0 with every pixel at the middle label and no warning."""
+    from iimdepth.methods import get_method
+
+    with pytest.raises(InputError, match=r"disparity_range must lie within \+-1000 px per view step"):
+        get_method(name, disparity_range=(-1e300, 1e300))
+    get_method(name, disparity_range=(-12.0, 12.0))  # a wide but real range still builds

@@ -41,6 +41,11 @@ def check_lightfield(lf, n_views: int, interval: int | None, *, step_limit: floa
     return int(interval)
 
 
+#: the largest |disparity| (px per view step) a search may be asked for: beyond it the outer views of even a
+#: 3x3 star are shifted past any image, and the labels are too far apart to mean anything
+MAX_SEARCH_DISPARITY = 1000.0
+
+
 def check_range(disparity_range) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in disparity_range)
@@ -48,6 +53,9 @@ def check_range(disparity_range) -> tuple[float, float]:
         raise InputError(f"disparity_range must be (lo, hi), got {disparity_range!r}") from None
     if not (np.isfinite(lo) and np.isfinite(hi) and hi > lo):
         raise InputError(f"disparity_range must be finite with hi > lo, got {disparity_range!r}")
+    if max(abs(lo), abs(hi)) > MAX_SEARCH_DISPARITY:  # +-1e300 ran, every pixel at the middle label
+        raise InputError(f"disparity_range must lie within +-{MAX_SEARCH_DISPARITY:g} px per view step (views "
+                         f"that far apart share no content), got {disparity_range!r}")
     return lo, hi
 
 
