@@ -378,7 +378,11 @@ def test_quiet_hides_the_progress_bars_of_every_command_that_draws_them(tmp_path
     quiet = _cli(["synth", str(tmp_path / "b"), "--scenes", "2", "--size", "24", "--views", "3", "--eia", "--quiet"])
     assert loud.exit_code == quiet.exit_code == 0, loud.output + quiet.output
     assert "synth:" in loud.stderr and "synth:" not in quiet.stderr and quiet.stdout.count("wrote") == 4
-    loud = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d1")])
-    quiet = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d2"), "--quiet"])
+    from iimdepth.errors import InputWarning
+
+    with pytest.warns(InputWarning, match="no star of 9 views fits the 3x3 usable views"):  # 3 views: said
+        loud = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d1")])
+        quiet = _cli(["decode", str(tmp_path / "a" / "benchmark_000000_eia"), "--out", str(tmp_path / "d2"),
+                      "--quiet"])
     assert loud.exit_code == quiet.exit_code == 0, loud.output + quiet.output
     assert "lens row" in loud.stderr and "lens row" not in quiet.stderr and "lattice:" in quiet.stderr
