@@ -24,6 +24,7 @@ from iimdepth.errors import InputError
 from iimdepth.iim.grid import PITCH_FIT_TOLERANCE
 from iimdepth.lightfield import IIM_DISPARITY_BOUND, LightField
 
+
 def describe_star(interval: int, n_star: int) -> str:
     """How a decode's record says whether a star of `n_star` views fits its usable views (decode's summary
     line and ``iimdepth info`` on a decode.json print the same words)."""

@@ -36,15 +36,15 @@ def read_raw(path: str | os.PathLike) -> np.ndarray:
             # bytes are not valid UTF-8 (a legal Linux file name).
             import cv2
 
-            data = np.fromfile(path, np.uint8)
-            head = data[:len(_PNG_SIGNATURE)].tobytes()
-            if head == _PNG_SIGNATURE and (fault := _cut_or_corrupt(data.tobytes())):
+            raw = path.read_bytes()
+            if raw.startswith(_PNG_SIGNATURE) and (fault := _cut_or_corrupt(raw)):
                 # checked first: libpng prints its own line on stderr for a PNG cut short or damaged
                 raise InputError(f"{path}: {fault}")
-            a = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)  # its [ERROR] lines: the CLI sets OPENCV_LOG_LEVEL
+            # its [ERROR] lines: the CLI sets OPENCV_LOG_LEVEL
+            a = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
             if a is None:
                 # a JPEG may carry bytes after its end marker, so it is judged cut short only when it fails
-                why = _cut_or_corrupt(data.tobytes()) or "cannot read image: a corrupt file, or not the format its name says"
+                why = _cut_or_corrupt(raw) or "cannot read image: a corrupt file, or not the format its name says"
                 raise InputError(f"{path}: {why}")
             if a.ndim == 3 and a.shape[2] >= 3:
                 a = cv2.cvtColor(a, cv2.COLOR_BGRA2RGBA if a.shape[2] == 4 else cv2.COLOR_BGR2RGB)
