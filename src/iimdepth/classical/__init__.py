@@ -46,6 +46,15 @@ def check_lightfield(lf, n_views: int, interval: int | None, *, step_limit: floa
 MAX_SEARCH_DISPARITY = 1000.0
 
 
+def check_counts(settings, *names: str) -> None:
+    """`InputError` unless each field `names` of `settings` is a non-negative integer (not a bool): radii,
+    iteration and label counts of the sweeps, which OpenCV or numpy otherwise refused with a traceback."""
+    for name in names:
+        v = getattr(settings, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+
+
 def check_range(disparity_range) -> tuple[float, float]:
     try:
         lo, hi = (float(v) for v in disparity_range)

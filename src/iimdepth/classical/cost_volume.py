@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from iimdepth.classical import check_lightfield, check_range, shift_image
+from iimdepth.classical import check_counts, check_lightfield, check_range, shift_image
 from iimdepth.errors import InputError
 from iimdepth.lightfield import LightField
 from iimdepth.threads import ordered_map, per_thread
@@ -104,10 +104,7 @@ class StarCostVolume:
             raise InputError(f"n_labels must be an integer in [3, 1024], got {self.n_labels!r}")
         if not (isinstance(self.truncation, (int, float)) and self.truncation > 0):
             raise InputError(f"truncation must be a positive number, got {self.truncation!r}")
-        for name in ("radius", "arm_radius"):  # arm_radius -3 or 2.5 reached cv2.blur as a traceback
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+        check_counts(self, "radius", "arm_radius")  # arm_radius -3 or 2.5 reached cv2.blur as a traceback
         if not (isinstance(self.eps, (int, float)) and self.eps > 0):
             raise InputError(f"eps must be a positive number, got {self.eps!r}")
         if not isinstance(self.n_views, int) or self.n_views < 3 or self.n_views % 2 == 0:

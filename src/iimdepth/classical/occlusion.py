@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from tqdm import tqdm
 
-from iimdepth.classical import check_lightfield, check_range, grey, shift_image
+from iimdepth.classical import check_counts, check_lightfield, check_range, grey, shift_image
 from iimdepth.classical.cost_volume import subpixel_argmin
 from iimdepth.errors import InputError, finite_number
 from iimdepth.lightfield import LightField
@@ -180,10 +180,7 @@ class OcclusionCostVolume:
             raise InputError(f"label_step must be in (0, 1] px, got {self.label_step!r}")
         if not (isinstance(self.truncation, (int, float)) and self.truncation > 0):
             raise InputError(f"truncation must be a positive number, got {self.truncation!r}")
-        for name in ("radius", "refine_radius", "refine_iterations", "residual_labels"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise InputError(f"{name} must be a non-negative integer, got {v!r}")
+        check_counts(self, "radius", "refine_radius", "refine_iterations", "residual_labels")
         for name in ("eps", "refine_eps"):  # eps -1 failed in OpenCV's guided filter, with a traceback
             v = getattr(self, name)
             if not (finite_number(v.item() if isinstance(v, np.generic) else v) and v >= 0):
