@@ -469,18 +469,19 @@ def _white_frame_lattice(capture, pitch: float | None) -> tuple[Any, str | None]
     return lattice, how
 
 
-def calibration_frames(path: Path, white=None, dark=None) -> tuple[str | None, str | None, list[str]]:
+def calibration_frames(path: Path, white=None, dark=None, *,
+                       frames=None) -> tuple[str | None, str | None, list[str]]:
     """(white, dark, notes) a capture at `path` is decoded with (by `run` and `decode` alike): those given,
     else for an image file each missing one from the frames beside it, known by name
     (`iimdepth.io.capture.folder_frames`; none where `path` is itself a frame). Where the folder leaves it
     ambiguous (two white frames) the frame is left out and a note says why, as before frames were looked
-    for."""
+    for. `frames`: the `folder_frames` of the folder where the caller has them already."""
     notes: list[str] = []
     p = Path(path)
     if not p.is_file() or (white is not None and dark is not None):
         return white, dark, notes
     try:
-        frames = folder_frames(p.parent)
+        frames = frames if frames is not None else folder_frames(p.parent)
     except InputError as exc:
         return white, dark, [f"{exc}; decoded without the frames beside {p.name}"]
     if frames.holds_frame(p):

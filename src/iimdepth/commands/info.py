@@ -236,7 +236,7 @@ def _frames_beside(path: Path) -> list[str]:
     for kind, found in (("white", frames.whites), ("dark", frames.darks)):
         if resolved in (f.resolve() for f in found):
             return [f"by its name a {kind} frame: run and decode calibrate the captures beside it with it"]
-    white, dark, notes = calibration_frames(path)
+    white, dark, notes = calibration_frames(path, frames=frames)  # the folder read once
     if white is None and dark is None:
         return [f"as a capture: {note}" for note in notes]
     found = " and ".join(f"{kind} frame {Path(f).name}" for kind, f in (("white", white), ("dark", dark)) if f)
